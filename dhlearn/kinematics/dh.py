@@ -1,0 +1,279 @@
+"""Batched, differentiable DH forward kinematics and geometric Jacobian of revolute chains.
+
+All kernels are pure functions of tensors. dtype and device follow the joint tensor ``q``;
+DH parameters may be plain tensors or ``nn.Parameter`` (calibration): gradients flow to both.
+
+The chain is composed column by column (x, y, z axes and origin of each frame, each a
+``(..., 3)`` tensor) instead of multiplying 4x4 matrices: a DH step only mixes two columns at a
+time, so this costs a few fused multiply-adds per joint and runs several times faster than a
+chain of batched 4x4 matmuls, for any DH robot.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence, Union
+
+import torch
+from torch import Tensor
+
+from dhlearn.convention import DHConvention
+
+__all__ = ["dh_transform", "fk_chain", "jacobian_chain", "fk_and_jacobian", "check_joint_shape"]
+
+
+def check_joint_shape(q: Tensor, n: int) -> None:
+    """Raise a ValueError naming the expected shape unless ``q`` is ``(..., n)``."""
+    if not isinstance(q, Tensor):
+        raise TypeError(f"q must be a torch.Tensor of shape (..., {n}), got {type(q).__name__}")
+    if q.ndim == 0 or q.shape[-1] != n:
+        raise ValueError(f"q must have shape (..., {n}) for this {n}-joint arm, got {tuple(q.shape)}")
+    if not q.is_floating_point():
+        raise TypeError(f"q must be a floating-point tensor (float32 or float64), got {q.dtype}")
+
+
+def dh_transform(theta: Tensor, d: Tensor, a: Tensor, alpha: Tensor, convention: DHConvention) -> Tensor:
+    """One DH link transform ``T_{i-1,i}``, broadcast over all arguments.
+
+    Standard: ``RotZ(theta) TransZ(d) TransX(a) RotX(alpha)``::
+
+        [[ct, -st ca,  st sa, a ct],
+         [st,  ct ca, -ct sa, a st],
+         [ 0,     sa,     ca,    d],
+         [ 0,      0,      0,    1]]
+
+    Modified (Craig): ``RotX(alpha) TransX(a) RotZ(theta) TransZ(d)``::
+
+        [[ct,    -st,    0,     a],
+         [st ca,  ct ca, -sa, -sa d],
+         [st sa,  ct sa,  ca,  ca d],
+         [ 0,      0,     0,    1]]
+
+    Args:
+        theta, d, a, alpha: broadcastable tensors (rad, m, m, rad).
+    Returns:
+        (..., 4, 4) homogeneous transform.
+    """
+    theta, d, a, alpha = torch.broadcast_tensors(theta, d, a, alpha)
+    ct, st, ca, sa = theta.cos(), theta.sin(), alpha.cos(), alpha.sin()
+    zero, one = torch.zeros_like(ct), torch.ones_like(ct)
+    if convention is DHConvention.STANDARD:
+        rows = [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [zero, sa, ca, d],
+        ]
+    elif convention is DHConvention.MODIFIED:
+        rows = [
+            [ct, -st, zero, a],
+            [st * ca, ct * ca, -sa, -sa * d],
+            [st * sa, ct * sa, ca, ca * d],
+        ]
+    else:  # pragma: no cover - enum is closed
+        raise ValueError(f"unknown DH convention {convention!r}")
+    rows.append([zero, zero, zero, one])
+    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
+
+
+Param = Union[Tensor, Sequence[float]]
+_HALF_PI = math.pi / 2
+
+
+def _assemble(x: Tensor, y: Tensor, z: Tensor, p: Tensor, batch: torch.Size) -> Tensor:
+    """Columns (3, B) (or (3, 1)) x4 -> (*batch, 4, 4). Direct strided writes beat stack+permute."""
+    B = math.prod(batch)
+    out = x.new_empty((B, 4, 4))
+    for k, col in enumerate((x, y, z, p)):
+        out[:, :3, k] = col.t()
+    out[:, 3, :3] = 0.0
+    out[:, 3, 3] = 1.0
+    return out.reshape(batch + (4, 4))
+
+
+def _is_const(v: Param) -> bool:
+    return not isinstance(v, Tensor)
+
+
+def _add_scaled(p: Tensor, k, v: Tensor) -> Tensor:
+    """p + k v, folding constant k (a Python float): 0 -> nothing, otherwise one fused add."""
+    if isinstance(k, float):
+        return p if k == 0.0 else torch.add(p, v, alpha=k)
+    return p + k * v
+
+
+def _rot_x(y: Tensor, z: Tensor, alpha) -> tuple[Tensor, Tensor]:
+    """Columns y, z of R RotX(alpha): y' = ca y + sa z, z' = ca z - sa y."""
+    if isinstance(alpha, float):
+        if alpha == 0.0:
+            return y, z
+        if abs(alpha - _HALF_PI) < 1e-15:
+            return z, -y
+        if abs(alpha + _HALF_PI) < 1e-15:
+            return -z, y
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        return torch.add(ca * y, z, alpha=sa), torch.add(ca * z, y, alpha=-sa)
+    ca, sa = alpha.cos(), alpha.sin()
+    return ca * y + sa * z, ca * z - sa * y
+
+
+def _rot_z(x: Tensor, y: Tensor, c: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+    """Columns x, y of R RotZ(theta); columns (3, B), c and s (B,)."""
+    return torch.addcmul(c * x, s, y), torch.addcmul(c * y, s, x, value=-1.0)
+
+
+def _walk(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None,
+    want_frames: bool,
+    want_jacobian: bool,
+):
+    """Compose the chain over the flattened batch.
+
+    Frame columns are kept components-first, ``(3, B)``, so that the per-joint cosines
+    ``(B,)`` broadcast along the contiguous axis (several times faster than ``(B, 3)``).
+
+    Parameters given as Python floats are constants and folded (zero offsets and lengths skip
+    their terms, +-90 deg twists become column swaps); tensors are used as they are, so
+    gradients reach them.
+
+    Returns ``(x, y, z, p)`` of the tool, the list of frames (if asked) and the joint axes and
+    origins (if asked), each column ``(3, B)`` (or ``(3,)`` before the first joint).
+    """
+    n = len(alpha)
+    check_joint_shape(q, n)
+    dtype, device = q.dtype, q.device
+    alpha_, a_, d_, off_ = (
+        [float(v) for v in t] if _is_const(t) else t.to(dtype=dtype, device=device).unbind(-1)  # type: ignore[union-attr]
+        for t in (alpha, a, d, theta_offset)
+    )
+    qt = q.reshape(-1, n).t()  # (n, B)
+    if _is_const(theta_offset):
+        if any(off_):
+            qt = qt + torch.tensor(off_, dtype=dtype, device=device).unsqueeze(-1)
+    else:
+        qt = qt + theta_offset.to(dtype=dtype, device=device).unsqueeze(-1)  # type: ignore[union-attr]
+    qt = qt.contiguous()
+    cs, ss = qt.cos().unbind(0), qt.sin().unbind(0)
+
+    eye = torch.eye(3, dtype=dtype, device=device)
+    x, y, z = eye[0], eye[1], eye[2]
+    x, y, z = x.unsqueeze(-1), y.unsqueeze(-1), z.unsqueeze(-1)  # (3, 1): broadcast over B
+    p = torch.zeros((3, 1), dtype=dtype, device=device)
+    frames = [(x, y, z, p)] if want_frames else None
+    axes: list[Tensor] = []
+    origins: list[Tensor] = []
+    modified = convention is DHConvention.MODIFIED
+    for i in range(n):
+        c, s = cs[i], ss[i]
+        if modified:
+            # T <- T RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(theta_i) TransZ(d_i)
+            p = _add_scaled(p, a_[i], x)
+            y, z = _rot_x(y, z, alpha_[i])
+            x, y = _rot_z(x, y, c, s)
+            p = _add_scaled(p, d_[i], z)
+            if want_jacobian:
+                axes.append(z)
+                origins.append(p)
+        else:
+            # T <- T RotZ(theta_i) TransZ(d_i) TransX(a_i) RotX(alpha_i); joint i turns about z_{i-1}
+            if want_jacobian:
+                axes.append(z)
+                origins.append(p)
+            x, y = _rot_z(x, y, c, s)
+            p = _add_scaled(_add_scaled(p, d_[i], z), a_[i], x)
+            y, z = _rot_x(y, z, alpha_[i])
+        if want_frames:
+            frames.append((x, y, z, p))  # type: ignore[union-attr]
+    if T_last_tool is not None:
+        Tt = T_last_tool.to(dtype=dtype, device=device)
+        R, t = Tt[:3, :3], Tt[:3, 3]
+        p = p + t[0] * x + t[1] * y + t[2] * z
+        x, y, z = [R[0, k] * x + R[1, k] * y + R[2, k] * z for k in range(3)]
+    return (x, y, z, p), frames, axes, origins
+
+
+def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: torch.Size) -> Tensor:
+    """Columns ``[z_i x (p_tool - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n)."""
+    B = math.prod(batch)
+    n = len(axes)
+    out = p_tool.new_empty((B, 6, n))
+    for i, (z, o) in enumerate(zip(axes, origins)):
+        z = z.expand(3, B)
+        out[:, :3, i] = torch.linalg.cross(z, p_tool - o, dim=0).t()
+        out[:, 3:, i] = z.t()
+    return out.reshape(batch + (6, n))
+
+
+def fk_chain(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None = None,
+    all_frames: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
+    """Forward kinematics of a revolute DH chain.
+
+    Args:
+        q: (..., n) joint angles (rad). Sets dtype and device of the result.
+        alpha, a, d, theta_offset: (n,) DH parameters (rad, m, m, rad) in ``convention``:
+            tensors (differentiable, e.g. ``nn.Parameter``) or sequences of Python floats
+            (constants, folded into the kernel: faster).
+        T_last_tool: (4, 4) tool transform after the last DH frame, or None for identity.
+        all_frames: also return every DH frame.
+
+    Returns:
+        ``T_base_tool``: (..., 4, 4); with ``all_frames``, also ``T_base_frames``:
+        (..., n+1, 4, 4) holding frames 0 (the base) to n (before the tool transform).
+    """
+    (x, y, z, p), frames, _, _ = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, all_frames, False)
+    batch = q.shape[:-1]
+    T = _assemble(x, y, z, p, batch)
+    if not all_frames:
+        return T
+    Ts = [_assemble(*f, batch) for f in frames]  # type: ignore[union-attr]
+    return T, torch.stack(Ts, dim=-3)
+
+
+def fk_and_jacobian(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Tool pose and geometric Jacobian in one pass (the IK inner loop).
+
+    Returns:
+        ``T_base_tool``: (..., 4, 4) and ``J``: (..., 6, n), rows ``[v; omega]`` of the tool
+        point's linear (m/rad) and the tool's angular (rad/rad) velocity in the base frame.
+    """
+    (x, y, z, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True)
+    batch = q.shape[:-1]
+    p = p.expand(3, math.prod(batch))
+    return _assemble(x, y, z, p, batch), _jacobian(axes, origins, p, batch)
+
+
+def jacobian_chain(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None = None,
+) -> Tensor:
+    """Geometric Jacobian at the tool point in the base frame: q (..., n) -> (..., 6, n).
+
+    Column i is ``[z_i x (p_tool - o_i); z_i]`` with z_i, o_i the axis and a point of joint i.
+    """
+    return fk_and_jacobian(q, alpha, a, d, theta_offset, convention, T_last_tool)[1]
