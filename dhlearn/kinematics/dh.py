@@ -79,15 +79,45 @@ Param = Union[Tensor, Sequence[float]]
 _HALF_PI = math.pi / 2
 
 
+_BASIS_CACHE: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
+
+
+def _basis(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
+    """Constant columns (3, 1): e_x, e_y, e_z, 0, and the homogeneous row (4, 1, 1) [0 0 0 1].
+
+    Cached per dtype/device because building them costs more than a batch-1 FK. They are never
+    written to (every update in the chain makes a new tensor).
+    """
+    key = (dtype, device)
+    if key not in _BASIS_CACHE:
+        eye = torch.eye(3, dtype=dtype, device=device).unsqueeze(-1)
+        zero = torch.zeros((3, 1), dtype=dtype, device=device)
+        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device).reshape(4, 1, 1)
+        _BASIS_CACHE[key] = (eye[0], eye[1], eye[2], zero, bottom)
+    return _BASIS_CACHE[key]
+
+
 def _assemble(x: Tensor, y: Tensor, z: Tensor, p: Tensor, batch: torch.Size) -> Tensor:
-    """Columns (3, B) (or (3, 1)) x4 -> (*batch, 4, 4). Direct strided writes beat stack+permute."""
+    """Columns (3, B) (or (3, 1)) x4 -> (*batch, 4, 4).
+
+    Built components-first as a contiguous (4, 4, B) block and transposed in one copy: much
+    faster than strided writes or a stack along the last axis.
+    """
     B = math.prod(batch)
-    out = x.new_empty((B, 4, 4))
-    for k, col in enumerate((x, y, z, p)):
-        out[:, :3, k] = col.t()
-    out[:, 3, :3] = 0.0
-    out[:, 3, 3] = 1.0
-    return out.reshape(batch + (4, 4))
+    bottom = _basis(x.dtype, x.device)[4].expand(4, 1, B)
+    cols = torch.stack(torch.broadcast_tensors(x, y, z, p)).expand(4, 3, B)
+    return torch.cat((cols, bottom), 1).permute(2, 1, 0).contiguous().reshape(batch + (4, 4))
+
+
+def _cross(u: Tensor, v: Tensor) -> Tensor:
+    """u x v for (3, ...) columns (component-wise; faster than linalg.cross on this layout)."""
+    return torch.stack(
+        (
+            torch.addcmul(u[1] * v[2], u[2], v[1], value=-1.0),
+            torch.addcmul(u[2] * v[0], u[0], v[2], value=-1.0),
+            torch.addcmul(u[0] * v[1], u[1], v[0], value=-1.0),
+        )
+    )
 
 
 def _is_const(v: Param) -> bool:
@@ -160,10 +190,7 @@ def _walk(
     qt = qt.contiguous()
     cs, ss = qt.cos().unbind(0), qt.sin().unbind(0)
 
-    eye = torch.eye(3, dtype=dtype, device=device)
-    x, y, z = eye[0], eye[1], eye[2]
-    x, y, z = x.unsqueeze(-1), y.unsqueeze(-1), z.unsqueeze(-1)  # (3, 1): broadcast over B
-    p = torch.zeros((3, 1), dtype=dtype, device=device)
+    x, y, z, p, _ = _basis(dtype, device)  # (3, 1) each: broadcast over B
     frames = [(x, y, z, p)] if want_frames else None
     axes: list[Tensor] = []
     origins: list[Tensor] = []
@@ -200,13 +227,10 @@ def _walk(
 def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: torch.Size) -> Tensor:
     """Columns ``[z_i x (p_tool - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n)."""
     B = math.prod(batch)
-    n = len(axes)
-    out = p_tool.new_empty((B, 6, n))
-    for i, (z, o) in enumerate(zip(axes, origins)):
-        z = z.expand(3, B)
-        out[:, :3, i] = torch.linalg.cross(z, p_tool - o, dim=0).t()
-        out[:, 3:, i] = z.t()
-    return out.reshape(batch + (6, n))
+    zs = torch.stack([z.expand(3, B) for z in axes], 1)  # (3, n, B)
+    r = p_tool.unsqueeze(1) - torch.stack([o.expand(3, B) for o in origins], 1)
+    J = torch.cat((_cross(zs, r), zs), 0)  # (6, n, B)
+    return J.permute(2, 0, 1).contiguous().reshape(batch + J.shape[:2])
 
 
 def fk_chain(
