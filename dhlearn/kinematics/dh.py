@@ -225,12 +225,17 @@ def _walk(
 
 
 def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: torch.Size) -> Tensor:
-    """Columns ``[z_i x (p_tool - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n)."""
+    """Columns ``[z_i x (p_tool - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n).
+
+    Each column is written into a contiguous (6, n, B) block, then one transposing copy.
+    """
     B = math.prod(batch)
-    zs = torch.stack([z.expand(3, B) for z in axes], 1)  # (3, n, B)
-    r = p_tool.unsqueeze(1) - torch.stack([o.expand(3, B) for o in origins], 1)
-    J = torch.cat((_cross(zs, r), zs), 0)  # (6, n, B)
-    return J.permute(2, 0, 1).contiguous().reshape(batch + J.shape[:2])
+    n = len(axes)
+    buf = p_tool.new_empty((6, n, B))
+    for i, (z, o) in enumerate(zip(axes, origins)):
+        buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
+        buf[3:, i] = z
+    return buf.permute(2, 0, 1).contiguous().reshape(batch + (6, n))
 
 
 def fk_chain(
@@ -300,4 +305,6 @@ def jacobian_chain(
 
     Column i is ``[z_i x (p_tool - o_i); z_i]`` with z_i, o_i the axis and a point of joint i.
     """
-    return fk_and_jacobian(q, alpha, a, d, theta_offset, convention, T_last_tool)[1]
+    (_, _, _, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True)
+    batch = q.shape[:-1]
+    return _jacobian(axes, origins, p.expand(3, math.prod(batch)), batch)
