@@ -1,0 +1,529 @@
+"""Host client for the MCU link, over pyserial: a device path (``/dev/ttyACM0``), a pty path
+(``/dev/pts/7``) or any pyserial URL (``socket://127.0.0.1:5760``).
+
+Typical use::
+
+    cfg = load_robot_config("paper6r")
+    with McuClient("/dev/ttyACM0", timeout=0.5) as mcu:
+        mcu.handshake(cfg)          # raises HandshakeError before anything can move
+        mcu.enable()
+        state = mcu.exchange(q)     # send targets, wait for the state that echoes them
+        ...
+    # leaving the block sends DISABLE if this client enabled the arm
+
+The client is synchronous and single-threaded: every call reads what has arrived, so there is
+no background thread to race with. It counts what went wrong on the way in (``stats``).
+Torch-free (NumPy and pyserial only).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import time
+from collections import deque
+from dataclasses import dataclass, fields
+from typing import Callable, Sequence, TypeVar
+
+import numpy as np
+
+from dhlearn.protocol.framing import PROTOCOL_VERSION, Frame, FrameDecoder
+from dhlearn.protocol.messages import (
+    ACK_REQUESTED,
+    Ack,
+    Clear,
+    Disable,
+    Enable,
+    ErrorCode,
+    Estop,
+    GetState,
+    Heartbeat,
+    Hello,
+    Info,
+    JointState,
+    Message,
+    MessageError,
+    Nack,
+    SetGripper,
+    SetJointTargets,
+    decode_message,
+    encode_message,
+)
+
+__all__ = [
+    "McuClient",
+    "ClientStats",
+    "McuError",
+    "McuLinkError",
+    "McuTimeoutError",
+    "McuNackError",
+    "HandshakeError",
+    "ProtocolVersionError",
+    "LimitsMismatchError",
+    "NotHandshakenError",
+]
+
+T = TypeVar("T")
+
+
+class McuError(RuntimeError):
+    """Base class of the client's errors."""
+
+
+class McuLinkError(McuError):
+    """The port could not be opened, or failed (device unplugged, simulator gone)."""
+
+
+class McuTimeoutError(McuError, TimeoutError):
+    """No (matching) answer within the timeout."""
+
+
+class McuNackError(McuError):
+    """The MCU refused a command. ``code`` is an :class:`ErrorCode` (or int if unknown)."""
+
+    def __init__(self, nack: Nack, what: str) -> None:
+        self.nack = nack
+        try:
+            self.code: ErrorCode | int = ErrorCode(nack.code)
+        except ValueError:
+            self.code = nack.code
+        self.detail = nack.detail
+        name = self.code.name if isinstance(self.code, ErrorCode) else f"error {self.code}"
+        super().__init__(f"MCU refused {what}: {name} (detail {nack.detail})")
+
+
+class HandshakeError(McuError):
+    """The MCU is not the one this config describes; nothing was enabled."""
+
+
+class ProtocolVersionError(HandshakeError):
+    pass
+
+
+class LimitsMismatchError(HandshakeError):
+    pass
+
+
+class NotHandshakenError(McuError):
+    """A motion command before a successful :meth:`McuClient.handshake`."""
+
+
+@dataclass
+class ClientStats:
+    """Counters of the host side of the link.
+
+    ``corrupted`` frames failed COBS, length or CRC checks (or were oversize);
+    ``dropped`` = corrupted + frames with a valid CRC that were still unusable (other protocol
+    version, unknown type, bad payload); ``frames_lost`` is the sum of the MCU's sequence gaps
+    (``seq_gaps`` events), which includes frames lost in the OS or on the wire.
+    """
+
+    bytes_tx: int = 0
+    bytes_rx: int = 0
+    frames_tx: int = 0
+    frames_rx: int = 0  # valid frames
+    crc_errors: int = 0
+    cobs_errors: int = 0
+    length_errors: int = 0
+    oversize: int = 0
+    corrupted: int = 0
+    version_mismatch: int = 0
+    unknown_type: int = 0
+    bad_payload: int = 0
+    dropped: int = 0
+    seq_gaps: int = 0
+    frames_lost: int = 0
+    out_of_order: int = 0  # seq went backwards (duplicate or reordered frame)
+    nacks: int = 0
+    timeouts: int = 0
+    states: int = 0  # JOINT_STATE frames received
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class McuClient:
+    """One host-side session with one MCU.
+
+    Args:
+        port_url: device path, pty path or pyserial URL (``socket://host:port``, ...).
+        timeout: default seconds to wait for an answer (every call takes its own ``timeout``
+            too).
+        baudrate: for a real UART; ignored by USB CDC, ptys and sockets. 500 Hz of 6-joint
+            states needs about 400 kbit/s of payload, so use >= 1 Mbaud on a UART.
+        disable_on_close: send DISABLE on :meth:`close` if this client enabled the MCU.
+        serial_port: an already open pyserial-like object to use instead of opening
+            ``port_url`` (tests).
+    """
+
+    def __init__(
+        self, port_url: str, *, timeout: float = 0.5, baudrate: int = 1_000_000,
+        disable_on_close: bool = True, serial_port: object | None = None,
+    ) -> None:
+        self.port_url = port_url
+        self.timeout = float(timeout)
+        self.disable_on_close = disable_on_close
+        if serial_port is None:
+            import serial  # pyserial; imported here so the pure protocol needs none
+
+            try:
+                serial_port = serial.serial_for_url(port_url, baudrate=baudrate, timeout=0, write_timeout=max(timeout, 1.0))
+            except (serial.SerialException, OSError, ValueError) as e:
+                raise McuLinkError(f"cannot open {port_url!r}: {e}") from e
+        self._ser = serial_port
+        try:
+            self._fd: int | None = self._ser.fileno()  # type: ignore[attr-defined]
+        except Exception:  # some URL handlers (loop://, rfc2217://) have no fd: poll instead
+            self._fd = None
+        try:
+            self._ser.reset_input_buffer()  # type: ignore[attr-defined]
+        except Exception:
+            pass
+        self._decoder = FrameDecoder()
+        self._stats = ClientStats()
+        self._tx_seq = 0
+        self._rx_seq: int | None = None
+        self._foreign_version: int | None = None
+        self._replies: deque[Ack | Nack] = deque(maxlen=256)
+        self._infos: deque[Info] = deque(maxlen=8)
+        self._latest_state: JointState | None = None
+        self._latest_state_time = math.nan
+        self._state_count = 0
+        self._state_returned = 0
+        self.nacks: deque[Nack] = deque(maxlen=100)  # every NACK received, newest last
+        self.info: Info | None = None
+        self.config = None  # the RobotConfig of the last successful handshake
+        self._n: int | None = None
+        self._enabled_here = False
+        self._closed = False
+        # a lone delimiter ends whatever partial frame the MCU may have buffered
+        self._write(b"\x00")
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> "McuClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Send DISABLE (if this client enabled the MCU and ``disable_on_close``), close the port."""
+        if self._closed:
+            return
+        try:
+            if self.disable_on_close and self._enabled_here:
+                self._send(Disable())
+                try:
+                    self._ser.flush()  # type: ignore[attr-defined]
+                except Exception:
+                    pass
+        except McuError:
+            pass
+        finally:
+            self._closed = True
+            try:
+                self._ser.close()  # type: ignore[attr-defined]
+            except Exception:
+                pass
+
+    @property
+    def is_open(self) -> bool:
+        return not self._closed
+
+    @property
+    def n_joints(self) -> int | None:
+        """Joint count agreed in the handshake (None before)."""
+        return self._n
+
+    @property
+    def stats(self) -> ClientStats:
+        """A snapshot of the counters (a copy)."""
+        d = self._decoder.stats
+        s = self._stats
+        s.crc_errors, s.cobs_errors, s.length_errors, s.oversize = d.crc_errors, d.cobs_errors, d.length_errors, d.oversize
+        s.corrupted = d.corrupted
+        s.dropped = d.corrupted + s.version_mismatch + s.unknown_type + s.bad_payload
+        return ClientStats(**s.as_dict())
+
+    @property
+    def latest_state(self) -> JointState | None:
+        """The newest JOINT_STATE received so far (None before the first)."""
+        return self._latest_state
+
+    @property
+    def latest_state_time(self) -> float:
+        """``time.monotonic()`` when :attr:`latest_state` was received (NaN before)."""
+        return self._latest_state_time
+
+    # ------------------------------------------------------------------ session
+    def hello(self, limits_hash: int = 0, n_joints: int = 0, timeout: float | None = None) -> Info:
+        """Send HELLO and return the MCU's INFO, without judging it (see :meth:`handshake`).
+        Raises :class:`ProtocolVersionError` if the MCU speaks another protocol version."""
+        self._foreign_version = None
+        self._infos.clear()
+        self._send(Hello(limits_hash & 0xFFFFFFFF, n_joints))
+
+        def got() -> Info | None:
+            if self._foreign_version is not None:
+                raise ProtocolVersionError(
+                    f"MCU speaks protocol version {self._foreign_version}, this host speaks {PROTOCOL_VERSION}"
+                )
+            return self._infos.popleft() if self._infos else None
+
+        return self._wait(got, timeout, "INFO (answer to HELLO); is a dhlearn MCU on this port?")
+
+    def handshake(self, config, timeout: float | None = None) -> Info:  # type: ignore[no-untyped-def]
+        """Check that the MCU runs this protocol version and the same robot limits.
+
+        Args:
+            config: the :class:`dhlearn.config.RobotConfig` this host will command.
+
+        Returns the MCU's :class:`Info`. Raises :class:`ProtocolVersionError`,
+        :class:`LimitsMismatchError` (joint count or ``limits_hash()`` differ) or
+        :class:`McuTimeoutError`; after a failure every motion command raises
+        :class:`NotHandshakenError`, and the MCU itself refuses ENABLE.
+        """
+        self.info, self.config, self._n = None, None, None
+        want_hash = config.limits_hash()
+        info = self.hello(want_hash, config.n_joints, timeout)
+        if info.protocol_version != PROTOCOL_VERSION:
+            raise ProtocolVersionError(
+                f"MCU reports protocol version {info.protocol_version}, this host speaks {PROTOCOL_VERSION}"
+            )
+        if info.n_joints != config.n_joints:
+            raise LimitsMismatchError(
+                f"MCU has {info.n_joints} joints, config {config.name!r} ({config.source}) has {config.n_joints}"
+            )
+        if info.limits_hash != want_hash:
+            raise LimitsMismatchError(
+                f"MCU limits hash 0x{info.limits_hash:08x} != 0x{want_hash:08x} of config {config.name!r} "
+                f"({config.source}): the firmware was built for other joint limits or velocities"
+            )
+        if not info.hello_ok:
+            raise HandshakeError("MCU refused the HELLO (hello_ok = 0)")
+        self.info, self.config, self._n = info, config, config.n_joints
+        return info
+
+    def _require_handshake(self) -> int:
+        if self._n is None:
+            raise NotHandshakenError("call handshake(config) first: no motion before a checked handshake")
+        return self._n
+
+    # ------------------------------------------------------------------ commands
+    def enable(self, timeout: float | None = None) -> Ack:
+        """ENABLE (the MCU starts holding its current position as the target)."""
+        self._require_handshake()
+        ack = self._command(Enable(), timeout)
+        self._enabled_here = True
+        return ack
+
+    def disable(self, timeout: float | None = None) -> Ack:
+        ack = self._command(Disable(), timeout)
+        self._enabled_here = False
+        return ack
+
+    def estop(self, timeout: float | None = None) -> Ack:
+        """Latching emergency stop; allowed at any time, even before a handshake."""
+        ack = self._command(Estop(), timeout)
+        self._enabled_here = False
+        return ack
+
+    def clear(self, timeout: float | None = None) -> Ack:
+        """Clear latched faults (watchdog, e-stop); the MCU goes to DISABLED."""
+        return self._command(Clear(), timeout)
+
+    def heartbeat(self) -> int:
+        """Feed the MCU's watchdog without a new target; returns the frame's seq."""
+        return self._send(Heartbeat())
+
+    def set_gripper(self, opening: float, timeout: float | None = None) -> Ack:
+        """Gripper opening target (m, 0 .. config.gripper.max_opening); waits for the ACK."""
+        self._require_handshake()
+        g = float(opening)
+        if not math.isfinite(g):
+            raise ValueError(f"gripper opening must be finite, got {opening!r}")
+        return self._command(SetGripper(g), timeout)
+
+    def set_joint_targets(self, q: Sequence[float] | np.ndarray, *, wait_ack: bool = False,
+                          timeout: float | None = None) -> int:
+        """Send all joint position targets in one frame; returns its seq.
+
+        Args:
+            q: (n,) targets (rad), sent as float32. Non-finite values or a wrong length raise
+                ``ValueError`` here, before anything is sent.
+            wait_ack: request an ACK and wait for it (raises :class:`McuNackError` on NACK).
+                Without it the call does not block; a NACK is recorded in :attr:`nacks`, and the
+                JOINT_STATE that answers an accepted target echoes the seq (see :meth:`exchange`).
+        """
+        n = self._require_handshake()
+        arr = np.asarray(q, dtype=np.float64)
+        if arr.shape != (n,):
+            raise ValueError(f"expected {n} joint targets, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"joint targets must be finite, got {arr.tolist()}")
+        if np.any(np.abs(arr) > 3.0e38):
+            raise ValueError(f"joint targets do not fit float32: {arr.tolist()}")
+        msg = SetJointTargets(tuple(arr.tolist()), ACK_REQUESTED if wait_ack else 0)
+        seq = self._send(msg)
+        if wait_ack:
+            self._wait_reply(seq, "SET_JOINT_TARGETS", timeout)
+        return seq
+
+    def exchange(self, q: Sequence[float] | np.ndarray, timeout: float | None = None) -> JointState:
+        """Send targets and return the first JOINT_STATE that echoes them (the MCU's reply).
+        Raises :class:`McuNackError` if the MCU refused them."""
+        seq = self.set_joint_targets(q)
+        return self.wait_state(seq, timeout)
+
+    def wait_state(self, target_seq: int, timeout: float | None = None) -> JointState:
+        """Wait for a JOINT_STATE with ``last_target_seq == target_seq``; a NACK of that seq
+        raises :class:`McuNackError`."""
+        target_seq &= 0xFFFF
+
+        def got() -> JointState | None:
+            for r in self._replies:
+                if isinstance(r, Nack) and r.seq == target_seq:
+                    self._replies.remove(r)
+                    raise McuNackError(r, "SET_JOINT_TARGETS")
+            st = self._latest_state
+            if st is not None and st.last_target_seq == target_seq and self._state_count > self._state_returned:
+                self._state_returned = self._state_count
+                return st
+            return None
+
+        return self._wait(got, timeout, f"JOINT_STATE echoing seq {target_seq}")
+
+    def read_state(self, timeout: float | None = None) -> JointState:
+        """The newest JOINT_STATE not returned before: what has arrived is read first, and if
+        nothing new is there, wait for the next one (stream or reply)."""
+        def got() -> JointState | None:
+            if self._state_count > self._state_returned:
+                self._state_returned = self._state_count
+                return self._latest_state
+            return None
+
+        return self._wait(got, timeout, "JOINT_STATE")
+
+    def get_state(self, timeout: float | None = None) -> JointState:
+        """Ask for a JOINT_STATE now (GET_STATE; does not feed the watchdog) and return it."""
+        self.poll()
+        self._state_returned = self._state_count
+        self._send(GetState())
+        return self.read_state(timeout)
+
+    def poll(self) -> int:
+        """Read and handle whatever has arrived, without blocking; returns frames handled."""
+        return self._pump(0.0)
+
+    # ------------------------------------------------------------------ internals
+    def _write(self, data: bytes) -> None:
+        if self._closed:
+            raise McuLinkError("client is closed")
+        try:
+            self._ser.write(data)  # type: ignore[attr-defined]
+        except Exception as e:
+            raise McuLinkError(f"write to {self.port_url!r} failed: {e}") from e
+        self._stats.bytes_tx += len(data)
+
+    def _send(self, msg: Message) -> int:
+        seq = self._tx_seq
+        self._write(encode_message(msg, seq))
+        self._tx_seq = (seq + 1) & 0xFFFF
+        self._stats.frames_tx += 1
+        return seq
+
+    def _command(self, msg: Message, timeout: float | None) -> Ack:
+        seq = self._send(msg)
+        return self._wait_reply(seq, type(msg).__name__.upper(), timeout)
+
+    def _wait_reply(self, seq: int, what: str, timeout: float | None) -> Ack:
+        def got() -> Ack | None:
+            for r in self._replies:
+                if r.seq == seq:
+                    self._replies.remove(r)
+                    if isinstance(r, Nack):
+                        raise McuNackError(r, what)
+                    return r
+            return None
+
+        return self._wait(got, timeout, f"ACK of {what} (seq {seq})")
+
+    def _wait(self, got: Callable[[], T | None], timeout: float | None, what: str) -> T:
+        timeout = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + timeout
+        self._pump(0.0)
+        while True:
+            r = got()
+            if r is not None:
+                return r
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._stats.timeouts += 1
+                raise McuTimeoutError(f"no {what} from {self.port_url!r} within {timeout:.3f} s")
+            self._pump(left)
+
+    def _read_available(self) -> bytes:
+        try:
+            return bytes(self._ser.read(65536))  # type: ignore[attr-defined]  # timeout=0: what is there
+        except Exception as e:
+            raise McuLinkError(f"read from {self.port_url!r} failed: {e}") from e
+
+    def _pump(self, wait: float) -> int:
+        """Read what is available; if nothing and ``wait > 0``, wait up to ``wait`` s for bytes."""
+        if self._closed:
+            raise McuLinkError("client is closed")
+        data = self._read_available()
+        if not data and wait > 0:
+            if self._fd is not None:
+                r, _, _ = select.select([self._fd], [], [], wait)
+                if r:
+                    data = self._read_available()
+            else:
+                time.sleep(min(wait, 0.0005))
+                data = self._read_available()
+        if not data:
+            return 0
+        self._stats.bytes_rx += len(data)
+        frames = self._decoder.feed(data)
+        now = time.monotonic()
+        for f in frames:
+            self._dispatch(f, now)
+        return len(frames)
+
+    def _dispatch(self, frame: Frame, now: float) -> None:
+        s = self._stats
+        s.frames_rx += 1
+        if self._rx_seq is not None:
+            gap = (frame.seq - self._rx_seq - 1) & 0xFFFF
+            if 0 < gap < 0x8000:
+                s.seq_gaps += 1
+                s.frames_lost += gap
+            elif gap >= 0x8000:
+                s.out_of_order += 1
+        self._rx_seq = frame.seq
+        if frame.version != PROTOCOL_VERSION:
+            s.version_mismatch += 1
+            self._foreign_version = frame.version
+            return
+        try:
+            msg = decode_message(frame)
+        except MessageError as e:
+            if e.code == ErrorCode.UNKNOWN_TYPE:
+                s.unknown_type += 1
+            else:
+                s.bad_payload += 1
+            return
+        if isinstance(msg, JointState):
+            s.states += 1
+            self._latest_state = msg
+            self._latest_state_time = now
+            self._state_count += 1
+        elif isinstance(msg, (Ack, Nack)):
+            if isinstance(msg, Nack):
+                s.nacks += 1
+                self.nacks.append(msg)
+            self._replies.append(msg)
+        elif isinstance(msg, Info):
+            self._infos.append(msg)
+        else:  # a host->MCU type coming back (echo on a misconfigured tty?)
+            s.unknown_type += 1

@@ -1,0 +1,74 @@
+"""Consistent Overhead Byte Stuffing (Cheshire & Baker, 1999): removes every 0x00 from a
+block so that 0x00 can delimit frames.
+
+The encoded block is a sequence of groups ``code, data[code - 1]``: each group stands for its
+``code - 1`` data bytes followed by an implicit 0x00, except that a group with ``code == 0xFF``
+has no implicit zero (254 data bytes), and the implicit zero after the last group is dropped.
+Worst case (no zeros at all) adds one code byte per started run of 254 bytes:
+``max_encoded_len(n) = n + max(1, ceil(n / 254))``. The encoding here is the canonical one
+(Wikipedia's examples): 254 non-zero bytes encode as ``FF d1 .. d254``, with no trailing group.
+"""
+
+from __future__ import annotations
+
+__all__ = ["encode", "decode", "CobsError", "max_encoded_len"]
+
+
+class CobsError(ValueError):
+    """An encoded block is not valid COBS (a zero byte, or a group running past the end)."""
+
+
+def max_encoded_len(n: int) -> int:
+    """Largest COBS encoding of ``n`` data bytes (without the 0x00 delimiter)."""
+    return n + max(1, -(-n // 254))
+
+
+def encode(data: bytes | bytearray) -> bytes:
+    """COBS-encode ``data``; the result has no 0x00 byte (append one as the delimiter)."""
+    out = bytearray()
+    data = bytes(data)
+    start = 0
+    n = len(data)
+    while True:
+        # next zero, but at most 254 bytes into this group
+        end = data.find(0, start, start + 254)
+        if end < 0:
+            end = min(start + 254, n)
+            group = data[start:end]
+            if len(group) == 254:
+                out.append(0xFF)
+                out += group
+                start = end
+                if start == n:
+                    # a full group that ends the data exactly ends the block: 0xFF carries
+                    # no implicit zero, so nothing is left to say
+                    return bytes(out)
+                continue
+            out.append(len(group) + 1)
+            out += group
+            return bytes(out)
+        out.append(end - start + 1)
+        out += data[start:end]
+        start = end + 1
+
+
+def decode(block: bytes | bytearray) -> bytes:
+    """Decode one COBS block (without its delimiter). Raises :class:`CobsError`."""
+    block = bytes(block)
+    n = len(block)
+    if n == 0:
+        raise CobsError("empty block")
+    if 0 in block:
+        raise CobsError("zero byte inside a block")
+    out = bytearray()
+    i = 0
+    while i < n:
+        code = block[i]
+        j = i + code
+        if j > n:
+            raise CobsError(f"group at {i} (code {code}) runs past the end ({n} bytes)")
+        out += block[i + 1 : j]
+        i = j
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
