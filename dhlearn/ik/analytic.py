@@ -1,0 +1,223 @@
+"""Closed-form inverse kinematics of the paper's 6R arm: all 8 branches, batched.
+
+The arm (modified DH, SPEC section 1) is PUMA-like: joint 1 turns the column, joints 2 and 3
+are parallel (upper arm ``a2`` and forearm ``d4``), the shoulder is offset by ``d2`` along
+z_2, and joints 4, 5, 6 meet in one point (spherical wrist). So the wrist centre fixes
+theta_1..theta_3 and the orientation fixes theta_4..theta_6. From the paper's closed-form FK,
+with ``r = a2 c2 - d4 s23``::
+
+    p_x = c1 r - d2 s1,   p_y = s1 r + d2 c1      ->  (p_x, p_y) = RotZ(theta1) (r, d2)
+    p_z = -a2 s2 - d4 c23
+    r^2 + p_z^2 = a2^2 + d4^2 - 2 a2 d4 s3         ->  s3, two elbow branches c3 = +-sqrt(1 - s3^2)
+    (r, -p_z) = RotZ(theta2) (a2 - d4 s3, d4 c3)   ->  theta2
+
+    R_3_6 = R_0_3^T R_0_6 = [[c4 c5 c6 - s4 s6, ., -c4 s5],
+                             [s5 c6,           -s5 s6,  c5],
+                             [.,                 .,  s4 s5]]
+
+so theta5 = atan2(+-sqrt(M02^2 + M22^2), M12) (two wrist branches), theta4 from (M22, -M02),
+and theta6 from the first column of ``R_3_5^T M`` (consistent with theta4 even where
+s5 -> 0, where only theta4 +- theta6 is defined and theta4 is set to 0).
+
+Branch ``b`` (0..7) is ``4 * shoulder + 2 * elbow + wrist``: shoulder 0 takes r >= 0 (the wrist
+centre in front of the column), elbow 0 takes c3 >= 0, wrist 0 takes s5 >= 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["AnalyticSolutions", "analytic_ik", "paper6r_geometry", "N_BRANCHES"]
+
+N_BRANCHES = 8
+_TWO_PI = 2.0 * math.pi
+_HALF_PI = 0.5 * math.pi
+_GEOMETRY_TOL = 1e-9  # rad / m: how close a DH table must be to the paper's structure
+_REACH_SLACK = 1e-12  # relative slack on the reach conditions (rounding at the workspace boundary)
+_WRIST_SINGULAR = 1e-12  # |sin theta5| below which theta4 is set to 0 (only theta4 +- theta6 is defined)
+_LIMIT_TOL = 1e-12  # rad: a solution this close outside a limit still counts as inside
+
+
+class AnalyticSolutions(NamedTuple):
+    """Every closed-form solution of a batch of targets.
+
+    Attributes:
+        q: (..., 8, 6) joint angles (rad), each shifted by a multiple of 2 pi into the joint
+            limits where one exists; NaN for unreachable branches.
+        reachable: (..., 8) bool, the branch exists (target inside the workspace).
+        within_limits: (..., 8) bool, the branch is reachable and ``q`` is inside the limits.
+    """
+
+    q: Tensor
+    reachable: Tensor
+    within_limits: Tensor
+
+    @property
+    def valid(self) -> Tensor:
+        """(..., 8) bool: reachable and within the joint limits (same as ``within_limits``)."""
+        return self.within_limits
+
+
+def paper6r_geometry(robot) -> tuple[float, float, float, tuple[float, ...]]:
+    """``(d2, a2, d4, theta_offset)`` of a robot with the paper's DH structure, else ValueError.
+
+    The structure (modified DH): alpha = (0, -90, 0, -90, 90, -90) deg, a = (0, 0, a2, 0, 0, 0),
+    d = (0, d2, 0, d4, 0, 0); theta offsets are free.
+    """
+    from dhlearn.convention import DHConvention
+
+    cfg = robot.config
+    if cfg.convention is not DHConvention.MODIFIED or cfg.n_joints != 6:
+        raise ValueError(
+            f"analytic IK needs the paper's 6R structure (modified DH, 6 joints); {cfg.name} is "
+            f"{cfg.convention.value} with {cfg.n_joints} joints: use robot.ik (gradient IK)"
+        )
+    alpha = [float(v) for v in robot.alpha.detach().tolist()]
+    a = [float(v) for v in robot.a.detach().tolist()]
+    d = [float(v) for v in robot.d.detach().tolist()]
+    want_alpha = [0.0, -_HALF_PI, 0.0, -_HALF_PI, _HALF_PI, -_HALF_PI]
+    ok = all(abs(x - y) < _GEOMETRY_TOL for x, y in zip(alpha, want_alpha))
+    ok &= all(abs(a[i]) < _GEOMETRY_TOL for i in (0, 1, 3, 4, 5))
+    ok &= all(abs(d[i]) < _GEOMETRY_TOL for i in (0, 2, 4, 5))
+    ok &= a[2] > 0 and d[3] > 0
+    if not ok:
+        raise ValueError(
+            f"analytic IK needs the paper's DH structure (alpha 0,-90,0,-90,90,-90 deg; only a2, d2, d4 "
+            f"nonzero); {cfg.name} differs: use robot.ik (gradient IK)"
+        )
+    off = tuple(float(v) for v in robot.theta_offset.detach().tolist())
+    return d[1], a[2], d[3], off
+
+
+def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
+    """All closed-form IK solutions of the paper's arm for a batch of tool poses.
+
+    Args:
+        robot: a :class:`~dhlearn.robot.Robot` with the paper's DH structure (any d2, a2, d4,
+            theta offsets, tool transform and limits).
+        target: (..., 4, 4) tool poses in the base frame (m). Sets dtype and device.
+    Returns:
+        :class:`AnalyticSolutions` with ``q`` (..., 8, 6), ``reachable`` and ``within_limits``
+        (..., 8).
+    Raises:
+        ValueError: wrong shape, non-finite target, or a robot without the paper's structure.
+    """
+    from dhlearn.ik.lm import check_target
+
+    check_target(target, pose_only=True)
+    d2, a2, d4, off = paper6r_geometry(robot)
+    batch = target.shape[:-2]
+    dtype, device = target.dtype, target.device
+    T = target.reshape(-1, 4, 4)
+    tool = robot._tool()
+    if tool is not None:  # T_0_6 = T_target T_tool^-1
+        Tt = tool.detach().to(dtype=dtype, device=device)
+        Rt, pt = Tt[:3, :3], Tt[:3, 3]
+        R = T[:, :3, :3] @ Rt.transpose(0, 1)
+        p = T[:, :3, 3] - R @ pt
+    else:
+        R, p = T[:, :3, :3], T[:, :3, 3]
+    px, py, pz = p.unbind(-1)  # (B,)
+
+    # --- shoulder: theta1, two branches r = +-sqrt(px^2 + py^2 - d2^2)
+    rr2 = px * px + py * py - d2 * d2
+    reach_s = rr2 >= -_REACH_SLACK * (d2 * d2 + 1e-300)
+    rr = rr2.clamp_min(0.0).sqrt()
+    r = torch.stack((rr, -rr), -1)  # (B, 2)
+    th1 = torch.atan2(py, px).unsqueeze(-1) - torch.atan2(torch.full_like(r, d2), r)  # (B, 2)
+
+    # --- elbow: s3 from the wrist-centre distance, two branches c3 = +-sqrt(1 - s3^2)
+    s3 = (a2 * a2 + d4 * d4 - rr2 - pz * pz) / (2.0 * a2 * d4)  # (B,)
+    reach_e = s3.abs() <= 1.0 + _REACH_SLACK
+    s3 = s3.clamp(-1.0, 1.0)
+    c3a = (1.0 - s3 * s3).clamp_min(0.0).sqrt()
+    c3 = torch.stack((c3a, -c3a), -1)  # (B, 2)
+    s3e = s3.unsqueeze(-1).expand_as(c3)
+    th3 = torch.atan2(s3e, c3)  # (B, 2)
+
+    # --- theta2 for each (shoulder, elbow): (r, -pz) = RotZ(theta2) (a2 - d4 s3, d4 c3)
+    A = (a2 - d4 * s3).unsqueeze(-1)  # (B, 1)
+    Bc = d4 * c3  # (B, 2) elbow
+    th2 = torch.atan2(-pz.unsqueeze(-1), r).unsqueeze(-1) - torch.atan2(Bc, A).unsqueeze(-2)  # (B, 2s, 2e)
+    th3 = th3.unsqueeze(-2)  # (B, 1, 2e)
+
+    # --- orientation of frame 3: R_0_3 = [[c1 c23, -c1 s23, -s1], [s1 c23, -s1 s23, c1], [-s23, -c23, 0]].
+    # M = R_0_3^T R_0_6; the rows of M that involve u2 = (-s1, c1, 0) depend on theta1 alone.
+    c1, s1 = th1.cos(), th1.sin()  # (B, 2)
+    Rx = [R[:, 0, k].unsqueeze(-1) for k in range(3)]  # (B, 1) entries R[0, k]
+    Ry = [R[:, 1, k].unsqueeze(-1) for k in range(3)]
+    Rz = [R[:, 2, k].unsqueeze(-1).unsqueeze(-1) for k in range(3)]  # (B, 1, 1)
+    h0 = (c1 * Rx[0] + s1 * Ry[0]).unsqueeze(-1)  # (B, 2, 1): (c1, s1, 0) . column 0
+    h2 = (c1 * Rx[2] + s1 * Ry[2]).unsqueeze(-1)
+    M20 = (c1 * Ry[0] - s1 * Rx[0]).unsqueeze(-1)  # (B, 2, 1)
+    M22 = (c1 * Ry[2] - s1 * Rx[2]).unsqueeze(-1)
+    th23 = th2 + th3  # (B, 2, 2)
+    c23, s23 = th23.cos(), th23.sin()
+    M00 = c23 * h0 - s23 * Rz[0]  # (B, 2, 2)
+    M02 = c23 * h2 - s23 * Rz[2]
+    M10 = -s23 * h0 - c23 * Rz[0]
+    M12 = -s23 * h2 - c23 * Rz[2]
+
+    # --- wrist branch 0 (s5 >= 0): c5 = M12, s5 = |(M02, M22)|, (c4, s4) = (-M02, M22) / s5;
+    # branch 1 is (theta4 + pi, -theta5, theta6 + pi).
+    M22 = M22.expand_as(M02)
+    M20 = M20.expand_as(M02)
+    s5 = torch.hypot(M02, M22)
+    singular = s5 < _WRIST_SINGULAR
+    inv = torch.where(singular, torch.zeros_like(s5), 1.0 / torch.where(singular, torch.ones_like(s5), s5))
+    c4 = torch.where(singular, torch.ones_like(s5), -M02 * inv)
+    s4 = M22 * inv
+    th4 = torch.atan2(s4, c4)
+    th5 = torch.atan2(s5, M12)
+    # first column of R_5_6 = R_3_5^T M is (c6, 0, -s6)
+    th6 = torch.atan2(-(s4 * M00 + c4 * M20), (c4 * M00 - s4 * M20) * M12 + s5 * M10)
+
+    # --- joint limits: the representative of each angle in [lower, lower + 2 pi), tested per level
+    lo = [float(v) for v in robot.lower.tolist()]
+    hi = [float(v) for v in robot.upper.tolist()]
+
+    def fit(x: Tensor, j: int) -> tuple[Tensor, Tensor]:
+        x = x - off[j] if off[j] else x
+        k = torch.floor((x - lo[j]) * (1.0 / _TWO_PI))
+        xw = torch.addcmul(x, k, torch.full_like(x, -_TWO_PI))
+        # a hair below lower wraps to the far end: keep it at lower instead
+        back = (xw > hi[j] + _LIMIT_TOL) & (xw - _TWO_PI >= lo[j] - _LIMIT_TOL)
+        xw = torch.where(back, xw - _TWO_PI, xw)
+        ok = xw <= hi[j] + _LIMIT_TOL
+        # rounding-level excursions are clamped; out-of-limit branches keep their angle (same pose)
+        return torch.where(ok, xw.clamp(lo[j], hi[j]), xw), ok
+
+    angles = (th1, th2, th3, th4, th5, th6)
+    flips = (None, None, None, math.pi, None, math.pi)  # wrist branch 1: add pi; theta5: negate
+    B = th2.shape[0]
+    out = torch.empty((B, 2, 2, 2, 6), dtype=dtype, device=device)
+    inside = torch.ones((B, 2, 2, 2), dtype=torch.bool, device=device)
+    for j, x in enumerate(angles):
+        branches = [x] if j < 3 else [x, x + flips[j] if flips[j] else -x]
+        for w, xb in enumerate(branches):
+            xw, ok = fit(xb, j)
+            if j == 0:
+                xw, ok = xw[:, :, None, None], ok[:, :, None, None]
+            elif j < 3:
+                xw, ok = xw.unsqueeze(-1), ok.unsqueeze(-1)
+            if j < 3:
+                out[..., j] = xw
+                inside &= ok
+            else:
+                out[..., w, j] = xw
+                inside[..., w] &= ok
+    q = out.reshape(-1, N_BRANCHES, 6)
+    inside = inside.reshape(-1, N_BRANCHES)
+    reach = reach_s & reach_e
+    if not bool(reach.all()):
+        q = torch.where(reach[:, None, None], q, torch.full_like(q, math.nan))
+    reachable = reach.unsqueeze(-1).expand(-1, N_BRANCHES)
+    return AnalyticSolutions(
+        q=q.reshape(batch + (N_BRANCHES, 6)),
+        reachable=reachable.reshape(batch + (N_BRANCHES,)),
+        within_limits=(reachable & inside).reshape(batch + (N_BRANCHES,)),
+    )

@@ -1,0 +1,360 @@
+"""Batched Levenberg-Marquardt IK on the analytic Jacobian, for any revolute DH arm.
+
+Each target gets random seeds within the joint limits (and an optional warm start ``q0``).
+The solver keeps a pool of *slots* (one seed of one target each) and iterates them all at
+once; a step is the damped least-squares step
+
+    dq = J_w^T (J_w J_w^T + lambda I)^-1 e_w,     lambda = lambda_scale |e_w|^2 + lambda_min
+
+on the fused FK + Jacobian, with the log-map rotation error ``e = [p_goal - p; log(R_goal R^T)]``
+(rotation rows weighted by ``rot_weight``). The damping follows the error (Sugihara's choice):
+large far from the goal (robust steps), vanishing near it (Gauss-Newton's quadratic
+convergence), so no step is ever rejected and no extra FK is spent on line searches.
+
+Joint limits. Steps are free (clamping each step stalls the solver on the limits); when a seed
+converges, its angles are shifted by multiples of 2 pi into ``[lower, lower + 2 pi)``. If that
+lands inside the limits the target is solved; otherwise the seed found an out-of-limit branch
+and is re-seeded. Seeds that head for an out-of-limit branch are re-seeded early, as soon as they
+are close to a solution and still far outside the limits. Only unsolved targets are re-seeded;
+solved targets leave the pool. When the pool gets small (a tail of hard targets), those targets
+get several seeds in parallel, since a small batch costs about the same per iteration.
+Targets that no seed solves get a few projected (clamped) iterations from their best in-limit
+candidate, and return that with ``converged=False``: returned ``q`` is always within limits.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from dhlearn.ik.result import IKResult
+
+__all__ = ["solve_lm", "check_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
+
+DEFAULT_POS_TOL = 1e-5  # m
+DEFAULT_ROT_TOL = 1e-5  # rad
+_TWO_PI = 2.0 * math.pi
+_ROTATION_TOL = 1e-4  # how far |R^T R - I| may be from 0 for a target to count as a pose
+
+
+def check_target(target: Tensor, pose_only: bool = False) -> bool:
+    """Validate an IK target; return True for poses (..., 4, 4), False for positions (..., 3).
+
+    Raises:
+        TypeError: not a floating-point tensor.
+        ValueError: wrong shape, NaN or infinite entries, or a pose that is not rigid.
+    """
+    if not isinstance(target, Tensor):
+        raise TypeError(f"IK target must be a torch.Tensor, got {type(target).__name__}")
+    if not target.is_floating_point():
+        raise TypeError(f"IK target must be float32 or float64, got {target.dtype}")
+    is_pose = target.ndim >= 2 and tuple(target.shape[-2:]) == (4, 4)
+    if not is_pose and (pose_only or target.ndim == 0 or target.shape[-1] != 3):
+        want = "(..., 4, 4) poses" if pose_only else "(..., 4, 4) poses or (..., 3) positions"
+        raise ValueError(f"IK target must have shape {want}, got {tuple(target.shape)}")
+    finite = torch.isfinite(target)
+    if not bool(finite.all()):
+        bad = int((~finite).flatten(-2 if is_pose else -1).any(-1).sum()) if target.ndim > (2 if is_pose else 1) else 1
+        raise ValueError(f"IK target has NaN or infinite entries ({bad} target(s)); nothing was solved")
+    if is_pose:
+        R = target[..., :3, :3]
+        eye = torch.eye(3, dtype=target.dtype, device=target.device)
+        ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
+        det = torch.linalg.det(R)
+        bottom = target[..., 3, :] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=target.dtype, device=target.device)
+        bad = (ortho > _ROTATION_TOL) | (det < 0) | (bottom.abs().amax(-1) > _ROTATION_TOL)
+        if bool(bad.any()):
+            raise ValueError(
+                f"IK target poses must be rigid transforms (orthonormal rotation, det +1, last row 0 0 0 1); "
+                f"{int(bad.sum())} are not"
+            )
+    return is_pose
+
+
+def _wrap_into(q: Tensor, lo: Tensor) -> Tensor:
+    """Each angle's representative in [lo, lo + 2 pi)."""
+    return lo + torch.remainder(q - lo, _TWO_PI)
+
+
+def _rot_log(R: Tensor) -> Tensor:
+    """SO(3) log (..., 3, 3) -> (..., 3): the cheap formula, with the exact log map
+    (:func:`dhlearn.kinematics.rotation_log`) where the angle is near pi."""
+    from dhlearn.kinematics import rotation_log
+
+    v = 0.5 * torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    s = torch.linalg.vector_norm(v, dim=-1)
+    theta = torch.atan2(s, c)
+    # theta / sin(theta), equal to 1 + theta^2 / 6 to rounding for tiny angles
+    scale = torch.where(s > 1e-7, theta / s.clamp_min(1e-300), 1.0 + theta * theta / 6.0)
+    w = v * scale.unsqueeze(-1)
+    near_pi = c < -0.99
+    if bool(near_pi.any()):
+        idx = near_pi.nonzero().squeeze(-1) if R.ndim == 3 else None
+        if idx is not None:
+            w = w.index_copy(0, idx, rotation_log(R[idx]))
+        else:  # pragma: no cover - callers flatten
+            w = torch.where(near_pi.unsqueeze(-1), rotation_log(R), w)
+    return w
+
+
+def _errors(T: Tensor, goal: Tensor, is_pose: bool) -> tuple[Tensor, Optional[Tensor]]:
+    """``(dp (P, 3), dw (P, 3) or None)`` for poses T (P, 4, 4) and goals (P, 4, 4) or (P, 3)."""
+    if not is_pose:
+        return goal - T[:, :3, 3], None
+    dp = goal[:, :3, 3] - T[:, :3, 3]
+    dw = _rot_log(goal[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
+    return dp, dw
+
+
+def _step(J: Tensor, dp: Tensor, dw: Optional[Tensor], rot_weight: float, lam_scale: float, lam_min: float) -> Tensor:
+    """Damped least-squares step (P, n) from J (P, 6, n) and the errors (P, 3)."""
+    if dw is None:
+        Jw, e = J[:, :3], dp
+    else:
+        if rot_weight != 1.0:
+            J[:, 3:] *= rot_weight
+            dw = dw * rot_weight
+        Jw, e = J, torch.cat((dp, dw), -1)
+    lam = torch.addcmul(torch.full_like(e[:, 0], lam_min), (e * e).sum(-1), torch.full_like(e[:, 0], lam_scale))
+    A = Jw @ Jw.transpose(-1, -2)
+    A.diagonal(dim1=-2, dim2=-1).add_(lam.unsqueeze(-1))
+    y = torch.linalg.solve_ex(A, e.unsqueeze(-1), check_errors=False)[0]
+    return (Jw.transpose(-1, -2) @ y).squeeze(-1)
+
+
+def solve_lm(
+    robot,
+    target: Tensor,
+    *,
+    q0: Optional[Tensor] = None,
+    pos_tol: float = DEFAULT_POS_TOL,
+    rot_tol: float = DEFAULT_ROT_TOL,
+    rot_weight: float = 1.0,
+    max_seeds: int = 64,
+    max_iter: int = 30,
+    initial_seeds: int = 1,
+    tail_pool: int = 512,
+    max_parallel: int = 16,
+    lambda_scale: float = 0.01,
+    lambda_min: float = 1e-6,
+    early_reseed: bool = True,
+    refine_iters: int = 10,
+    seed: Optional[int] = 0,
+    generator: Optional[torch.Generator] = None,
+    dtype: Optional[torch.dtype] = None,
+) -> IKResult:
+    """Batched IK by Levenberg-Marquardt with re-seeding (see the module docstring).
+
+    Args:
+        robot: a :class:`~dhlearn.robot.Robot` (any revolute DH arm).
+        target: (..., 4, 4) tool poses, or (..., 3) tool positions (position-only mode), in the
+            base frame (m). Sets the result's dtype and device.
+        q0: optional warm start, (n,) or (..., n) broadcastable to the batch (rad); tried first.
+        pos_tol: position tolerance (m) on ``|p_goal - p|``.
+        rot_tol: rotation tolerance (rad) on ``|log(R_goal R^T)|``; ignored for positions.
+        rot_weight: weight (m/rad) of the rotation rows in the least-squares step.
+        max_seeds: most initial configurations per target (the warm start counts as one).
+        max_iter: most iterations per seed.
+        initial_seeds: seeds per target in the first round.
+        tail_pool: when fewer slots than this remain, unsolved targets get parallel seeds.
+        max_parallel: most parallel seeds per target in the tail.
+        lambda_scale, lambda_min: damping ``lambda = lambda_scale |e|^2 + lambda_min``.
+        early_reseed: re-seed seeds that near an out-of-limit solution before they converge.
+        refine_iters: clamped iterations for targets no seed solved.
+        seed: seed of the random initial configurations (deterministic results); None draws
+            from torch's global generator. Ignored when ``generator`` is given.
+        generator: a CPU :class:`torch.Generator` for the initial configurations.
+        dtype: compute dtype (default: the target's).
+    Returns:
+        :class:`~dhlearn.ik.result.IKResult` with batch shape ``target.shape[:-2]`` (poses) or
+        ``target.shape[:-1]`` (positions).
+    """
+    is_pose = check_target(target)
+    n = robot.n_joints
+    batch = target.shape[:-2] if is_pose else target.shape[:-1]
+    out_dtype, device = target.dtype, target.device
+    cdt = dtype or out_dtype
+    goal = target.detach().to(cdt).reshape((-1, 4, 4) if is_pose else (-1, 3))
+    G = goal.shape[0]
+    if max_seeds < 1 or max_iter < 1 or initial_seeds < 1:
+        raise ValueError("max_seeds, max_iter and initial_seeds must be >= 1")
+    if generator is None and seed is not None:
+        generator = torch.Generator().manual_seed(int(seed))
+    lo = robot.lower.to(dtype=cdt, device=device)
+    hi = robot.upper.to(dtype=cdt, device=device)
+    span = hi - lo
+    rw = float(rot_weight) if is_pose else 0.0
+    gidx_all = torch.arange(G, device=device)
+
+    def random_q(k: int) -> Tensor:
+        u = torch.rand((k, n), generator=generator, dtype=torch.float64)
+        return (lo + u.to(dtype=cdt, device=device) * span)
+
+    # ---- per-target state
+    solved = torch.zeros(G, dtype=torch.bool, device=device)
+    q_sol = torch.zeros((G, n), dtype=cdt, device=device)
+    pe_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
+    re_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
+    best_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best weighted error of an in-limit end
+    best_q = lo.expand(G, n).clone() if G else torch.zeros((0, n), dtype=cdt, device=device)
+    any_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best end of any seed (for the fallback)
+    any_q = best_q.clone()
+    seeds_used = torch.zeros(G, dtype=torch.long, device=device)
+    iters_used = torch.zeros(G, dtype=torch.long, device=device)
+
+    # ---- slots
+    gi = gidx_all.repeat_interleave(initial_seeds)
+    q = random_q(gi.numel())
+    if q0 is not None:
+        if not isinstance(q0, Tensor) or q0.shape[-1:] != (n,):
+            raise ValueError(f"q0 must be a tensor of shape (..., {n}), got {getattr(q0, 'shape', type(q0))}")
+        if not bool(torch.isfinite(q0).all()):
+            raise ValueError("q0 has NaN or infinite entries")
+        q_start = torch.broadcast_to(q0.detach().to(dtype=cdt, device=device), batch + (n,)).reshape(G, n)
+        q = q.view(G, initial_seeds, n)
+        q[:, 0] = q_start
+        q = q.view(-1, n)
+    seeds_used += initial_seeds
+    it = torch.zeros(gi.numel(), dtype=torch.long, device=device)
+    g_slot = goal[gi]
+    margin = 0.1  # rad outside the limits that marks a seed as headed out of limits
+    near_E = 1e-4  # squared weighted error below which a seed has chosen its branch
+
+    while gi.numel() > 0:
+        T, J = robot.fk_and_jacobian(q)
+        dp, dw = _errors(T, g_slot, is_pose)
+        pe = torch.linalg.vector_norm(dp, dim=-1)
+        conv = pe <= pos_tol
+        if dw is not None:
+            re = torch.linalg.vector_norm(dw, dim=-1)
+            conv &= re <= rot_tol
+            E = pe * pe + (rw * re) ** 2
+        else:
+            re = torch.zeros_like(pe)
+            E = pe * pe
+        qw = _wrap_into(q, lo)
+        over = (qw - hi).amax(-1)  # > 0: outside the limits by that much (rad)
+        inl = over <= 0
+        iters_used += torch.bincount(gi, minlength=G)
+        it += 1
+
+        ok = conv & inl
+        end = conv | (it >= max_iter)
+        if early_reseed:
+            end |= (E < near_E) & (over > margin)
+        if bool(ok.any()):
+            # first ok slot of each target wins (deterministic)
+            slot_ids = torch.arange(gi.numel(), device=device)
+            first = torch.full((G,), gi.numel(), dtype=torch.long, device=device)
+            first.scatter_reduce_(0, gi[ok], slot_ids[ok], reduce="amin", include_self=True)
+            win = first[first < gi.numel()]
+            gw = gi[win]
+            new = ~solved[gw]
+            win, gw = win[new], gw[new]
+            solved[gw] = True
+            q_sol[gw] = qw[win]
+            pe_sol[gw] = pe[win]
+            re_sol[gw] = re[win]
+        if bool(end.any()):
+            # remember the best end of each target: in-limit ends, and any end (fallback)
+            ends = end.nonzero().squeeze(-1)
+            g_e = gi[ends]
+            for E_store, q_store, mask in ((best_E, best_q, inl[ends]), (any_E, any_q, None)):
+                sel = ends if mask is None else ends[mask]
+                gs = g_e if mask is None else g_e[mask]
+                if sel.numel() == 0:
+                    continue
+                cand = torch.full((G,), math.inf, dtype=cdt, device=device)
+                cand.scatter_reduce_(0, gs, E[sel], reduce="amin", include_self=True)
+                better = cand < E_store
+                if bool(better.any()):
+                    # slot holding the minimum (first one on ties)
+                    hit = E[sel] == cand[gs]
+                    pick = torch.full((G,), -1, dtype=torch.long, device=device)
+                    pick.scatter_reduce_(0, gs[hit], sel[hit], reduce="amin", include_self=False)
+                    gb = better.nonzero().squeeze(-1)
+                    E_store[gb] = cand[gb]
+                    q_store[gb] = qw[pick[gb]]
+
+        step = _step(J, dp, dw, rw, lambda_scale, lambda_min)
+        q = q + step
+
+        # re-seed ended slots of unsolved targets that still have seeds; drop the rest
+        alive = ~solved[gi]
+        if bool(end.any()):
+            rs = end & alive
+            if bool(rs.any()):
+                idx = rs.nonzero().squeeze(-1)
+                g_r = gi[idx]
+                # seeds are handed out in slot order; a target out of seeds loses the slot
+                rank = torch.zeros_like(g_r)
+                if idx.numel() > 1:
+                    # position of each slot among the re-seeding slots of its target
+                    order = torch.argsort(g_r, stable=True)
+                    gs = g_r[order]
+                    startpos = torch.searchsorted(gs, gs, right=False)
+                    rank[order] = torch.arange(gs.numel(), device=device) - startpos
+                allowed = seeds_used[g_r] + rank < max_seeds
+                give = idx[allowed]
+                if give.numel():
+                    q[give] = random_q(give.numel())
+                    it[give] = 0
+                    seeds_used.index_add_(0, g_r[allowed], torch.ones_like(g_r[allowed]))
+                alive[idx[~allowed]] = False
+        if not bool(alive.all()):
+            gi, q, it, g_slot = gi[alive], q[alive], it[alive], g_slot[alive]
+
+        # tail: few slots left -> give unsolved targets parallel seeds
+        if 0 < gi.numel() < tail_pool:
+            live_g, per = torch.unique(gi, return_counts=True)
+            room = (max_seeds - seeds_used[live_g]).clamp_min(0)
+            want = torch.minimum((tail_pool // max(live_g.numel(), 1)) - per, room).clamp(0, max_parallel)
+            if bool((want > 0).any()):
+                add_g = live_g.repeat_interleave(want)
+                seeds_used.index_add_(0, add_g, torch.ones_like(add_g))
+                gi = torch.cat((gi, add_g))
+                q = torch.cat((q, random_q(add_g.numel())))
+                it = torch.cat((it, torch.zeros_like(add_g)))
+                g_slot = torch.cat((g_slot, goal[add_g]))
+
+    # ---- targets no seed solved: best in-limit end, else the clamped best end; refine clamped
+    fail = (~solved).nonzero().squeeze(-1)
+    if fail.numel():
+        use_any = ~torch.isfinite(best_E[fail])
+        qf = torch.where(use_any.unsqueeze(-1), any_q[fail].clamp(lo, hi), best_q[fail])
+        gf = goal[fail]
+        q_f, pe_f, re_f = qf.clone(), pe_sol[fail], re_sol[fail]
+        E_f = torch.full_like(pe_f, math.inf)
+        done_f = torch.zeros_like(use_any)
+        for k in range(refine_iters + 1):
+            T, J = robot.fk_and_jacobian(qf)
+            dp, dw = _errors(T, gf, is_pose)
+            pe = torch.linalg.vector_norm(dp, dim=-1)
+            re = torch.linalg.vector_norm(dw, dim=-1) if dw is not None else torch.zeros_like(pe)
+            E = pe * pe + (rw * re) ** 2
+            conv = pe <= pos_tol
+            if dw is not None:
+                conv &= re <= rot_tol
+            take = ~done_f & ((E < E_f) | conv)
+            q_f = torch.where(take.unsqueeze(-1), qf, q_f)
+            pe_f, re_f = torch.where(take, pe, pe_f), torch.where(take, re, re_f)
+            E_f = torch.where(take, E, E_f)
+            done_f |= conv
+            if k == refine_iters or bool(done_f.all()):
+                break
+            qf = (qf + _step(J, dp, dw, rw, lambda_scale, lambda_min)).clamp(lo, hi)
+        q_sol[fail], pe_sol[fail], re_sol[fail] = q_f, pe_f, re_f
+        solved[fail] = done_f
+
+    return IKResult(
+        q=q_sol.to(out_dtype).reshape(batch + (n,)),
+        converged=solved.reshape(batch),
+        pos_err=pe_sol.to(out_dtype).reshape(batch),
+        rot_err=re_sol.to(out_dtype).reshape(batch),
+        iterations=iters_used.reshape(batch),
+        seeds=seeds_used.reshape(batch),
+    )
