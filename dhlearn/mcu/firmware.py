@@ -119,6 +119,9 @@ class Firmware:
         self.lower = np.asarray(config.lower, dtype=np.float64)
         self.upper = np.asarray(config.upper, dtype=np.float64)
         self.v_max = np.asarray(config.velocity, dtype=np.float64)
+        tol = self.settings.range_tolerance
+        self._lo_tol = [lo - tol for lo in config.lower]
+        self._hi_tol = [hi + tol for hi in config.upper]
         self.grip_max = float(config.gripper.max_opening)
         self.grip_speed = np.asarray([config.gripper.speed], dtype=np.float64)
         self.watchdog_timeout = self.settings.watchdog_periods * config.control.dt  # s
@@ -176,7 +179,7 @@ class Firmware:
         s = StatusFlags.NONE
         if self.handshaken:
             s |= StatusFlags.HANDSHAKEN
-        if np.any(np.abs(self._target - self._q) > _AT_TARGET):
+        if float(np.max(np.abs(self._target - self._q))) > _AT_TARGET:
             s |= StatusFlags.MOVING
         if abs(self._grip_target[0] - self._grip[0]) > _AT_TARGET:
             s |= StatusFlags.GRIPPER_MOVING
@@ -353,16 +356,16 @@ class Firmware:
         if len(msg.positions) != self.n:
             self._nack(frame, ErrorCode.WRONG_JOINT_COUNT, self.n, out)
             return
-        q_t = np.asarray(msg.positions, dtype=np.float64)
-        bad = np.flatnonzero(~np.isfinite(q_t))
-        if bad.size:
-            self._nack(frame, ErrorCode.NOT_FINITE, int(bad[0]), out)
-            return
-        tol = self.settings.range_tolerance
-        bad = np.flatnonzero((q_t < self.lower - tol) | (q_t > self.upper + tol))
-        if bad.size:
-            self._nack(frame, ErrorCode.OUT_OF_RANGE, int(bad[0]), out)
-            return
+        # plain floats: six comparisons are cheaper than NumPy's call overhead
+        lo, hi, tol = self._lo_tol, self._hi_tol, self.settings.range_tolerance
+        for i, v in enumerate(msg.positions):
+            if not math.isfinite(v):
+                self._nack(frame, ErrorCode.NOT_FINITE, i, out)
+                return
+            if v < lo[i] or v > hi[i]:
+                self._nack(frame, ErrorCode.OUT_OF_RANGE, i, out)
+                return
+        q_t = np.array(msg.positions, dtype=np.float64)
         refusal = self._motion_refusal()
         if refusal is not None:
             self._nack(frame, refusal, 0, out)

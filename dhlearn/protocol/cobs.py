@@ -25,31 +25,22 @@ def max_encoded_len(n: int) -> int:
 
 def encode(data: bytes | bytearray) -> bytes:
     """COBS-encode ``data``; the result has no 0x00 byte (append one as the delimiter)."""
-    out = bytearray()
-    data = bytes(data)
-    start = 0
-    n = len(data)
-    while True:
-        # next zero, but at most 254 bytes into this group
-        end = data.find(0, start, start + 254)
-        if end < 0:
-            end = min(start + 254, n)
-            group = data[start:end]
-            if len(group) == 254:
-                out.append(0xFF)
-                out += group
-                start = end
-                if start == n:
-                    # a full group that ends the data exactly ends the block: 0xFF carries
-                    # no implicit zero, so nothing is left to say
-                    return bytes(out)
-                continue
-            out.append(len(group) + 1)
-            out += group
-            return bytes(out)
-        out.append(end - start + 1)
-        out += data[start:end]
-        start = end + 1
+    parts: list[bytes] = []
+    pieces = bytes(data).split(b"\x00")  # the runs between zeros; each zero is implicit
+    last = len(pieces) - 1
+    for k, piece in enumerate(pieces):
+        while len(piece) >= 254:  # full groups: code 0xFF, 254 bytes, no implicit zero
+            parts.append(b"\xff")
+            parts.append(piece[:254])
+            piece = piece[254:]
+            if not piece and k == last:
+                return b"".join(parts)  # ends on a full group: nothing left to say
+        parts.append(_CODE[len(piece) + 1])
+        parts.append(piece)
+    return b"".join(parts)
+
+
+_CODE = tuple(bytes([c]) for c in range(256))
 
 
 def decode(block: bytes | bytearray) -> bytes:
@@ -60,15 +51,15 @@ def decode(block: bytes | bytearray) -> bytes:
         raise CobsError("empty block")
     if 0 in block:
         raise CobsError("zero byte inside a block")
-    out = bytearray()
+    parts: list[bytes] = []
     i = 0
     while i < n:
         code = block[i]
         j = i + code
         if j > n:
             raise CobsError(f"group at {i} (code {code}) runs past the end ({n} bytes)")
-        out += block[i + 1 : j]
+        parts.append(block[i + 1 : j])
         i = j
         if code != 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+            parts.append(b"\x00")
+    return b"".join(parts)
