@@ -1,0 +1,189 @@
+"""The reach task as batched torch kernels: sampling, one control step, reward.
+
+Shared by the single Gymnasium env (:mod:`envs.reach`, batch 1) and the batched
+:class:`envs.vec_env.ReachVecEnv` (batch N), so the two cannot drift: both call
+:meth:`ReachTask.reset_from_uniform` with uniform draws from their ``np_random`` streams and
+:meth:`ReachTask.step` with the actions.
+
+One control step (period ``config.control.dt``):
+
+1. ``q_target <- clip(q_target + clip(a, -1, 1) * step, lower, upper)``
+   (:class:`envs.observation.ActionToTargets`; ``step = action_scale * v_max * dt``);
+2. joints follow with :func:`dhlearn.actuator.track_targets` (the simulated microcontroller's
+   actuator model: velocity-limited tracking);
+3. distance ``d = |goal - p(q)|`` (m), reward terms, success ``d < success_threshold``.
+
+Reward terms (``info`` keys; all <= 0 per step except the success bonus, so that ending an episode early on
+success is never worse than lingering):
+
+- ``reward_distance  = -w_distance * d`` (d in m);
+- ``reward_precision = -w_precision * log(1 + d / precision_eps)``: steep near zero, so the last
+  millimetres still pay;
+- ``reward_success   = w_success * [d < threshold]``;
+- ``reward_action    = -w_action * mean(a^2)`` (smoothness; 0 in the goal-conditioned env, whose reward
+  must be a function of the goals alone for HER).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from dhlearn.actuator import track_targets
+from dhlearn.config import RobotConfig, load_robot_config
+from dhlearn.robot import Robot
+from envs.observation import ActionToTargets, ReachObservation, obs_dim
+
+__all__ = ["sum_terms", "RewardWeights", "ReachTask", "StepResult", "REWARD_TERMS", "MAX_EPISODE_STEPS", "SUCCESS_THRESHOLD"]
+
+MAX_EPISODE_STEPS = 100  # control periods (5 s at 20 Hz)
+SUCCESS_THRESHOLD = 0.005  # m
+REWARD_TERMS = ("reward_distance", "reward_precision", "reward_success", "reward_action")
+
+
+def sum_terms(terms: dict[str, Tensor]) -> Tensor:
+    """The reward: the sum of the terms named in ``REWARD_TERMS``."""
+    return terms[REWARD_TERMS[0]] + terms[REWARD_TERMS[1]] + terms[REWARD_TERMS[2]] + terms[REWARD_TERMS[3]]
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the reward terms (see the module docstring)."""
+
+    distance: float = 10.0  # 1/m
+    precision: float = 0.2
+    precision_eps: float = 0.001  # m
+    success: float = 1.0
+    action: float = 0.01
+
+
+@dataclass
+class StepResult:
+    """One batched step. Shapes: B envs, n joints."""
+
+    q: Tensor  # (B, n) rad
+    q_target: Tensor  # (B, n) rad
+    obs: Tensor  # (B, obs_dim)
+    reward: Tensor  # (B,)
+    terms: dict[str, Tensor] = field(default_factory=dict)  # name -> (B,)
+    distance: Tensor | None = None  # (B,) m
+    success: Tensor | None = None  # (B,) bool
+
+
+def _as_robot(robot: str | RobotConfig | Robot) -> Robot:
+    if isinstance(robot, Robot):
+        return robot
+    if isinstance(robot, RobotConfig):
+        return Robot(robot)
+    return Robot(load_robot_config(robot))
+
+
+class ReachTask:
+    """Batched reach kernels for one arm.
+
+    Args:
+        robot: robot name (``"paper6r"``), YAML path, :class:`RobotConfig` or :class:`Robot`.
+        success_threshold: success distance (m).
+        start: ``"home"`` (every episode starts at the config's home pose) or ``"random"``
+            (uniform in the limits).
+        action_scale: joint-target increment at action 1, as a fraction of ``v_max * dt``.
+        terminate_on_success: end the episode when the goal is reached.
+        reward: reward weights.
+        dtype: torch dtype of the state and the observation kernels (float32 is 2x faster than
+            float64 and far finer than the 5 mm success radius).
+    """
+
+    def __init__(
+        self,
+        robot: str | RobotConfig | Robot = "paper6r",
+        *,
+        success_threshold: float = SUCCESS_THRESHOLD,
+        start: Literal["home", "random"] = "home",
+        action_scale: float = 1.0,
+        terminate_on_success: bool = True,
+        reward: RewardWeights = RewardWeights(),
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        if start not in ("home", "random"):
+            raise ValueError(f"start must be 'home' or 'random', got {start!r}")
+        if not success_threshold > 0:
+            raise ValueError(f"success_threshold must be > 0 m, got {success_threshold}")
+        if not action_scale > 0:
+            raise ValueError(f"action_scale must be > 0, got {action_scale}")
+        self.robot = _as_robot(robot).to(dtype)
+        self.config = self.robot.config
+        self.n = self.config.n_joints
+        self.dt = self.config.control.dt
+        self.dtype = dtype
+        self.success_threshold = float(success_threshold)
+        self.start = start
+        self.action_scale = float(action_scale)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.weights = reward
+        self.lower = self.robot.lower.to(dtype)
+        self.upper = self.robot.upper.to(dtype)
+        self.v_max = self.robot.velocity_limit.to(dtype)
+        self.home = self.robot.home.to(dtype)
+        step = self.robot.velocity_limit * self.dt * self.action_scale
+        self.observation = ReachObservation(self.robot, step)
+        self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
+        self.obs_dim = obs_dim(self.n)
+        # uniform draws per reset: n for the goal configuration (+ n for a random start)
+        self.n_draw = self.n * (2 if start == "random" else 1)
+
+    # ------------------------------------------------------------------ sampling
+    def goals_from_uniform(self, u: Tensor) -> Tensor:
+        """Reachable goals: FK of in-limit configurations. u: (B, n) in [0, 1) -> (B, 3) m."""
+        q = self.lower + u.to(self.dtype) * (self.upper - self.lower)
+        return self.tool_position(q)
+
+    def reset_from_uniform(self, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Initial state from uniform draws u: (B, n_draw) -> (q, q_target (B, n) rad, goal (B, 3) m)."""
+        u = u.to(self.dtype)
+        goal = self.goals_from_uniform(u[:, : self.n])
+        if self.start == "random":
+            q = self.lower + u[:, self.n :] * (self.upper - self.lower)
+        else:
+            q = self.home.expand(u.shape[0], self.n).clone()
+        return q, q.clone(), goal
+
+    # ------------------------------------------------------------------ kernels
+    def tool_position(self, q: Tensor) -> Tensor:
+        """q: (B, n) rad -> (B, 3) tool point (m)."""
+        return self.robot.fk(q)[:, :3, 3]  # type: ignore[index]
+
+    def observe(self, q: Tensor, q_target: Tensor, goal: Tensor) -> Tensor:
+        """(B, n), (B, n), (B, 3) -> (B, obs_dim)."""
+        return self.observation(q, q_target, goal)
+
+    def reward_terms(self, distance: Tensor, action: Tensor | None = None) -> dict[str, Tensor]:
+        """Reward terms from the distance (B,) m and the action (B, n) (None: no action term)."""
+        w = self.weights
+        success = (distance < self.success_threshold).to(distance.dtype)
+        terms = {
+            "reward_distance": -w.distance * distance,
+            "reward_precision": -w.precision * torch.log1p(distance / w.precision_eps),
+            "reward_success": w.success * success,
+        }
+        if action is not None:
+            terms["reward_action"] = -w.action * action.square().mean(-1)
+        else:
+            terms["reward_action"] = torch.zeros_like(distance)
+        return terms
+
+    def step(self, q: Tensor, q_target: Tensor, goal: Tensor, action: Tensor, action_term: bool = True) -> StepResult:
+        """One control period for B arms. action: (B, n) in [-1, 1] (clipped; NaN holds)."""
+        action = action.to(self.dtype)
+        q_target = self.action_map(q_target, action)
+        q, _ = track_targets(q, q_target, self.v_max, self.dt)
+        obs = self.observe(q, q_target, goal)
+        # the observation's error slice is (goal - p) / reach: reuse it, no second FK
+        e = obs[:, 2 * self.n + 3 : 2 * self.n + 6] * self.observation.reach
+        distance = e.square().sum(-1).sqrt()
+        clean = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(-1.0, 1.0)
+        terms = self.reward_terms(distance, clean if action_term else None)
+        reward = sum_terms(terms)
+        return StepResult(q, q_target, obs, reward, terms, distance, distance < self.success_threshold)

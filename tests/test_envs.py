@@ -1,0 +1,322 @@
+"""Reach envs: Gymnasium/SB3 API conformance, task semantics, batched == single, exportability.
+
+Budget: about 15 s on 2 shared cores (the HER smoke run is the longest part).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import envs
+from dhlearn import load_robot
+from dhlearn.actuator import track_targets
+from envs.observation import ActionToTargets, ReachObservation, obs_dim, reach_of
+from envs.reach import ReachEnv
+from envs.reach_goal import ReachGoalEnv
+from envs.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
+from envs.vec_env import ReachVecEnv
+
+F32_TOL = 1e-5  # float32 state: agreement between two evaluations of the same kernels
+REWARD_TOL = 1e-4  # float32 reward sums
+DLS_TOL = 1e-9  # float64 feature vs an independent float64 linear solve
+ONNX_TOL = 1e-4  # float32 ONNX Runtime vs torch
+
+
+def _dls_slice(n: int) -> slice:
+    return slice(2 * n + 13, 3 * n + 13)
+
+
+def test_registered_ids_make_envs_with_time_limit():
+    env = gym.make(envs.REACH_ID)
+    assert isinstance(env.unwrapped, ReachEnv)
+    assert env.spec.max_episode_steps == MAX_EPISODE_STEPS == envs.MAX_EPISODE_STEPS
+    goal_env = gym.make(envs.REACH_GOAL_ID, start="random")
+    assert isinstance(goal_env.unwrapped, ReachGoalEnv)
+    assert goal_env.unwrapped.task.start == "random"
+
+
+@pytest.mark.parametrize("cls", [ReachEnv, ReachGoalEnv])
+def test_passes_gymnasium_and_sb3_checkers(cls):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(cls(render_mode="rgb_array"), skip_render_check=False)
+        sb3_check_env(cls(), warn=False)
+
+
+def test_spaces_and_dtypes():
+    env = ReachEnv()
+    n = env.task.n
+    assert env.action_space.dtype == np.float32 and env.action_space.shape == (n,)
+    assert env.observation_space.dtype == np.float32 and env.observation_space.shape == (obs_dim(n),)
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    obs, r, term, trunc, info = env.step(env.action_space.sample())
+    assert obs.dtype == np.float32 and isinstance(r, float) and isinstance(term, bool)
+
+
+def test_reset_seed_is_reproducible_and_goals_are_reachable():
+    env = ReachEnv()
+    o1, _ = env.reset(seed=123)
+    g1 = env.goal
+    o2, _ = env.reset(seed=123)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(g1, env.goal)
+    o3, _ = env.reset(seed=124)
+    assert not np.array_equal(g1, env.goal)
+    # goals are FK images of in-limit configurations: within the reach bound, and IK-free check:
+    # the goal equals FK of lower + u (upper - lower) for the u drawn from np_random
+    rng = np.random.default_rng(0)
+    robot = load_robot()
+    task = ReachTask()
+    u = torch.from_numpy(rng.random((64, 6)))
+    q = robot.lower + u * (robot.upper - robot.lower)
+    expected = robot.fk(q)[:, :3, 3]
+    np.testing.assert_allclose(task.goals_from_uniform(u).double().numpy(), expected.numpy(), atol=F32_TOL)
+    assert float(expected.norm(dim=-1).max()) <= reach_of(robot)
+
+
+def test_reward_terms_sum_to_reward_and_distance_is_true():
+    env = ReachEnv()
+    robot = load_robot()
+    env.reset(seed=3)
+    for _ in range(20):
+        _, r, term, _, info = env.step(env.action_space.sample())
+        total = sum(info[k] for k in env.reward_terms)
+        assert total == pytest.approx(r, abs=REWARD_TOL)
+        p = robot.fk(torch.as_tensor(info["q"]).reshape(1, -1))[0, :3, 3].numpy()
+        assert info["distance"] == pytest.approx(float(np.linalg.norm(env.goal - p)), abs=F32_TOL)
+        assert info["is_success"] == (info["distance"] < SUCCESS_THRESHOLD)
+        if term:
+            break
+
+
+def test_actions_move_targets_within_limits_and_joints_follow_the_actuator_model():
+    env = ReachEnv()
+    task = env.task
+    env.reset(seed=0, options={"q": list(task.config.upper)})  # start on the upper limits
+    q0 = torch.tensor(task.config.upper, dtype=torch.float32)
+    _, _, _, _, info = env.step(np.ones(6, np.float32))  # push further: targets stay clipped
+    np.testing.assert_allclose(info["q"], q0.numpy(), atol=F32_TOL)
+    _, _, _, _, info = env.step(-np.ones(6, np.float32))
+    expected, _ = track_targets(q0.double(), q0.double() - torch.tensor(task.config.velocity) * task.dt,
+                                torch.tensor(task.config.velocity), task.dt)
+    np.testing.assert_allclose(info["q"], expected.numpy(), atol=F32_TOL)
+    # NaN and out-of-range actions: NaN holds the target, +-inf saturates
+    amap = task.action_map
+    qt = torch.zeros(1, 6, dtype=torch.float64)
+    a = torch.tensor([[float("nan"), float("inf"), -float("inf"), 0.5, 2.0, -0.25]], dtype=torch.float64)
+    out = amap(qt, a)
+    step = torch.tensor(task.config.velocity, dtype=torch.float64) * task.dt
+    np.testing.assert_allclose(out[0].numpy(), (torch.tensor([0, 1, -1, 0.5, 1, -0.25]) * step).numpy(), atol=1e-12)
+    assert torch.isfinite(out).all()
+
+
+def test_success_within_5mm_terminates_and_100_steps_truncate():
+    robot = load_robot()
+    p_home = robot.fk(robot.home.reshape(1, -1))[0, :3, 3].numpy()
+    env = gym.make(envs.REACH_ID)
+    env.reset(seed=0, options={"goal": p_home + np.array([0.0, 0.0, 0.004])})
+    _, r, term, trunc, info = env.step(np.zeros(6, np.float32))
+    assert term and not trunc and info["is_success"] and info["reward_success"] == pytest.approx(1.0)
+    env.reset(seed=0, options={"goal": p_home + np.array([0.0, 0.0, 0.006])})
+    _, _, term, _, info = env.step(np.zeros(6, np.float32))
+    assert not term and not info["is_success"]
+    # an unreachable goal never terminates: the time limit truncates at 100 steps
+    env.reset(seed=0, options={"goal": [5.0, 0.0, 0.0]})
+    steps = 0
+    while True:
+        steps += 1
+        _, _, term, trunc, _ = env.step(np.zeros(6, np.float32))
+        if term or trunc:
+            break
+    assert steps == MAX_EPISODE_STEPS and trunc and not term
+
+
+def test_bad_inputs_raise_clear_errors():
+    env = ReachEnv()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(6, np.float32))
+    with pytest.raises(ValueError, match="goal"):
+        env.reset(options={"goal": [0.1, 0.2]})
+    with pytest.raises(ValueError, match="start"):
+        ReachEnv(start="sideways")
+    with pytest.raises(ValueError, match="render_mode"):
+        ReachEnv(render_mode="human")
+    env.reset(seed=0)
+    with pytest.raises(ValueError):
+        env.step(np.zeros(5, np.float32))
+
+
+def test_render_rgb_array_draws_something():
+    env = ReachEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 10  # not a blank canvas
+
+
+def test_dls_feature_matches_an_independent_solve():
+    robot = load_robot()
+    task = ReachTask(dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    q = robot.random_q(32, generator=g)
+    goal = robot.fk(robot.random_q(32, generator=g))[:, :3, 3]
+    obs = task.observe(q, q, goal)
+    J = robot.jacobian(q)[:, :3, :]
+    e = goal - robot.fk(q)[:, :3, 3]
+    A = J @ J.transpose(1, 2) + 0.01**2 * torch.eye(3, dtype=torch.float64)
+    dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
+    r = dq / task.observation.step
+    expected = r / r.abs().amax(-1, keepdim=True).clamp(min=1.0)
+    torch.testing.assert_close(obs[:, _dls_slice(6)], expected, atol=DLS_TOL, rtol=0)
+
+
+def test_greedy_use_of_the_dls_feature_reaches_most_goals():
+    """The kinematic feature is informative: following it (the policy a = dls) reaches the goal
+    from home for most goals (the rest need to go round a joint limit)."""
+    venv = ReachVecEnv(256, seed=11)
+    obs = venv.reset()
+    done_success = []
+    for _ in range(MAX_EPISODE_STEPS):
+        obs, _, dones, infos = venv.step(obs[:, _dls_slice(6)])
+        done_success += [info["is_success"] for info, d in zip(infos, dones) if d]
+        if len(done_success) >= 256:
+            break
+    assert np.mean(done_success) > 0.9
+
+
+def _run_single(seed: int, actions_fn, steps: int):
+    env = gym.make(envs.REACH_ID)
+    obs, _ = env.reset(seed=seed)
+    rec = []
+    for t in range(steps):
+        a = actions_fn(t, obs)
+        nobs, r, term, trunc, info = env.step(a)
+        done = term or trunc
+        term_obs = nobs if done else None
+        if done:
+            nobs, _ = env.reset()
+        rec.append((a, nobs, r, done, term_obs, trunc and not term))
+        obs = nobs
+    return rec
+
+
+def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
+    N, steps, seed = 4, 130, 7
+    rng = np.random.default_rng(5)
+    random_actions = rng.uniform(-1, 1, (steps, N, 6)).astype(np.float32)
+    greedy = [False, True, False, True]  # greedy envs succeed (terminate); random ones truncate
+
+    def policy(i):
+        return lambda t, obs: obs[_dls_slice(6)].copy() if greedy[i] else random_actions[t, i]
+
+    singles = [_run_single(seed + i, policy(i), steps) for i in range(N)]
+    venv = ReachVecEnv(N, seed=seed)
+    obs = venv.reset()
+    n_term = n_trunc = 0
+    for t in range(steps):
+        a = np.stack([singles[i][t][0] for i in range(N)])
+        # the single env's action at t was computed from its own obs: so must the vec env's be
+        for i in range(N):
+            if greedy[i]:
+                np.testing.assert_allclose(obs[i, _dls_slice(6)], a[i], atol=F32_TOL)
+        obs, rewards, dones, infos = venv.step(a)
+        for i in range(N):
+            _, s_obs, s_r, s_done, s_term_obs, s_trunc = singles[i][t]
+            np.testing.assert_allclose(obs[i], s_obs, atol=F32_TOL)
+            assert rewards[i] == pytest.approx(s_r, abs=REWARD_TOL)
+            assert bool(dones[i]) == s_done
+            if s_done:
+                np.testing.assert_allclose(infos[i]["terminal_observation"], s_term_obs, atol=F32_TOL)
+                assert infos[i]["TimeLimit.truncated"] == s_trunc
+                n_trunc += s_trunc
+                n_term += not s_trunc
+    assert n_term >= 2 and n_trunc >= 2  # both kinds of episode end were exercised
+
+
+def test_vec_env_is_an_sb3_vec_env_and_reseeds():
+    from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+
+    venv = VecMonitor(ReachVecEnv(8))
+    assert isinstance(venv.unwrapped, VecEnv)
+    venv.seed(3)
+    o1 = venv.reset()
+    venv.seed(3)
+    o2 = venv.reset()
+    np.testing.assert_array_equal(o1, o2)
+    with pytest.raises(ValueError):
+        ReachVecEnv(0)
+
+
+def test_goal_env_compute_reward_is_vectorised_and_equals_step_reward():
+    env = ReachGoalEnv()
+    obs, _ = env.reset(seed=1)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    for _ in range(5):
+        obs, r, _, _, info = env.step(env.action_space.sample())
+        assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info) == pytest.approx(r, abs=REWARD_TOL)
+    ag = np.random.default_rng(0).uniform(-0.3, 0.3, (7, 3))
+    dg = ag.copy()
+    dg[:3] += 0.002  # within 5 mm: success bonus
+    rs = env.compute_reward(ag, dg, [{}] * 7)
+    assert rs.shape == (7,)
+    assert (rs[:3] > 0.5).all() and (rs[3:] == pytest.approx(1.0, abs=1e-6))  # d = 0 -> bonus only
+
+
+def test_goal_env_trains_with_sb3_her_replay_buffer():
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    env = gym.make(envs.REACH_GOAL_ID)
+    model = SAC(
+        "MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
+        learning_starts=120, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=0, verbose=0,
+    )
+    model.learn(160)
+    assert model.replay_buffer.size() > 0
+
+
+def test_observation_and_action_map_export_to_onnx(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    robot = load_robot().float()
+    task = ReachTask()
+
+    class Graph(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.obs = ReachObservation(robot, task.observation.step)
+            self.amap = ActionToTargets(robot.lower, robot.upper, task.observation.step)
+
+        def forward(self, q, q_target, goal, action):
+            return self.obs(q, q_target, goal), self.amap(q_target, action)
+
+    g = torch.Generator().manual_seed(0)
+    q = robot.random_q(5, generator=g, dtype=torch.float32)
+    goal = robot.fk(robot.random_q(5, generator=g, dtype=torch.float32))[:, :3, 3]
+    a = torch.rand(5, 6, generator=g) * 2 - 1
+    path = tmp_path / "obs.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Graph(), (q, q, goal, a), str(path), opset_version=17, dynamo=False,
+            input_names=["q", "q_target", "goal", "action"], output_names=["obs", "q_target_next"],
+            dynamic_axes={k: {0: "batch"} for k in ("q", "q_target", "goal", "action", "obs", "q_target_next")},
+        )
+    onnx.checker.check_model(onnx.load(str(path)))
+    sess = ort.InferenceSession(str(path))
+    q2 = robot.random_q(9, generator=g, dtype=torch.float32)
+    goal2 = robot.fk(robot.random_q(9, generator=g, dtype=torch.float32))[:, :3, 3]
+    a2 = torch.rand(9, 6, generator=g) * 2 - 1
+    out_obs, out_qt = sess.run(None, {"q": q2.numpy(), "q_target": q2.numpy(), "goal": goal2.numpy(), "action": a2.numpy()})
+    ref_obs, ref_qt = Graph()(q2, q2, goal2, a2)
+    np.testing.assert_allclose(out_obs, ref_obs.numpy(), atol=ONNX_TOL)
+    np.testing.assert_allclose(out_qt, ref_qt.numpy(), atol=ONNX_TOL)
