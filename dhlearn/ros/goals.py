@@ -1,0 +1,153 @@
+"""Goal handlers: how the bridge turns a Cartesian goal into joint targets. Pluggable.
+
+A handler has two calls:
+
+- ``set_goal(goal, q_now)`` runs in the ROS subscriber's thread (so a slow solve never delays
+  the control loop or the MCU watchdog); it raises :class:`RejectedMessage` to refuse the goal;
+- ``step(q_now) -> q_target | None`` runs in the control loop every tick while the goal is
+  active; ``None`` means "no new target" (hold the last one).
+
+:class:`IkGoalHandler` (the default) solves IK once and streams that joint target (the MCU's
+velocity-limited tracking moves the arm there). :class:`PolicyGoalHandler` calls a policy every
+tick (closed loop), for exported RL policies; :func:`load_policy` is the hook that loads one.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Callable, Protocol
+
+import numpy as np
+
+from dhlearn.ros.validate import CartesianGoal, RejectedMessage
+
+__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "PolicyFn", "load_policy", "IK_GOAL_TOL"]
+
+IK_GOAL_TOL = 1e-4  # m: an IK solution farther than this from the goal position is refused
+IK_ROT_TOL = 1e-3  # rad: same for the orientation of pose goals
+
+#: A policy: ``(q (n,) rad, goal position (3,) m) -> joint targets (n,) rad``.
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class GoalHandler(Protocol):
+    name: str
+
+    def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None: ...
+
+    def step(self, q_now: np.ndarray) -> np.ndarray | None: ...
+
+    def cancel(self) -> None: ...
+
+
+class IkGoalHandler:
+    """Reach goals with the project's gradient IK (warm-started at the current joints).
+
+    Args:
+        robot: a :class:`dhlearn.robot.Robot` (float64 buffers); its ``ik`` method is used when
+            it has one, else :func:`dhlearn.ik.solve_lm`.
+        pos_tol, rot_tol: refuse goals the solver cannot reach this closely (m, rad): a goal
+            inside the reach sphere can still be outside the workspace (joint limits).
+    """
+
+    name = "ik"
+
+    def __init__(self, robot, pos_tol: float = IK_GOAL_TOL, rot_tol: float = IK_ROT_TOL) -> None:  # type: ignore[no-untyped-def]
+        self.robot = robot
+        self.pos_tol, self.rot_tol = float(pos_tol), float(rot_tol)
+        self._target: np.ndarray | None = None
+        self.last_result = None
+
+    def _solve(self, target, q0):  # type: ignore[no-untyped-def]
+        ik = getattr(self.robot, "ik", None)
+        if ik is not None:
+            return ik(target, q0=q0)
+        from dhlearn.ik import solve_lm
+
+        return solve_lm(self.robot, target, q0=q0)
+
+    def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
+        import torch
+
+        if goal.rotation is None:
+            target = torch.as_tensor(goal.position, dtype=torch.float64)
+        else:
+            target = torch.eye(4, dtype=torch.float64)
+            target[:3, :3] = torch.as_tensor(goal.rotation, dtype=torch.float64)
+            target[:3, 3] = torch.as_tensor(goal.position, dtype=torch.float64)
+        q0 = torch.as_tensor(np.asarray(q_now, dtype=np.float64))
+        with torch.no_grad():
+            res = self._solve(target, q0)
+        self.last_result = res
+        pos_err, rot_err = float(res.pos_err), float(res.rot_err)
+        q = res.q.detach().cpu().numpy().astype(np.float64).reshape(-1)
+        if not (bool(res.converged) or (pos_err <= self.pos_tol and rot_err <= self.rot_tol)) \
+                or not np.all(np.isfinite(q)):
+            raise RejectedMessage(
+                f"goal {np.round(goal.position, 4).tolist()} m is outside the workspace within the joint limits: "
+                f"best IK solution misses it by {pos_err * 1000:.1f} mm / {rot_err:.3f} rad"
+            )
+        self._target = q
+
+    def step(self, q_now: np.ndarray) -> np.ndarray | None:
+        t, self._target = self._target, None  # one target per goal; the MCU tracks it
+        return t
+
+    def cancel(self) -> None:
+        self._target = None
+
+
+class PolicyGoalHandler:
+    """Reach goals in closed loop with a policy called every control tick.
+
+    The goal is checked by the bridge (finite, within reach); the policy's output is checked by
+    the bridge's control loop (finite, clamped) before it is sent.
+    """
+
+    name = "policy"
+
+    def __init__(self, policy: PolicyFn) -> None:
+        self.policy = policy
+        self._goal: np.ndarray | None = None
+
+    def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
+        if goal.rotation is not None:
+            raise RejectedMessage("the policy goal mode takes position goals (PointStamped); use --goal-mode ik for poses")
+        self._goal = goal.position.copy()
+
+    def step(self, q_now: np.ndarray) -> np.ndarray | None:
+        if self._goal is None:
+            return None
+        return np.asarray(self.policy(np.asarray(q_now, dtype=np.float64), self._goal), dtype=np.float64).reshape(-1)
+
+    def cancel(self) -> None:
+        self._goal = None
+
+
+def load_policy(spec: str) -> PolicyFn:
+    """Load a policy for :class:`PolicyGoalHandler`.
+
+    ``spec`` is either ``module:factory`` (a Python callable; ``factory()`` returns a
+    :data:`PolicyFn`, or is one if it takes two arguments), or a file exported by the project's
+    policy export, loaded with ``dhlearn.policy.load_policy(path)`` when that module exists.
+    """
+    if ":" in spec and not spec.endswith((".onnx", ".json")):
+        mod_name, _, attr = spec.partition(":")
+        obj = getattr(importlib.import_module(mod_name), attr)
+        try:
+            import inspect
+
+            n_params = len(inspect.signature(obj).parameters)
+        except (TypeError, ValueError):
+            n_params = 2
+        return obj if n_params == 2 else obj()
+    try:
+        policy_mod = importlib.import_module("dhlearn.policy")
+        loader = getattr(policy_mod, "load_policy")
+    except (ImportError, AttributeError):
+        raise RuntimeError(
+            f"cannot load policy {spec!r}: this checkout has no dhlearn.policy.load_policy (the export / "
+            "deploy runtime); pass --policy module:factory for a Python policy, or use --goal-mode ik"
+        ) from None
+    return loader(spec)
+
