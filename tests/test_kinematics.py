@@ -230,3 +230,20 @@ def test_rotation_helpers():
     assert torch.allclose(rotation_angle(R), w.norm(dim=-1), atol=1e-9)
     T = make_pose(torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
     assert torch.equal(T[:3, 3], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)) and T[3, 3] == 1
+
+
+@pytest.mark.parametrize("convention", list(DHConvention))
+def test_small_batch_path_equals_column_walk(convention):
+    """Batches of <= dh._FEW configurations take the 4x4-product path; it must agree."""
+    import dhlearn.kinematics.dh as dh
+
+    robot = dhlearn.Robot(_random_arm(convention, seed=13))
+    q = robot.random_q(50, torch.Generator().manual_seed(6))
+    big = robot.fk(q)
+    for B in range(1, dh._FEW + 1):
+        assert torch.allclose(robot.fk(q[:B]), big[:B], atol=1e-13)
+    assert torch.allclose(robot.fk(q[0]), big[0], atol=1e-13)
+    assert torch.allclose(robot.fk(q[:2].float()).double(), big[:2], atol=1e-5)
+    paper = dhlearn.load_robot("paper6r")
+    qp = paper.random_q(3, torch.Generator().manual_seed(1))
+    assert np.abs(paper.fk(qp).numpy() - paper_fk(qp.numpy())).max() < CLOSED_FORM_TOL

@@ -238,6 +238,62 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: 
     return buf.permute(2, 0, 1).contiguous().reshape(batch + (6, n))
 
 
+# Below this many configurations, with constant DH parameters, FK is a product of 4x4 matrices
+# with the constant parts pre-multiplied: ~20 torch dispatches instead of ~65, which is what
+# bounds latency at batch 1. Larger batches use the column walk (far less memory traffic).
+_FEW = 4
+_FEW_CACHE: dict[tuple, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+
+
+def _few_constants(alpha, a, d, off, convention: DHConvention, dtype, device):
+    """Constant factors of ``T = C_0 Rz(theta_1) C_1 ... Rz(theta_n) C_n`` and the Rz basis."""
+    key = (tuple(alpha), tuple(a), tuple(d), tuple(off), convention, dtype, device)
+    hit = _FEW_CACHE.get(key)
+    if hit is not None:
+        return hit
+    n = len(alpha)
+    f64 = torch.float64
+    zero = torch.zeros(n, dtype=f64)
+    t = lambda v: torch.tensor(v, dtype=f64)  # noqa: E731
+    # the link transform at theta = 0 split around the joint rotation:
+    # modified: RotX TransX | RotZ | TransZ;  standard: | RotZ | TransZ TransX RotX
+    if convention is DHConvention.MODIFIED:
+        left = dh_transform(zero, zero, t(a), t(alpha), convention)
+        right = dh_transform(zero, t(d), zero, zero, convention)
+    else:
+        left = torch.eye(4, dtype=f64).expand(n, 4, 4)
+        right = dh_transform(zero, t(d), t(a), t(alpha), convention)
+    C = torch.empty(n + 1, 4, 4, dtype=f64)
+    C[0] = left[0]
+    for i in range(n):
+        C[i + 1] = right[i] @ left[i + 1] if i + 1 < n else right[i]
+    Ec = torch.zeros(4, 4, dtype=f64)
+    Ec[0, 0] = Ec[1, 1] = 1.0
+    Es = torch.zeros(4, 4, dtype=f64)
+    Es[1, 0], Es[0, 1] = 1.0, -1.0
+    E0 = torch.zeros(4, 4, dtype=f64)
+    E0[2, 2] = E0[3, 3] = 1.0
+    out = (C.to(dtype=dtype, device=device), torch.tensor(off, dtype=dtype, device=device),
+           torch.stack((Ec, Es)).to(dtype=dtype, device=device), E0.to(dtype=dtype, device=device))
+    _FEW_CACHE[key] = out
+    return out
+
+
+def _fk_few(q: Tensor, alpha, a, d, off, convention: DHConvention, T_last_tool: Tensor | None) -> Tensor:
+    """FK for a handful of configurations: q (..., n) -> (..., 4, 4); constant parameters only."""
+    n = len(alpha)
+    C, off_t, E, E0 = _few_constants(alpha, a, d, off, convention, q.dtype, q.device)
+    theta = (q + off_t).unsqueeze(-1).unsqueeze(-1)  # (..., n, 1, 1)
+    Rz = torch.addcmul(torch.addcmul(E0, theta.cos(), E[0]), theta.sin(), E[1])  # (..., n, 4, 4)
+    M = Rz @ C[1:]
+    T = C[0] @ M[..., 0, :, :]
+    for i in range(1, n):
+        T = T @ M[..., i, :, :]
+    if T_last_tool is not None:
+        T = T @ T_last_tool.to(dtype=q.dtype, device=q.device)
+    return T
+
+
 def fk_chain(
     q: Tensor,
     alpha: Param,
@@ -262,8 +318,11 @@ def fk_chain(
         ``T_base_tool``: (..., 4, 4); with ``all_frames``, also ``T_base_frames``:
         (..., n+1, 4, 4) holding frames 0 (the base) to n (before the tool transform).
     """
-    (x, y, z, p), frames, _, _ = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, all_frames, False)
     batch = q.shape[:-1]
+    if not all_frames and all(map(_is_const, (alpha, a, d, theta_offset))) and math.prod(batch) <= _FEW:
+        check_joint_shape(q, len(alpha))
+        return _fk_few(q, alpha, a, d, theta_offset, convention, T_last_tool)
+    (x, y, z, p), frames, _, _ = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, all_frames, False)
     T = _assemble(x, y, z, p, batch)
     if not all_frames:
         return T
