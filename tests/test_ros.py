@@ -424,3 +424,18 @@ def test_ros_bridge_end_to_end(ros_stack):
           "an e-stop error on /diagnostics")
     for p in procs:
         assert p.poll() is None, f"{p.args[:3]} died"
+
+
+def test_launch_file_resolves(tmp_path):
+    """roslaunch parses launch/dhlearn.launch and finds every node (with and without the sim)."""
+    if not shutil.which("roslaunch"):
+        pytest.fail("roslaunch not found; install ROS 1 with `bash scripts/setup.sh none` (see docs/ros.md)")
+    env = dict(os.environ, ROS_PACKAGE_PATH=str(ROOT / "launch"), ROS_HOME=str(tmp_path))
+    launch = str(ROOT / "launch" / "dhlearn.launch")
+    out = subprocess.run(["roslaunch", "--nodes", launch], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert set(out.stdout.split()) == {"/robot_state_publisher", "/mcu_sim", "/dhlearn_bridge"}
+    out = subprocess.run(["roslaunch", "--args", "/dhlearn_bridge", launch, "sim:=false", "port:=/dev/ttyACM0"],
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "--port /dev/ttyACM0" in out.stdout and "--enable false" in out.stdout, out.stdout
