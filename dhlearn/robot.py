@@ -118,6 +118,15 @@ class Robot(nn.Module):
         """Same as :meth:`fk`: q (..., n) -> (..., 4, 4)."""
         return self.fk(q)  # type: ignore[return-value]
 
+    def ik(self, target: Tensor, **kwargs):
+        """Inverse kinematics: (..., 4, 4) poses or (..., 3) positions (m) -> ``IKResult``
+        (``q`` (..., n) always within the limits, ``converged``, ``pos_err`` (m), ``rot_err``
+        (rad), ``iterations``). ``method="lm"`` (default), ``"analytic"`` or ``"gradient"``;
+        other keyword arguments go to the solver (see :mod:`dhlearn.ik`)."""
+        from dhlearn.ik import solve
+
+        return solve(self, target, **kwargs)
+
     # ------------------------------------------------------------------ joint space
     def within_limits(self, q: Tensor, tol: float = 0.0) -> Tensor:
         """q (..., n) -> (...,) bool: every joint within ``[lower - tol, upper + tol]``."""

@@ -31,6 +31,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from dhlearn.ik.lm import check_target
+
 __all__ = ["AnalyticSolutions", "analytic_ik", "paper6r_geometry", "N_BRANCHES"]
 
 N_BRANCHES = 8
@@ -106,8 +108,6 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     Raises:
         ValueError: wrong shape, non-finite target, or a robot without the paper's structure.
     """
-    from dhlearn.ik.lm import check_target
-
     check_target(target, pose_only=True)
     d2, a2, d4, off = paper6r_geometry(robot)
     batch = target.shape[:-2]

@@ -37,6 +37,8 @@ __all__ = ["solve_lm", "check_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
 DEFAULT_POS_TOL = 1e-5  # m
 DEFAULT_ROT_TOL = 1e-5  # rad
 _TWO_PI = 2.0 * math.pi
+_LAMBDA_MIN_F64 = 1e-9  # damping floor (m^2) in float64
+_LAMBDA_MIN_F32 = 1e-6  # and in float32, whose rounding is 1e-7 relative
 _ROTATION_TOL = 1e-4  # how far |R^T R - I| may be from 0 for a target to count as a pose
 
 
@@ -140,9 +142,10 @@ def solve_lm(
     tail_pool: int = 512,
     max_parallel: int = 16,
     lambda_scale: float = 0.01,
-    lambda_min: float = 1e-6,
+    lambda_min: Optional[float] = None,
     early_reseed: bool = True,
     refine_iters: int = 10,
+    polish: bool = True,
     seed: Optional[int] = 0,
     generator: Optional[torch.Generator] = None,
     dtype: Optional[torch.dtype] = None,
@@ -161,10 +164,13 @@ def solve_lm(
         max_iter: most iterations per seed.
         initial_seeds: seeds per target in the first round.
         tail_pool: when fewer slots than this remain, unsolved targets get parallel seeds.
-        max_parallel: most parallel seeds per target in the tail.
-        lambda_scale, lambda_min: damping ``lambda = lambda_scale |e|^2 + lambda_min``.
+        max_parallel: most seeds of one target in the pool at once (in the tail).
+        lambda_scale, lambda_min: damping ``lambda = lambda_scale |e|^2 + lambda_min``; the
+            floor defaults to 1e-9 (float64) or 1e-6 (float32): small enough that seeds near a
+            singularity still converge, large enough to keep the 6x6 systems well posed.
         early_reseed: re-seed seeds that near an out-of-limit solution before they converge.
         refine_iters: clamped iterations for targets no seed solved.
+        polish: one extra step on the solutions (errors drop from the tolerance to rounding).
         seed: seed of the random initial configurations (deterministic results); None draws
             from torch's global generator. Ignored when ``generator`` is given.
         generator: a CPU :class:`torch.Generator` for the initial configurations.
@@ -188,6 +194,8 @@ def solve_lm(
     hi = robot.upper.to(dtype=cdt, device=device)
     span = hi - lo
     rw = float(rot_weight) if is_pose else 0.0
+    if lambda_min is None:
+        lambda_min = _LAMBDA_MIN_F64 if cdt == torch.float64 else _LAMBDA_MIN_F32
     gidx_all = torch.arange(G, device=device)
 
     def random_q(k: int) -> Tensor:
@@ -243,7 +251,10 @@ def solve_lm(
         it += 1
 
         ok = conv & inl
-        end = conv | (it >= max_iter)
+        # a seed that is close and inside the limits but slow (near a singularity, where the
+        # damping dominates) gets up to 3 x max_iter before it is given up
+        slow_ok = (E < near_E) & inl & (it < 3 * max_iter)
+        end = conv | ((it >= max_iter) & ~slow_ok)
         if early_reseed:
             end |= (E < near_E) & (over > margin)
         if bool(ok.any()):
@@ -312,7 +323,8 @@ def solve_lm(
         if 0 < gi.numel() < tail_pool:
             live_g, per = torch.unique(gi, return_counts=True)
             room = (max_seeds - seeds_used[live_g]).clamp_min(0)
-            want = torch.minimum((tail_pool // max(live_g.numel(), 1)) - per, room).clamp(0, max_parallel)
+            cap = min(max_parallel, tail_pool // max(live_g.numel(), 1))
+            want = torch.minimum(cap - per, room).clamp_min(0)
             if bool((want > 0).any()):
                 add_g = live_g.repeat_interleave(want)
                 seeds_used.index_add_(0, add_g, torch.ones_like(add_g))
@@ -320,6 +332,22 @@ def solve_lm(
                 q = torch.cat((q, random_q(add_g.numel())))
                 it = torch.cat((it, torch.zeros_like(add_g)))
                 g_slot = torch.cat((g_slot, goal[add_g]))
+
+    # ---- polish: one more Gauss-Newton step takes a solution at the tolerance (1e-5) to
+    # rounding level, nearly free next to the search; kept only if it is better and in limits
+    if polish and bool(solved.any()):
+        win = solved.nonzero().squeeze(-1)
+        qs, gs = q_sol[win], goal[win]
+        T, J = robot.fk_and_jacobian(qs)
+        dp, dw = _errors(T, gs, is_pose)
+        qn = _wrap_into(qs + _step(J, dp, dw, rw, lambda_scale, lambda_min), lo)
+        dpn, dwn = _errors(robot.fk(qn), gs, is_pose)
+        pen = torch.linalg.vector_norm(dpn, dim=-1)
+        ren = torch.linalg.vector_norm(dwn, dim=-1) if dwn is not None else torch.zeros_like(pen)
+        take = (qn <= hi).all(-1) & (pen <= pe_sol[win]) & (ren <= re_sol[win])
+        q_sol[win] = torch.where(take.unsqueeze(-1), qn, qs)
+        pe_sol[win] = torch.where(take, pen, pe_sol[win])
+        re_sol[win] = torch.where(take, ren, re_sol[win])
 
     # ---- targets no seed solved: best in-limit end, else the clamped best end; refine clamped
     fail = (~solved).nonzero().squeeze(-1)
