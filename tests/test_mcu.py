@@ -376,6 +376,33 @@ def test_version_unknown_type_and_bad_length():
     assert h.fw.counters.rx_rejected == 5
 
 
+def test_replayed_or_older_targets_are_refused():
+    fw = quiet_fw()
+    h = Host(fw)
+    h.enable()
+    first = encode_message(SetJointTargets(tuple(HOME + 0.1)), 100)
+    second = encode_message(SetJointTargets(tuple(HOME + 0.2)), 101)
+    dec = FrameDecoder()
+    assert isinstance(decode_message(dec.feed(fw.step(first, 0.0))[0]), JointState)
+    assert isinstance(decode_message(dec.feed(fw.step(second, 0.0))[0]), JointState)
+    for replay in (first, second):
+        (nack,) = [decode_message(f) for f in dec.feed(fw.step(replay, 0.0))]
+        assert nack.code == ErrorCode.STALE_SEQ
+    assert np.array_equal(fw.target, (HOME + 0.2).astype(np.float32).astype(np.float64))
+    # "newer" is modulo 2**16 with a half-range window, so the counter may wrap
+    for seq in (101 + 0x7FFF, 5):
+        (st,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(SetJointTargets(tuple(HOME)), seq), 0.0))]
+        assert isinstance(st, JointState) and st.last_target_seq == seq
+    (nack,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(SetJointTargets(tuple(HOME)), 5 + 0x8000), 0.0))]
+    assert nack.code == ErrorCode.STALE_SEQ
+    # a new ENABLE starts a new session: its count may start anywhere
+    one(h.send(Disable()), Ack)
+    one(h.send(Enable()), Ack)
+    h.seq = 0
+    assert one(h.send(SetJointTargets(tuple(HOME))), JointState).last_target_seq == 0
+    assert fw.counters.targets_applied == 5
+
+
 def test_ack_on_request():
     fw = quiet_fw()
     h = Host(fw)

@@ -13,6 +13,8 @@ a pty or a TCP port. The behaviour is the one docs/protocol.md specifies:
 - watchdog: ENABLED and no valid command (SET_JOINT_TARGETS, SET_GRIPPER, HEARTBEAT) for
   ``watchdog_periods`` control periods -> hold position, state FAULT, flag WATCHDOG, latched
   until CLEAR;
+- a SET_JOINT_TARGETS whose seq is not newer than the last accepted one since the last HELLO or
+  ENABLE (mod 2**16, window 2**15) is a replay: NACK STALE_SEQ;
 - ESTOP from any state: hold, state ESTOP, latched until CLEAR; CLEAR -> DISABLED;
 - a JOINT_STATE stream at ``state_rate_hz``, and one JOINT_STATE in reply to every accepted
   SET_JOINT_TARGETS.
@@ -142,6 +144,7 @@ class Firmware:
         self._wd_deadline = math.inf
         self._tx_seq = 0
         self._last_target_seq = 0xFFFF
+        self._target_seq_valid = False  # a target was accepted since the last ENABLE
         self._last_rx_seq = 0xFFFF
         self._host_seq: int | None = None
         self.decoder = FrameDecoder()
@@ -303,6 +306,7 @@ class Firmware:
         elif isinstance(msg, Hello):
             ok = msg.limits_hash == self.limits_hash and msg.n_joints == self.n
             self.handshaken = ok
+            self._target_seq_valid = False  # a new host session starts here
             if not ok and self.state == McuState.ENABLED:
                 self._hold()  # a host that disagrees on the limits may not drive the arm
                 self.state = McuState.DISABLED
@@ -319,6 +323,7 @@ class Firmware:
                     self._hold()  # start from where the arm is, never from a stale target
                     self._clamped = False
                     self.state = McuState.ENABLED
+                self._target_seq_valid = False  # a new session may restart its seq count
                 self._feed_watchdog()
                 self._ack(frame, out)
         elif isinstance(msg, Disable):
@@ -370,10 +375,15 @@ class Firmware:
         if refusal is not None:
             self._nack(frame, refusal, 0, out)
             return
+        if self._target_seq_valid and not 0 < (frame.seq - self._last_target_seq) & 0xFFFF < 0x8000:
+            # a duplicate or older target (a replay, a stale buffer): never move backwards in time
+            self._nack(frame, ErrorCode.STALE_SEQ, 0, out)
+            return
         clamped = clamp_targets(q_t, self.lower, self.upper)
         self._clamped = bool(np.any(clamped != q_t))
         self._target = clamped
         self._last_target_seq = frame.seq
+        self._target_seq_valid = True
         self.counters.targets_applied += 1
         self._feed_watchdog()
         self._send(self._joint_state(), out)

@@ -19,6 +19,7 @@ Torch-free (NumPy and pyserial only).
 from __future__ import annotations
 
 import math
+import os
 import select
 import time
 from collections import deque
@@ -359,11 +360,13 @@ class McuClient:
         arr = np.asarray(q, dtype=np.float64)
         if arr.shape != (n,):
             raise ValueError(f"expected {n} joint targets, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"joint targets must be finite, got {arr.tolist()}")
-        if np.any(np.abs(arr) > 3.0e38):
-            raise ValueError(f"joint targets do not fit float32: {arr.tolist()}")
-        msg = SetJointTargets(tuple(arr.tolist()), ACK_REQUESTED if wait_ack else 0)
+        values = arr.tolist()
+        for v in values:  # plain floats: cheaper than NumPy reductions for a handful of joints
+            if not math.isfinite(v):
+                raise ValueError(f"joint targets must be finite, got {values}")
+            if abs(v) > 3.0e38:
+                raise ValueError(f"joint targets do not fit float32: {values}")
+        msg = SetJointTargets(tuple(values), ACK_REQUESTED if wait_ack else 0)
         seq = self._send(msg)
         if wait_ack:
             self._wait_reply(seq, "SET_JOINT_TARGETS", timeout)
@@ -420,7 +423,19 @@ class McuClient:
         if self._closed:
             raise McuLinkError("client is closed")
         try:
-            self._ser.write(data)  # type: ignore[attr-defined]
+            if self._fd is not None:
+                # straight to the fd (pyserial opens it non-blocking): saves pyserial's per-call
+                # select; whatever the kernel does not take now goes through pyserial's write
+                try:
+                    n = os.write(self._fd, data)
+                except BlockingIOError:
+                    n = 0
+                if n < len(data):
+                    self._ser.write(data[n:])  # type: ignore[attr-defined]
+            else:
+                self._ser.write(data)  # type: ignore[attr-defined]
+        except McuError:
+            raise
         except Exception as e:
             raise McuLinkError(f"write to {self.port_url!r} failed: {e}") from e
         self._stats.bytes_tx += len(data)
@@ -468,17 +483,30 @@ class McuClient:
         except Exception as e:
             raise McuLinkError(f"read from {self.port_url!r} failed: {e}") from e
 
+    def _read_fd(self, wait: float) -> bytes:
+        assert self._fd is not None
+        r, _, _ = select.select([self._fd], [], [], wait)
+        if not r:
+            return b""
+        try:
+            data = os.read(self._fd, 65536)
+        except BlockingIOError:
+            return b""
+        except OSError as e:  # EIO: the pty's other side is gone
+            raise McuLinkError(f"read from {self.port_url!r} failed: {e}") from e
+        if not data:
+            raise McuLinkError(f"{self.port_url!r}: the other side closed the link")
+        return data
+
     def _pump(self, wait: float) -> int:
-        """Read what is available; if nothing and ``wait > 0``, wait up to ``wait`` s for bytes."""
+        """Handle what has arrived; if nothing has, wait up to ``wait`` s for bytes."""
         if self._closed:
             raise McuLinkError("client is closed")
-        data = self._read_available()
-        if not data and wait > 0:
-            if self._fd is not None:
-                r, _, _ = select.select([self._fd], [], [], wait)
-                if r:
-                    data = self._read_available()
-            else:
+        if self._fd is not None:
+            data = self._read_fd(max(wait, 0.0))
+        else:
+            data = self._read_available()
+            if not data and wait > 0:
                 time.sleep(min(wait, 0.0005))
                 data = self._read_available()
         if not data:

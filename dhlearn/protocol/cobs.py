@@ -25,8 +25,11 @@ def max_encoded_len(n: int) -> int:
 
 def encode(data: bytes | bytearray) -> bytes:
     """COBS-encode ``data``; the result has no 0x00 byte (append one as the delimiter)."""
+    data = bytes(data)
+    pieces = data.split(b"\x00")  # the runs between zeros; each zero is implicit
+    if len(data) < 254:  # every frame but the largest: no run can fill a group
+        return b"".join([_CODE[len(p) + 1] + p for p in pieces])
     parts: list[bytes] = []
-    pieces = bytes(data).split(b"\x00")  # the runs between zeros; each zero is implicit
     last = len(pieces) - 1
     for k, piece in enumerate(pieces):
         while len(piece) >= 254:  # full groups: code 0xFF, 254 bytes, no implicit zero

@@ -78,6 +78,7 @@ class ErrorCode(enum.IntEnum):
     LIMITS_MISMATCH = 9  # (reserved: a mismatching HELLO is answered with INFO hello_ok=0)
     VERSION_MISMATCH = 10  # frame version != MCU's; detail = the MCU's protocol version
     WRONG_JOINT_COUNT = 11  # n in SET_JOINT_TARGETS != the MCU's joint count; detail = MCU's n
+    STALE_SEQ = 12  # SET_JOINT_TARGETS not newer than the last accepted one (a replay)
 
 
 class McuState(enum.IntEnum):
