@@ -30,6 +30,7 @@ from dhlearn.ros import ROBOT_STATE_PUBLISHER, RosUnavailable, require_ros
 from dhlearn.ros.core import LEVEL_ERROR, BridgeCore
 from dhlearn.ros.goals import PolicyGoalHandler
 from dhlearn.ros.validate import (
+    CartesianGoal,
     RejectedMessage,
     check_joint_trajectory,
     check_point_goal,
@@ -103,6 +104,30 @@ def test_cartesian_goal_checks():
     R = check_pose_goal(CFG, (0.3, 0.0, 0.0), (0, 0, math.sin(0.25), math.cos(0.25))).rotation
     np.testing.assert_allclose(R, [[math.cos(0.5), -math.sin(0.5), 0], [math.sin(0.5), math.cos(0.5), 0], [0, 0, 1]], atol=1e-12)
     np.testing.assert_allclose(quaternion_to_matrix((0, 0, 0, 1)), np.eye(3))
+
+
+def test_ik_goal_handler_reaches_and_refuses():
+    import torch
+
+    import dhlearn
+    from dhlearn.ros.goals import IkGoalHandler
+
+    robot = dhlearn.load_robot("paper6r")
+    h = IkGoalHandler(robot)
+    q_goal = torch.tensor([0.6, -0.9, -0.6, 0.5, -1.1, 0.4], dtype=torch.float64)
+    T = robot.fk(q_goal).numpy()
+    h.set_goal(check_point_goal(CFG, T[:3, 3]), np.asarray(CFG.home))
+    q = h.step(np.asarray(CFG.home))
+    assert h.step(q) is None  # one target per goal
+    assert np.all(q >= np.asarray(CFG.lower)) and np.all(q <= np.asarray(CFG.upper))
+    assert np.linalg.norm(robot.fk(torch.tensor(q)).numpy()[:3, 3] - T[:3, 3]) < 1e-4
+    # the base origin is inside the reach sphere but no configuration reaches it (|p_xy| >= d2)
+    with pytest.raises(RejectedMessage, match="outside the workspace"):
+        h.set_goal(check_point_goal(CFG, (0.0, 0.0, 0.0)), np.asarray(CFG.home))
+    # a full pose goal
+    h.set_goal(CartesianGoal(T[:3, 3], T[:3, :3]), np.asarray(CFG.home))
+    Tq = robot.fk(torch.tensor(h.step(np.asarray(CFG.home)))).numpy()
+    np.testing.assert_allclose(Tq, T, atol=1e-4)
 
 
 class _FirmwareSerial:

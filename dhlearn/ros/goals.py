@@ -61,7 +61,13 @@ class IkGoalHandler:
     def _solve(self, target, q0):  # type: ignore[no-untyped-def]
         ik = getattr(self.robot, "ik", None)
         if ik is not None:
-            return ik(target, q0=q0)
+            import inspect
+
+            try:
+                takes_q0 = "q0" in inspect.signature(ik).parameters
+            except (TypeError, ValueError):
+                takes_q0 = False
+            return ik(target, q0=q0) if takes_q0 else ik(target)
         from dhlearn.ik import solve_lm
 
         return solve_lm(self.robot, target, q0=q0)
