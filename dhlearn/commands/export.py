@@ -1,0 +1,53 @@
+"""``dhlearn export runs/<name> [--out DIR]``: a trained policy to ONNX + metadata."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+NAME = "export"
+HELP = "export a trained reach policy to policy.onnx + policy.json (observation, scaling, clipping inside)"
+DESCRIPTION = """\
+Export runs/<name>/model.zip to one ONNX graph (opset 17) that maps the raw joint state and the
+goal to the next joint targets: the observation (forward kinematics inside), any observation
+normalisation, the deterministic policy, action clipping and scaling and the clip to the joint
+limits are all in the graph. policy.json beside it records the robot (config hash, limits hash,
+joint names and limits), the control rate, the observation layout, the action scaling and the
+graph's inputs and outputs. The export is checked against torch on 1,000 random states.
+
+examples:
+  dhlearn export runs/reach_ppo                 # writes runs/reach_ppo/policy.onnx, policy.json
+  dhlearn export runs/reach_ppo --out /tmp/pol
+  dhlearn deploy /tmp/pol/policy.onnx --port /dev/pts/7 --goal 0.3 0.1 -0.2
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="training run folder (runs/<name>/ with model.zip and config.yaml)")
+    p.add_argument("--out", default=None, help="output folder (default: the run folder)")
+    p.add_argument("--check-states", type=int, default=1000, metavar="N",
+                   help="random states for the ONNX Runtime vs torch check (default 1000)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from dhlearn.policy.export import export_policy
+
+    if args.check_states < 1:
+        print("dhlearn export: --check-states must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        onnx_path, meta_path = export_policy(args.run, args.out, check_states=args.check_states)
+    except FileNotFoundError as e:
+        print(f"dhlearn export: {e}", file=sys.stderr)
+        return 1
+    meta = json.loads(meta_path.read_text())
+    d = meta["check"]["max_abs_diff"]
+    print(f"wrote {onnx_path} ({onnx_path.stat().st_size / 1024:.0f} KiB, opset {meta['onnx']['opset']})")
+    print(f"wrote {meta_path}")
+    print(f"robot {meta['robot']['name']}, limits hash {meta['robot']['limits_hash_hex']}, "
+          f"control {meta['control']['rate_hz']:g} Hz, {meta['run']['algo']} {meta['run']['timesteps']:,} steps")
+    print(f"ONNX Runtime vs torch on {meta['check']['states']} states: max |dq_target| {d['q_target_next']:.1e} rad, "
+          f"|dp| {d['tool_position']:.1e} m")
+    return 0

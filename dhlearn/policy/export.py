@@ -1,0 +1,343 @@
+"""Export a trained reach policy (``runs/<name>/``) to ONNX, with the whole control step inside.
+
+The exported graph is the host's entire control law for one period::
+
+    (q, q_target, goal) --ReachObservation (FK + Jacobian inside)--> obs
+        --VecNormalize statistics, if the run has them--> obs_n
+        --SB3 actor (deterministic)--> raw action
+        --SB3's post-processing: clip to the action space, or tanh-unscale for squashed policies--> action
+        --ActionToTargets: clip to [-1, 1], NaN -> 0, * step, + q_target, clip to the joint limits--> q_target_next
+
+The observation and action modules are the env's own (:mod:`envs.observation`, the instances
+:class:`envs.task.ReachTask` uses), traced, so no observation code exists twice. SB3's export
+guide leaves clipping and unscaling outside the graph; here they are inside, so ONNX Runtime's
+``q_target_next`` is exactly what the env would apply. The graph also returns the tool point of
+the *input* ``q`` (FK), which the torch-free deploy loop uses for its stop test and the final
+error, and the action itself (for logs).
+
+Graph (opset 17, float32 like the env and the wire, batch axis dynamic):
+
+============== ========== =======================================================
+input/output   shape      meaning
+============== ========== =======================================================
+q              (B, n)     measured joint positions (rad)
+q_target       (B, n)     the joint targets currently commanded (rad)
+goal           (B, 3)     goal position of the tool point, base frame (m)
+q_target_next  (B, n)     the next joint targets (rad), inside the joint limits
+tool_position  (B, 3)     tool point of ``q`` (m)
+action         (B, n)     the policy's action after post-processing, in [-1, 1]
+============== ========== =======================================================
+
+``policy.json`` next to it: see :mod:`dhlearn.policy.metadata`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from dhlearn.policy.metadata import FORMAT, FORMAT_VERSION, metadata_path_for
+
+__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "observation_layout",
+           "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
+
+OPSET = 17
+INPUTS = ("q", "q_target", "goal")
+OUTPUTS = ("q_target_next", "tool_position", "action")
+EXPORT_CHECK_TOL = 1e-5  # rad: ONNX Runtime vs torch on the exporter's own check states
+VECNORMALIZE_FILE = "vecnormalize.pkl"  # SB3's conventional name for VecNormalize statistics
+
+
+def observation_layout(n: int) -> list[dict[str, Any]]:
+    """The observation's slices (see :mod:`envs.observation`): name, start, size, meaning."""
+    parts = [
+        ("q_norm", n, "joint positions mapped to [-1, 1] over the limits"),
+        ("lag", n, "(q_target - q) / step, clipped to [-1, 1]"),
+        ("goal", 3, "goal position / reach"),
+        ("error", 3, "(goal - p) / reach, p the tool point"),
+        ("error_mm", 3, "clip((goal - p) / 1 cm, -1, 1)"),
+        ("direction", 3, "(goal - p) / (|goal - p| + 0.1 mm)"),
+        ("log_distance", 1, "log10(|goal - p| + 0.1 mm) / 4"),
+        ("dls", n, "damped least-squares joint step to the goal / step, max-abs <= 1"),
+        ("dls_unit", n, "the same scaled so its largest component is +-1"),
+    ]
+    out, start = [], 0
+    for name, size, meaning in parts:
+        out.append({"name": name, "start": start, "size": size, "meaning": meaning})
+        start += size
+    return out
+
+
+def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> "ExportedReachPolicy":
+    """The traceable module ``(q, q_target, goal) -> (q_target_next, tool_position, action)``.
+
+    Args:
+        policy: an SB3 ``ActorCriticPolicy`` (PPO/A2C) or ``SACPolicy``.
+        task: the :class:`envs.task.ReachTask` the policy was trained on.
+        obs_norm: ``{"mean": (obs_dim,), "var": (obs_dim,), "epsilon": float, "clip": float}``
+            from VecNormalize, or None.
+    """
+    return ExportedReachPolicy(policy, task, obs_norm)
+
+
+def _policy_kind(policy: Any) -> str:
+    """``"sac"`` or ``"actor_critic"`` (PPO, A2C); TypeError for what cannot be exported."""
+    from stable_baselines3.common.distributions import DiagGaussianDistribution, StateDependentNoiseDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+
+    if isinstance(policy, SACPolicy):
+        return "sac"
+    if isinstance(policy, ActorCriticPolicy):
+        if not isinstance(policy.action_dist, (DiagGaussianDistribution, StateDependentNoiseDistribution)):
+            raise TypeError(f"cannot export an actor with distribution {type(policy.action_dist).__name__} "
+                            "(continuous Gaussian policies only)")
+        return "actor_critic"
+    raise TypeError(f"cannot export SB3 policy type {type(policy).__name__} (PPO/A2C or SAC MlpPolicy only)")
+
+
+class ExportedReachPolicy(nn.Module):
+    """``(q, q_target, goal) -> (q_target_next, tool_position, action)``; see the module docstring.
+
+    Forward:
+        q: (B, n) rad; q_target: (B, n) rad; goal: (B, 3) m (all float32)
+        -> q_target_next (B, n) rad, tool_position (B, 3) m, action (B, n) in [-1, 1].
+    """
+
+    def __init__(self, policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.kind = _policy_kind(policy)
+        self.policy = policy
+        self.observation = task.observation
+        self.action_map = task.action_map
+        self.robot = task.robot
+        dt = task.dtype
+        space = policy.action_space
+        low = torch.as_tensor(space.low, dtype=dt)
+        high = torch.as_tensor(space.high, dtype=dt)
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError("the policy's action space must be bounded")
+        self.register_buffer("act_low", low)
+        self.register_buffer("act_high", high)
+        self.squash = bool(self.kind == "sac" or getattr(policy, "squash_output", False))
+        self.normalize = obs_norm is not None
+        if obs_norm is not None:
+            mean = torch.as_tensor(obs_norm["mean"], dtype=torch.float64)
+            std = torch.sqrt(torch.as_tensor(obs_norm["var"], dtype=torch.float64) + float(obs_norm["epsilon"]))
+            self.register_buffer("obs_mean", mean.to(dt))
+            self.register_buffer("obs_inv_std", (1.0 / std).to(dt))
+            self.obs_clip = float(obs_norm["clip"])
+
+    def actor(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic action of the SB3 policy, post-processed as ``predict`` does:
+        (B, obs_dim) -> (B, n)."""
+        p = self.policy
+        if self.kind == "sac":
+            a = p.actor
+            latent = a.latent_pi(a.features_extractor(obs))
+            raw = torch.tanh(a.mu(latent))
+        else:
+            latent = p.mlp_extractor.forward_actor(p.pi_features_extractor(obs))
+            raw = p.action_net(latent)
+            if self.squash:
+                raw = torch.tanh(raw)
+        if self.squash:  # BasePolicy.unscale_action
+            return self.act_low + 0.5 * (raw + 1.0) * (self.act_high - self.act_low)
+        return torch.minimum(torch.maximum(raw, self.act_low), self.act_high)  # predict()'s np.clip
+
+    def forward(self, q: torch.Tensor, q_target: torch.Tensor, goal: torch.Tensor):
+        obs = self.observation(q, q_target, goal)
+        if self.normalize:
+            obs = ((obs - self.obs_mean) * self.obs_inv_std).clamp(-self.obs_clip, self.obs_clip)
+        action = self.actor(obs)
+        q_next = self.action_map(q_target, action)
+        tool = self.robot.fk(q)[:, :3, 3]
+        # the action as the env applies it (ActionToTargets: NaN -> 0, clipped to [-1, 1])
+        applied = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(-1.0, 1.0)
+        return q_next, tool, applied
+
+
+# ----------------------------------------------------------------------------- runs
+
+
+def _load_vecnormalize(path: Path) -> dict[str, Any] | None:
+    if not path.exists():
+        return None
+    import pickle
+
+    import numpy as np
+
+    with path.open("rb") as f:
+        vn = pickle.load(f)  # a VecNormalize saved with .save(): its state without the venv
+    if not getattr(vn, "norm_obs", True):
+        return None
+    rms = vn.obs_rms
+    return {"mean": np.asarray(rms.mean, dtype=np.float64), "var": np.asarray(rms.var, dtype=np.float64),
+            "epsilon": float(vn.epsilon), "clip": float(vn.clip_obs)}
+
+
+def load_run(run_dir: str | Path) -> dict[str, Any]:
+    """Load a training run: ``{"cfg", "model", "task", "task_kwargs", "obs_norm", "eval"}``.
+
+    Raises ``FileNotFoundError`` with a clear message when the run or its model is missing.
+    """
+    from dhlearn.train import load_train_config
+    from envs.task import ReachTask
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise FileNotFoundError(f"no training run at {run} (expected a folder runs/<name>/ with model.zip and config.yaml)")
+    for f in ("model.zip", "config.yaml"):
+        if not (run / f).exists():
+            raise FileNotFoundError(f"{run} has no {f}: not a finished training run (dhlearn train writes it)")
+    cfg = load_train_config(run / "config.yaml")
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO as Algo
+    else:
+        from stable_baselines3 import SAC as Algo
+    model = Algo.load(run / "model.zip", device="cpu")
+    task_kwargs = cfg.env.task_kwargs()
+    task = ReachTask(**task_kwargs)
+    ev = None
+    if (run / "eval.json").exists():
+        ev = json.loads((run / "eval.json").read_text())
+    return {"cfg": cfg, "model": model, "task": task, "task_kwargs": task_kwargs,
+            "obs_norm": _load_vecnormalize(run / VECNORMALIZE_FILE), "eval": ev}
+
+
+def random_states(task: Any, n: int, seed: int = 0):
+    """``n`` random states for checks: q uniform in the limits, q_target within 1.5 steps of q
+    (clipped), goals the tool points of other random configurations. -> (q, q_target, goal)
+    float32 tensors (n, n_joints), (n, n_joints), (n, 3)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = task.lower, task.upper
+    dt = task.dtype
+    q = lo + torch.rand((n, task.n), generator=g, dtype=dt) * (hi - lo)
+    step = task.action_map.step.to(dt)
+    qt = (q + (torch.rand((n, task.n), generator=g, dtype=dt) * 3.0 - 1.5) * step).clamp(lo, hi)
+    goal = task.goals_from_uniform(torch.rand((n, task.n), generator=g, dtype=torch.float64))
+    return q, qt, goal.to(dt)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, check_states: int = 1000,
+                  seed: int = 0) -> tuple[Path, Path]:
+    """Export ``run_dir``'s model to ``<out_dir>/policy.onnx`` and ``<out_dir>/policy.json``.
+
+    Args:
+        run_dir: a training run (``runs/<name>/`` with ``model.zip`` and ``config.yaml``).
+        out_dir: destination folder (default: ``run_dir``); created if needed.
+        check_states: random states on which ONNX Runtime is compared with torch after export;
+            the export fails (``RuntimeError``) if they differ by more than
+            :data:`EXPORT_CHECK_TOL`. The result is recorded in the metadata.
+        seed: seed of those states.
+
+    Returns:
+        ``(onnx_path, meta_path)``.
+    """
+    import numpy as np
+    import onnxruntime as ort
+
+    import dhlearn
+
+    run = Path(run_dir)
+    loaded = load_run(run)
+    cfg, model, task = loaded["cfg"], loaded["model"], loaded["task"]
+    out = Path(out_dir) if out_dir is not None else run
+    out.mkdir(parents=True, exist_ok=True)
+    onnx_path = out / "policy.onnx"
+    meta_path = metadata_path_for(onnx_path)
+
+    module = ExportedReachPolicy(model.policy, task, loaded["obs_norm"]).eval()
+    n = task.n
+    q, qt, goal = random_states(task, 4, seed)
+    dyn = {k: {0: "batch"} for k in INPUTS + OUTPUTS}
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # TorchScript exporter deprecation and tracer notes
+        torch.onnx.export(module, (q, qt, goal), str(onnx_path), dynamo=False, opset_version=OPSET,
+                          input_names=list(INPUTS), output_names=list(OUTPUTS), dynamic_axes=dyn)
+
+    # check: ONNX Runtime against the torch module on random states
+    q, qt, goal = random_states(task, check_states, seed + 1)
+    with torch.no_grad():
+        ref = [t.numpy() for t in module(q, qt, goal)]
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = sess.run(list(OUTPUTS), {"q": q.numpy(), "q_target": qt.numpy(), "goal": goal.numpy()})
+    diffs = {name: float(np.max(np.abs(r - g))) for name, r, g in zip(OUTPUTS, ref, got)}
+    if not all(np.all(np.isfinite(g)) for g in got) or diffs["q_target_next"] > EXPORT_CHECK_TOL:
+        raise RuntimeError(f"ONNX Runtime disagrees with torch after export: max differences {diffs}")
+
+    rc = task.config
+    step = task.action_map.step.double().numpy()
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "dhlearn_version": dhlearn.__version__,
+        "run": {
+            "name": cfg.name, "dir": str(run), "algo": cfg.algo, "seed": cfg.seed,
+            "timesteps": int(getattr(model, "num_timesteps", 0)),
+            "config_sha256": _sha256(run / "config.yaml"), "model_sha256": _sha256(run / "model.zip"),
+            "eval_success_rate": (loaded["eval"] or {}).get("success_rate"),
+        },
+        "robot": {
+            "name": rc.name, "source": str(rc.source), "config_hash": rc.config_hash(),
+            "limits_hash": int(rc.limits_hash()), "limits_hash_hex": f"0x{rc.limits_hash():08x}",
+            "n_joints": rc.n_joints, "joint_names": list(rc.joint_names),
+            "lower": list(rc.lower), "upper": list(rc.upper), "velocity": list(rc.velocity),
+            "home": list(rc.home), "reach_m": float(task.observation.reach),
+        },
+        "control": {"rate_hz": float(rc.control.rate_hz), "dt_s": float(rc.control.dt)},
+        "task": {
+            "success_threshold_m": task.success_threshold, "start": task.start,
+            "action_scale": task.action_scale, "dtype": str(task.dtype).removeprefix("torch."),
+        },
+        "inputs": [
+            {"name": "q", "shape": ["batch", n], "dtype": "float32", "unit": "rad", "meaning": "measured joint positions"},
+            {"name": "q_target", "shape": ["batch", n], "dtype": "float32", "unit": "rad",
+             "meaning": "joint targets currently commanded (at start: q)"},
+            {"name": "goal", "shape": ["batch", 3], "dtype": "float32", "unit": "m",
+             "meaning": "goal position of the tool point in the base frame"},
+        ],
+        "outputs": [
+            {"name": "q_target_next", "shape": ["batch", n], "dtype": "float32", "unit": "rad",
+             "meaning": "next joint targets, clipped to the joint limits"},
+            {"name": "tool_position", "shape": ["batch", 3], "dtype": "float32", "unit": "m",
+             "meaning": "tool point of the input q (forward kinematics)"},
+            {"name": "action", "shape": ["batch", n], "dtype": "float32", "unit": "1",
+             "meaning": "the policy's action as applied, in [-1, 1]"},
+        ],
+        "observation": {
+            "dim": int(task.obs_dim),
+            "layout": observation_layout(n),
+            "built_in_graph": True,
+            "normalization": ({"kind": "vecnormalize", "clip": loaded["obs_norm"]["clip"],
+                               "epsilon": loaded["obs_norm"]["epsilon"]} if loaded["obs_norm"] else
+                              {"kind": "none", "note": "the observation is dimensionless by construction"}),
+        },
+        "action": {
+            "dim": n,
+            "policy": {"kind": module.kind, "squashed": module.squash, "deterministic": True,
+                       "space_low": model.action_space.low.tolist(), "space_high": model.action_space.high.tolist()},
+            "clip": [-1.0, 1.0],
+            "step_rad": step.tolist(),
+            "formula": "q_target_next = clip(q_target + clip(action, -1, 1) * step_rad, lower, upper); NaN action -> 0",
+            "targets_clipped_to_limits": True,
+        },
+        "onnx": {"file": onnx_path.name, "opset": OPSET, "sha256": _sha256(onnx_path),
+                 "exporter": f"torch {torch.__version__} (TorchScript)"},
+        "check": {"states": int(check_states), "seed": int(seed + 1), "max_abs_diff": diffs,
+                  "onnxruntime": ort.__version__},
+    }
+    meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+    return onnx_path, meta_path
