@@ -1,0 +1,110 @@
+"""Evaluate a reach policy on held-out goals, batched.
+
+The goals are drawn from ``numpy.random.default_rng(EVAL_SEED)``; training envs draw from
+per-env Gymnasium streams seeded ``seed + i`` (``i < num_envs``), and
+:func:`dhlearn.train.load_train_config` rejects seed ranges that contain ``EVAL_SEED``, so the
+evaluation goals are never training goals.
+
+Two numbers per goal:
+
+- ``success``: the env's own episode semantics: the tool point came within the success radius
+  (5 mm) at some step of the 100 (the episode ends there when ``terminate_on_success``);
+- ``final_distance``: the distance after all 100 steps with no early stop, i.e. whether the
+  policy also *holds* the goal; reported as statistics and as ``success_final`` (< 5 mm).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["EVAL_SEED", "DEFAULT_GOALS", "evaluate_policy", "evaluate_model"]
+
+EVAL_SEED = 2_000_000_011  # fixed; no training seed range may contain it
+DEFAULT_GOALS = 1000
+
+
+def evaluate_policy(
+    act: Callable[[np.ndarray], np.ndarray],
+    task_kwargs: dict[str, Any] | None = None,
+    n_goals: int = DEFAULT_GOALS,
+    seed: int = EVAL_SEED,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """Roll out a deterministic policy on ``n_goals`` held-out goals at once.
+
+    Args:
+        act: maps observations (B, obs_dim) float32 to actions (B, n) in [-1, 1].
+        task_kwargs: keyword arguments of :class:`envs.task.ReachTask` (robot, start, ...).
+        n_goals: number of goals (one episode each).
+        seed: goal seed (default :data:`EVAL_SEED`).
+        max_steps: episode length (default 100).
+
+    Returns:
+        a JSON-ready dict: success rates, distance statistics (m), episode lengths, timing.
+    """
+    import torch
+
+    from envs.task import MAX_EPISODE_STEPS, ReachTask
+
+    if n_goals < 1:
+        raise ValueError(f"n_goals must be >= 1, got {n_goals}")
+    steps = MAX_EPISODE_STEPS if max_steps is None else int(max_steps)
+    kwargs = dict(task_kwargs or {})
+    task = ReachTask(**kwargs)
+    rng = np.random.default_rng(seed)
+    u = torch.from_numpy(rng.random((n_goals, task.n_draw)))
+    q, qt, goal = task.reset_from_uniform(u)
+    obs = task.observe(q, qt, goal)
+    reached = torch.zeros(n_goals, dtype=torch.bool)
+    first = torch.full((n_goals,), steps, dtype=torch.int64)
+    min_dist = torch.full((n_goals,), float("inf"), dtype=torch.float64)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for t in range(steps):
+            a = torch.as_tensor(np.asarray(act(obs.numpy().astype(np.float32)), dtype=np.float32))
+            res = task.step(q, qt, goal, a.reshape(n_goals, task.n))
+            q, qt, obs = res.q, res.q_target, res.obs
+            d = res.distance.double()  # type: ignore[union-attr]
+            new = res.success & ~reached  # type: ignore[operator]
+            first[new] = t + 1
+            reached |= res.success  # type: ignore[arg-type]
+            min_dist = torch.minimum(min_dist, d)
+    wall = time.perf_counter() - t0
+    final = d.numpy()
+    thr = task.success_threshold
+
+    def stats(x: np.ndarray) -> dict[str, float]:
+        return {
+            "mean": float(x.mean()), "median": float(np.median(x)), "p90": float(np.quantile(x, 0.9)),
+            "p99": float(np.quantile(x, 0.99)), "max": float(x.max()),
+        }
+
+    r = reached.numpy()
+    return {
+        "n_goals": int(n_goals),
+        "goal_seed": int(seed),
+        "success_threshold_m": thr,
+        "max_steps": steps,
+        "success_rate": float(r.mean()),
+        "success_final_rate": float((final < thr).mean()),
+        "within_1cm_final_rate": float((final < 0.01).mean()),
+        "within_5cm_final_rate": float((final < 0.05).mean()),
+        "final_distance_m": stats(final),
+        "min_distance_m": stats(min_dist.numpy()),
+        "steps_to_success": stats(first.numpy()[r].astype(np.float64)) if r.any() else None,
+        "task": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in kwargs.items()},
+        "rollout_wall_s": wall,
+    }
+
+
+def evaluate_model(model: Any, task_kwargs: dict[str, Any] | None = None, n_goals: int = DEFAULT_GOALS,
+                   seed: int = EVAL_SEED) -> dict[str, Any]:
+    """:func:`evaluate_policy` for an SB3 model (deterministic actions)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return model.predict(obs, deterministic=True)[0]
+
+    return evaluate_policy(act, task_kwargs, n_goals, seed)

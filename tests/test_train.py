@@ -1,0 +1,133 @@
+"""Training recipes, the train/eval pipeline (tiny smoke runs) and the shipped default policy.
+
+Budget: about 20 s on 2 shared cores (three smoke trainings of ~1-3 s, one 1,000-goal evaluation).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dhlearn.config import ConfigError
+from dhlearn.evaluate import EVAL_SEED
+from dhlearn.train import load_train_config, parse_train_config, train
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "configs" / "train" / "smoke.yaml"
+SHIPPED_RUN = ROOT / "runs" / "reach_ppo"
+RATE_TOL = 0.003  # a re-evaluation may flip a goal or two that sits on the 5 mm boundary (float32)
+
+
+def _smoke_data(**over):
+    data = yaml.safe_load(SMOKE.read_text())
+    data.update(over)
+    return data
+
+
+def test_shipped_recipes_validate():
+    for p in sorted((ROOT / "configs" / "train").glob("*.yaml")):
+        cfg = load_train_config(p)
+        assert cfg.name == p.stem and cfg.algo in ("ppo", "sac")
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"algo": "dqn"}, "algo"),
+        ({"colour": 1}, "colour"),
+        ({"total_timesteps": "many"}, "total_timesteps"),
+        ({"total_timesteps": -5}, "total_timesteps"),
+        ({"env": {"num_envs": 0}}, "env.num_envs"),
+        ({"env": {"start": "sideways"}}, "env.start"),
+        ({"env": {"reward": {"distanse": 1.0}}}, "env.reward.distanse"),
+        ({"policy": {"net_arch": [64, -1]}}, "policy.net_arch"),
+        ({"algo_kwargs": {"buffer_size": 10}}, "algo_kwargs.buffer_size"),  # a SAC option in a PPO recipe
+        ({"algo_kwargs": {"n_steps": 0.5}}, "algo_kwargs.n_steps"),
+        ({"seed": EVAL_SEED - 3}, "seed"),  # env seeds seed..seed+15 would cover the held-out seed
+        ({"name": "../x"}, "name"),
+    ],
+)
+def test_bad_recipes_name_file_and_field(change, field):
+    with pytest.raises(ConfigError) as err:
+        parse_train_config(_smoke_data(**change), "recipe.yaml")
+    assert err.value.source == "recipe.yaml" and err.value.field == field
+    assert str(err.value).startswith(f"recipe.yaml: {field}: ")
+
+
+def test_unknown_robot_and_bad_yaml_are_config_errors(tmp_path):
+    p = tmp_path / "r.yaml"
+    p.write_text(yaml.safe_dump(_smoke_data(env={"robot": "no_such_arm"})))
+    with pytest.raises(ConfigError, match="env.robot"):
+        load_train_config(p)
+    p.write_text("name: [unclosed")
+    with pytest.raises(ConfigError, match="<yaml>"):
+        load_train_config(p)
+
+
+def test_smoke_training_writes_a_complete_run_and_eval_cli_reads_it(tmp_path, capsys):
+    from dhlearn.cli import main
+
+    assert main(["train", str(SMOKE), "--out", str(tmp_path), "--no-progress"]) == 0
+    run = tmp_path / "smoke"
+    for name in ("config.yaml", "model.zip", "eval.json", "curve.json", "learning_curve.png"):
+        assert (run / name).is_file() and (run / name).stat().st_size > 0, name
+    assert (run / "config.yaml").read_text() == SMOKE.read_text()
+    assert list((run / "tb").rglob("events.out.tfevents.*"))
+    rep = json.loads((run / "eval.json").read_text())
+    assert rep["n_goals"] == 64 and rep["goal_seed"] == EVAL_SEED and 0.0 <= rep["success_rate"] <= 1.0
+    assert rep["timesteps"] >= 1024
+    curve = json.loads((run / "curve.json").read_text())
+    assert curve[0]["timesteps"] == 0 and curve[-1]["timesteps"] == rep["timesteps"]
+    # a second run of the same name refuses to overwrite without --force
+    capsys.readouterr()
+    assert main(["train", str(SMOKE), "--out", str(tmp_path), "--no-progress"]) == 1
+    assert "force" in capsys.readouterr().err
+    assert main(["eval", str(run), "--goals", "32", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_goals"] == 32 and out["goal_seed"] == EVAL_SEED
+    assert main(["eval", str(tmp_path / "nothing")]) == 1
+
+
+def test_training_is_reproducible_from_the_seed(tmp_path):
+    import torch
+    from stable_baselines3 import PPO
+
+    data = _smoke_data(total_timesteps=512, eval={"goals": 8, "curve_goals": 8, "curve_every_s": 100.0})
+    params = []
+    for k in range(2):
+        cfg = parse_train_config(data, str(SMOKE))
+        run = train(cfg, tmp_path / f"r{k}", progress=False, config_text="x")
+        params.append(PPO.load(run / "model.zip", device="cpu").policy.state_dict())
+    for key in params[0]:
+        torch.testing.assert_close(params[0][key], params[1][key], rtol=0, atol=0)
+
+
+def test_sac_smoke_training(tmp_path):
+    data = _smoke_data(
+        name="sac_smoke", algo="sac", total_timesteps=192,
+        env={"num_envs": 4}, algo_kwargs={"learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
+        eval={"goals": 8, "curve_goals": 8, "curve_every_s": 100.0},
+    )
+    run = train(parse_train_config(data, "sac.yaml"), tmp_path, progress=False, config_text="x")
+    assert (run / "model.zip").is_file() and json.loads((run / "eval.json").read_text())["algo"] == "sac"
+
+
+def test_shipped_policy_reproduces_its_evaluation_report():
+    """The shipped default policy: small, and its eval.json is what evaluating it gives."""
+    from stable_baselines3 import PPO
+
+    from dhlearn.evaluate import evaluate_model
+
+    assert SHIPPED_RUN.is_dir(), "the default policy runs/reach_ppo is missing"
+    model_path = SHIPPED_RUN / "model.zip"
+    assert model_path.stat().st_size < 400_000
+    cfg = load_train_config(SHIPPED_RUN / "config.yaml")
+    rep = json.loads((SHIPPED_RUN / "eval.json").read_text())
+    assert rep["n_goals"] == 1000 and rep["goal_seed"] == EVAL_SEED
+    model = PPO.load(model_path, device="cpu")
+    again = evaluate_model(model, cfg.env.task_kwargs(), n_goals=1000)
+    assert again["success_rate"] == pytest.approx(rep["success_rate"], abs=RATE_TOL)
+    assert again["final_distance_m"]["median"] == pytest.approx(rep["final_distance_m"]["median"], rel=0.05)
