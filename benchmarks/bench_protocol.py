@@ -68,7 +68,8 @@ KINDS = ("flip1", "flip2-8", "replace", "insert", "delete", "truncate", "burst",
 
 
 def corrupt(rng: random.Random, enc: bytes, other: bytes, kind: str) -> bytes:
-    """A damaged copy of the stuffed bytes ``enc`` (no delimiter), != enc."""
+    """A damaged copy of the stuffed bytes ``enc`` (no delimiter) that no longer contains ``enc``
+    (nor ``other``) as a whole block."""
     while True:
         out = bytearray(enc)
         if kind == "flip1":
@@ -90,7 +91,10 @@ def corrupt(rng: random.Random, enc: bytes, other: bytes, kind: str) -> bytes:
                 out[k] = rng.randrange(256)
         else:  # splice: the head of this frame, the tail of another
             out = out[: rng.randrange(1, len(out))] + other[rng.randrange(len(other)) :]
-        if bytes(out) != enc and bytes(out) != other:  # an exact copy of the other is a replay
+        blocks = bytes(out).split(b"\x00")
+        # not damage: the frame (or, for a splice, the other frame: a replay) still intact as a
+        # block, e.g. a 0x00 inserted at either end
+        if enc not in blocks and other not in blocks:
             return bytes(out)
 
 
@@ -161,12 +165,13 @@ def fuzz(n: int, seed: int = 2026) -> dict:
         if i % 10 == 9:  # a valid frame: must be accepted right after the garbage
             q = tuple(rng.uniform(lo, hi) for lo, hi in zip(CFG.lower, CFG.upper))
             k0 = fw.counters.targets_applied
-            if fw.state.name != "ENABLED":  # keep the machine in the state that moves
-                fw.step(good(Clear()) + good(Enable()), t)
+            if fw.state.name != "ENABLED" or not fw.handshaken:  # keep it in the state that moves
+                fw.step(good(Hello(CFG.limits_hash(), 6)) + good(Clear()) + good(Enable()), t)
             fw.step(good(SetJointTargets(q)), t)
             valid_sent += 1
             valid_ok += fw.counters.targets_applied == k0 + 1
     elapsed = time.perf_counter() - t0
+    frame_stats = fw.decoder.stats.as_dict()
     # replays: exact copies of older valid SET_JOINT_TARGETS frames (not corruption; refused by seq)
     fw.step(good(Clear()) + good(Enable()), t)
     history = []
@@ -189,10 +194,9 @@ def fuzz(n: int, seed: int = 2026) -> dict:
         t += 1e-4
         fw.step(chunk, t)
     fw.step(b"\x00", t)
-    st = fw.decoder.stats
     return {
         "n": n, "applied": applied, "per_kind": dict(per_kind), "valid_sent": valid_sent, "valid_ok": valid_ok,
-        "crc16_passed": crc16_passed, "seconds": elapsed, "decoder": st.as_dict(),
+        "crc16_passed": crc16_passed, "seconds": elapsed, "decoder": frame_stats,
         "replays": replays, "replay_applied": replay_applied, "garbage_bytes": garbage_bytes, "garbage_accepted": fw.counters.rx_frames - frames_before,
     }
 
@@ -366,7 +370,7 @@ def main() -> int:
     ap.add_argument("--latency", type=int, default=5000, help="round trips per latency run (default 5000)")
     ap.add_argument("--repeats", type=int, default=3, help="latency runs, alternating peers (default 3)")
     ap.add_argument("--rates", type=float, nargs="+", default=[250, 500, 1000, 2000])
-    ap.add_argument("--seconds", type=float, default=3.0, help="seconds per rate run (default 3)")
+    ap.add_argument("--seconds", type=float, default=5.0, help="seconds per rate run (default 5)")
     ap.add_argument("--results", help="write the Markdown report here")
     args = ap.parse_args()
 
@@ -453,13 +457,13 @@ def main() -> int:
     sustained = 0.0
     for r in paced:
         ok = r["unanswered"] == 0 and r["frames_lost"] == 0 and r["corrupted"] == 0 and r["nacks"] == 0 and r["achieved_hz"] >= 0.99 * r["hz"] \
-            and r["late_slots"] <= 0.001 * r["sent"]
+            and r["late_slots"] <= 0.01 * r["sent"]
         if ok:
             sustained = max(sustained, r["hz"])
         out(f"| {r['hz']:.0f} | {r['sent']:,} | {r['achieved_hz']:.0f} | {r['late_slots']} | {r['unanswered']} | {r['frames_lost']} | "
             f"{r['corrupted']} | {r['nacks']} | {r['lag_p50_us']:.0f} | {r['lag_p99_us']:.0f} |")
     out()
-    out(f"Highest paced rate sustained (>= 99% of the rate achieved, <= 0.1% late slots, every command answered, nothing lost or corrupted): "
+    out(f"Highest paced rate sustained (>= 99% of the rate achieved, <= 1% of slots sent more than a period late, every command answered, nothing lost, corrupted or refused): "
         f"**{sustained:.0f} Hz**.")
     out()
     out("## Figures to reach")

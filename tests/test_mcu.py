@@ -446,7 +446,7 @@ def _corrupt(rng: random.Random, wire: bytes) -> bytes:
             del out[rng.randrange(len(out))]
         else:
             out.insert(rng.randrange(len(out) + 1), rng.randrange(256))
-        if out != enc:
+        if bytes(enc) not in bytes(out).split(b"\x00"):  # a 0x00 inserted at an end is not damage
             return bytes(out)
 
 

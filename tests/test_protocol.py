@@ -248,7 +248,7 @@ def _corrupt(rng: random.Random, wire: bytes) -> bytes:
             i = rng.randrange(len(out))
             for k in range(i, min(len(out), i + rng.randint(2, 12))):
                 out[k] = rng.randrange(256)
-        if bytes(out) != bytes(enc):
+        if bytes(enc) not in bytes(out).split(b"\x00"):  # a 0x00 inserted at an end is not damage
             return bytes(out)
 
 
