@@ -218,6 +218,17 @@ def test_core_forwards_checked_targets_and_refuses_bad_ones(sim_core):
     np.testing.assert_array_equal(fw.target, target_before)
     assert fw.counters.rx_rejected == 0
 
+    # a policy that raises (e.g. PolicyError on a non-finite output): dropped, the loop goes on
+    def boom(q, g):  # type: ignore[no-untyped-def]
+        raise ValueError("policy output 'q_target_next' is not finite")
+
+    core.goal_handler.policy = boom
+    core.submit_goal(check_point_goal(CFG, (0.3, 0.0, -0.1)))
+    advance(0.2)
+    assert "failed" in rejected[-1] and "not finite" in rejected[-1]
+    np.testing.assert_array_equal(fw.target, target_before)
+    assert fw.state == McuState.ENABLED  # the loop kept feeding the watchdog
+
     # a good trajectory, with a value beyond the limit: clamped by the bridge, then tracked
     q_goal = np.array([0.2, -0.6, -0.2, 0.1, -0.8, 7.0])
     core.submit_trajectory(NAMES, [(q_goal, 0.0)])
@@ -283,7 +294,7 @@ def _wait(cond, timeout: float, what: str, procs=()):  # type: ignore[no-untyped
             return v
         for p in procs:
             if p.poll() is not None:
-                pytest.fail(f"{what}: process {p.args[:3]} exited with {p.returncode}")
+                pytest.fail(f"{what}: process {' '.join(map(str, p.args[:5]))} exited with {p.returncode}")
         time.sleep(0.05)
     pytest.fail(f"timed out after {timeout} s waiting for {what}")
 
@@ -329,7 +340,7 @@ def ros_stack(tmp_path_factory):
         sim = start("mcu_sim", dhlearn_exe + ["mcu-sim"], stdout=subprocess.PIPE, text=True)
         pty_path = sim.stdout.readline().strip()
         assert pty_path.startswith("/dev/"), f"mcu-sim printed {pty_path!r} on line 1"
-        start("bridge", dhlearn_exe + ["ros-bridge", "--port", pty_path])
+        start("bridge", dhlearn_exe + ["ros-bridge", "--port", pty_path, "--timeout", "2", "--connect-timeout", "15"])
         rospy.init_node("test_dhlearn_ros", anonymous=True, disable_signals=True)
         yield {"procs": procs, "tmp": tmp, "rospy": rospy}
     finally:
@@ -371,6 +382,13 @@ def test_ros_bridge_end_to_end(ros_stack):
     rospy.Subscriber("/dhlearn_bridge/rejected", String, lambda m: rejected.append(m.data), queue_size=20)
     buf = tf2_ros.Buffer(cache_time=rospy.Duration(30))
     tf2_ros.TransformListener(buf)
+    # robot_state_publisher skips joint states that come faster than its publish_frequency; a
+    # lookup at a skipped stamp would interpolate. Compare FK only at stamps it published.
+    from tf2_msgs.msg import TFMessage
+
+    tf_stamps: set = set()
+    rospy.Subscriber("/tf", TFMessage, lambda m: tf_stamps.update(
+        t.header.stamp for t in m.transforms if t.child_frame_id == "link6"), queue_size=200)
 
     _wait(lambda: states, STARTUP_TIMEOUT, "the first /joint_states from the bridge", procs)
     assert list(states[-1].name) == NAMES
@@ -386,9 +404,11 @@ def test_ros_bridge_end_to_end(ros_stack):
         err_R = float(np.abs(quaternion_to_matrix((r.x, r.y, r.z, r.w)) - T[:3, :3]).max())
         return p_tf, max(err_p, err_R)
 
-    n0 = len(states)  # the tf listener started with the first states: compare a later one
-    _wait(lambda: len(states) > n0 + 20, 5.0, "more joint states", procs)
-    _, err = tf_vs_fk(states[-1])
+    def published(msgs):  # type: ignore[no-untyped-def]
+        return [m for m in msgs if m.header.stamp in tf_stamps]
+
+    _wait(lambda: published(states), 10.0, "a joint state on /tf", procs)
+    _, err = tf_vs_fk(published(states)[-1])
     assert err < TF_FK_TOL, f"tf tool0 vs dhlearn FK at home: {err:.3e}"
 
     enable = rospy.ServiceProxy("/dhlearn_bridge/enable", Trigger)
@@ -428,15 +448,17 @@ def test_ros_bridge_end_to_end(ros_stack):
 
     _wait(at_goal, MOVE_TIMEOUT, "the arm at the goal", procs)
     time.sleep(0.2)
-    final = states[-1]
+    final = published(states)[-1]
     p_tf, err = tf_vs_fk(final)
     assert err < TF_FK_TOL, f"tf tool0 vs dhlearn FK at the goal: {err:.3e}"
     dist = float(np.linalg.norm(p_tf - p_goal))
     assert dist < REACH_TOL, f"tool frame on tf {dist * 1000:.2f} mm from the goal"
     print(f"\nros: tf vs FK {err:.2e} m at the goal; tool frame {dist * 1000:.4f} mm from the goal")
     # tf agrees with FK along the way too (states recorded while moving)
-    mid = states[len(states) // 2]
-    assert tf_vs_fk(mid)[1] < TF_FK_TOL
+    moving = [m for m in published(states) if max(abs(v) for v in m.velocity) > 0.1]
+    assert len(moving) > 10, "no published states while moving"
+    worst = max(tf_vs_fk(m)[1] for m in moving[::5])
+    assert worst < TF_FK_TOL, f"tf tool0 vs dhlearn FK while moving: {worst:.3e}"
 
     # e-stop service: latched, reported on /diagnostics as an error
     from diagnostic_msgs.msg import DiagnosticArray

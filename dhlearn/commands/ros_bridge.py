@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--enable", nargs="?", const="true", default="false", type=_bool, metavar="true|false",
                    help="enable the MCU after the handshake (default: false, wait for the ~enable service)")
     p.add_argument("--connect-timeout", type=float, default=0.0, metavar="S",
-                   help="keep trying to open the port for up to S seconds (a simulator still starting)")
+                   help="keep trying to open the port and handshake for up to S seconds (a simulator or board still starting)")
     p.add_argument("--rate", type=float, metavar="HZ", help="control ticks per second (default: the config's control rate)")
     p.add_argument("--baudrate", type=int, default=1_000_000, help="UART baud rate (ignored by USB CDC, ptys, sockets)")
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for MCU answers (default 1.0)")
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.goal_mode == "policy":
         try:
-            handler = PolicyGoalHandler(load_policy(args.policy))
+            handler = PolicyGoalHandler(load_policy(args.policy, cfg))
         except Exception as e:  # noqa: BLE001 - any loader failure is reported, nothing moves
             return fail(f"cannot load policy {args.policy!r}: {e}", 2)
     else:
@@ -102,7 +102,15 @@ def run(args: argparse.Namespace) -> int:
                 return fail(str(e))
             time.sleep(0.2)
     try:
-        info = client.handshake(cfg)
+        from dhlearn.protocol.client import McuTimeoutError
+
+        while True:  # a simulator or a board still booting may miss the first HELLO
+            try:
+                info = client.handshake(cfg)
+                break
+            except McuTimeoutError:
+                if time.monotonic() >= deadline:
+                    raise
         rospy.init_node(args.node_name, argv=[sys.argv[0], *args.ros_args])
         rospy.loginfo(f"MCU on {args.port}: firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}, "
                       f"{info.n_joints} joints, state stream {info.state_rate_hz} Hz, watchdog {info.watchdog_ms} ms")

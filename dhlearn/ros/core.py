@@ -236,7 +236,13 @@ class BridgeCore:
             while self._schedule and self._schedule[0][0] <= now:
                 self._target = self._schedule.pop(0)[1].q
             if self._goal_active and self._q is not None:
-                t = self.goal_handler.step(self._q)
+                try:
+                    t = self.goal_handler.step(self._q)
+                except Exception as e:  # noqa: BLE001 - a failing policy drops its goal, the arm holds
+                    t = None
+                    self._goal_active = False
+                    self.goal_handler.cancel()
+                    self.reject(f"goal handler {self.goal_handler.name!r} failed: {e}; goal dropped")
                 if t is not None:
                     t = np.asarray(t, dtype=np.float64).reshape(-1)
                     if t.shape != (self.config.n_joints,) or not np.all(np.isfinite(t)):

@@ -21,7 +21,7 @@ import numpy as np
 
 from dhlearn.ros.validate import CartesianGoal, RejectedMessage
 
-__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "PolicyFn", "load_policy", "IK_GOAL_TOL"]
+__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyFn", "load_policy", "IK_GOAL_TOL"]
 
 IK_GOAL_TOL = 1e-4  # m: an IK solution farther than this from the goal position is refused
 IK_ROT_TOL = 1e-3  # rad: same for the orientation of pose goals
@@ -119,6 +119,9 @@ class PolicyGoalHandler:
     def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
         if goal.rotation is not None:
             raise RejectedMessage("the policy goal mode takes position goals (PointStamped); use --goal-mode ik for poses")
+        reset = getattr(self.policy, "reset", None)
+        if reset is not None:
+            reset(np.asarray(q_now, dtype=np.float64))
         self._goal = goal.position.copy()
 
     def step(self, q_now: np.ndarray) -> np.ndarray | None:
@@ -130,12 +133,40 @@ class PolicyGoalHandler:
         self._goal = None
 
 
-def load_policy(spec: str) -> PolicyFn:
+class RuntimePolicy:
+    """An exported policy (``dhlearn.policy.PolicyRuntime``) as a :data:`PolicyFn`.
+
+    The exported graph also takes the targets currently commanded; this wrapper keeps them:
+    :meth:`reset` (called on every new goal) starts from the measured joints, and each call feeds
+    back the previous output.
+    """
+
+    def __init__(self, runtime) -> None:  # type: ignore[no-untyped-def]
+        self.runtime = runtime
+        self._q_target: np.ndarray | None = None
+
+    def reset(self, q_now: np.ndarray) -> None:
+        self._q_target = np.asarray(q_now, dtype=np.float64).copy()
+
+    def __call__(self, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if self._q_target is None:
+            self.reset(q)
+        out = self.runtime.step(q, self._q_target, goal).q_target_next
+        self._q_target = np.asarray(out, dtype=np.float64)
+        return self._q_target
+
+
+def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-def]
     """Load a policy for :class:`PolicyGoalHandler`.
 
-    ``spec`` is either ``module:factory`` (a Python callable; ``factory()`` returns a
-    :data:`PolicyFn`, or is one if it takes two arguments), or a file exported by the project's
-    policy export, loaded with ``dhlearn.policy.load_policy(path)`` when that module exists.
+    Args:
+        spec: ``module:factory`` (a Python callable; ``factory()`` returns a :data:`PolicyFn`,
+            or is one if it takes two arguments), or an exported ``policy.onnx`` (with its
+            ``policy.json``), run by ``dhlearn.policy.PolicyRuntime``.
+        config: the bridge's :class:`~dhlearn.config.RobotConfig`; an exported policy must have
+            been trained on the same joints and limits (``limits_hash``).
+    Raises:
+        RuntimeError / ValueError: the policy cannot be loaded or belongs to another robot.
     """
     if ":" in spec and not spec.endswith((".onnx", ".json")):
         mod_name, _, attr = spec.partition(":")
@@ -148,12 +179,19 @@ def load_policy(spec: str) -> PolicyFn:
             n_params = 2
         return obj if n_params == 2 else obj()
     try:
-        policy_mod = importlib.import_module("dhlearn.policy")
-        loader = getattr(policy_mod, "load_policy")
-    except (ImportError, AttributeError):
+        from dhlearn.policy import PolicyRuntime
+    except ImportError:
         raise RuntimeError(
-            f"cannot load policy {spec!r}: this checkout has no dhlearn.policy.load_policy (the export / "
-            "deploy runtime); pass --policy module:factory for a Python policy, or use --goal-mode ik"
+            f"cannot load policy {spec!r}: this checkout has no dhlearn.policy runtime; pass --policy "
+            "module:factory for a Python policy, or use --goal-mode ik"
         ) from None
-    return loader(spec)
-
+    rt = PolicyRuntime(spec)
+    if config is not None:
+        meta = rt.meta
+        if meta.n_joints != config.n_joints or int(meta.limits_hash) != int(config.limits_hash()):
+            raise ValueError(
+                f"policy {spec!r} was exported for robot {meta.name!r} ({meta.n_joints} joints, limits hash "
+                f"0x{int(meta.limits_hash):08x}), the bridge drives {config.name!r} ({config.n_joints} joints, "
+                f"0x{config.limits_hash():08x})"
+            )
+    return RuntimePolicy(rt)
