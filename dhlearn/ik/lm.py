@@ -112,8 +112,12 @@ def _errors(T: Tensor, goal: Tensor, is_pose: bool) -> tuple[Tensor, Optional[Te
     return dp, dw
 
 
-def _step(J: Tensor, dp: Tensor, dw: Optional[Tensor], rot_weight: float, lam_scale: float, lam_min: float) -> Tensor:
-    """Damped least-squares step (P, n) from J (P, 6, n) and the errors (P, 3)."""
+def _step(
+    J: Tensor, dp: Tensor, dw: Optional[Tensor], rot_weight: float, lam_scale: float, lam_min: float,
+    lam: Optional[Tensor] = None,
+) -> Tensor:
+    """Damped least-squares step (P, n) from J (P, 6, n) (rotation rows scaled in place) and
+    the errors (P, 3); damping ``lam_scale |e_w|^2 + lam_min``, or ``lam`` (P,) if given."""
     if dw is None:
         Jw, e = J[:, :3], dp
     else:
@@ -121,11 +125,47 @@ def _step(J: Tensor, dp: Tensor, dw: Optional[Tensor], rot_weight: float, lam_sc
             J[:, 3:] *= rot_weight
             dw = dw * rot_weight
         Jw, e = J, torch.cat((dp, dw), -1)
-    lam = torch.addcmul(torch.full_like(e[:, 0], lam_min), (e * e).sum(-1), torch.full_like(e[:, 0], lam_scale))
+    if lam is None:
+        lam = torch.addcmul(torch.full_like(e[:, 0], lam_min), (e * e).sum(-1), torch.full_like(e[:, 0], lam_scale))
     A = Jw @ Jw.transpose(-1, -2)
     A.diagonal(dim1=-2, dim2=-1).add_(lam.unsqueeze(-1))
     y = torch.linalg.solve_ex(A, e.unsqueeze(-1), check_errors=False)[0]
     return (Jw.transpose(-1, -2) @ y).squeeze(-1)
+
+
+def _measure(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float):
+    """FK, Jacobian and errors at q (P, n): ``(J, dp, dw, pe, re, E)``."""
+    T, J = robot.fk_and_jacobian(q)
+    dp, dw = _errors(T, goal, is_pose)
+    pe = torch.linalg.vector_norm(dp, dim=-1)
+    re = torch.linalg.vector_norm(dw, dim=-1) if dw is not None else torch.zeros_like(pe)
+    return J, dp, dw, pe, re, pe * pe + (rw * re) ** 2
+
+
+def _refine(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float, lo: Tensor, hi: Tensor,
+            pos_tol: float, rot_tol: float, iters: int, lambda_min: float):
+    """Monotone projected LM from in-limit q (P, n): steps are clamped into the limits and kept
+    only if they lower the error (else the damping grows), so the error never rises.
+    Returns ``(q (P, n), pe (P,), re (P,), converged (P,))``; q is within the limits."""
+    J, dp, dw, pe, re, E = _measure(robot, q, goal, is_pose, rw)
+    lam = torch.full_like(E, 1e-2)
+    for _ in range(iters):
+        done = (pe <= pos_tol) & (re <= rot_tol)
+        if bool(done.all()):
+            break
+        # fixed damping lam * (trace / m) scales with the arm; no |e|^2 term: monotone by test
+        qn = (q + _step(J.clone(), dp, dw, rw, 0.0, 0.0, lam)).clamp(lo, hi)
+        Jn, dpn, dwn, pen, ren, En = _measure(robot, qn, goal, is_pose, rw)
+        acc = (En < E) & ~done
+        a1 = acc.unsqueeze(-1)
+        q = torch.where(a1, qn, q)
+        J = torch.where(a1.unsqueeze(-1), Jn, J)
+        dp = torch.where(a1, dpn, dp)
+        dw = torch.where(a1, dwn, dw) if dw is not None else None
+        pe, re, E = torch.where(acc, pen, pe), torch.where(acc, ren, re), torch.where(acc, En, E)
+        lam = torch.where(acc, (lam / 3.0).clamp_min(lambda_min), (lam * 4.0).clamp_max(1e6))
+    conv = (pe <= pos_tol) & (re <= rot_tol)
+    return q, pe, re, conv
 
 
 def solve_lm(
@@ -144,7 +184,7 @@ def solve_lm(
     lambda_scale: float = 0.01,
     lambda_min: Optional[float] = None,
     early_reseed: bool = True,
-    refine_iters: int = 10,
+    refine_iters: int = 30,
     polish: bool = True,
     seed: Optional[int] = 0,
     generator: Optional[torch.Generator] = None,
@@ -169,7 +209,8 @@ def solve_lm(
             floor defaults to 1e-9 (float64) or 1e-6 (float32): small enough that seeds near a
             singularity still converge, large enough to keep the 6x6 systems well posed.
         early_reseed: re-seed seeds that near an out-of-limit solution before they converge.
-        refine_iters: clamped iterations for targets no seed solved.
+        refine_iters: monotone clamped LM iterations for targets no seed solved (from their best
+            in-limit point): the closest in-limit configuration for unreachable targets.
         polish: one extra step on the solutions (errors drop from the tolerance to rounding).
         seed: seed of the random initial configurations (deterministic results); None draws
             from torch's global generator. Ignored when ``generator`` is given.
@@ -229,6 +270,8 @@ def solve_lm(
     seeds_used += initial_seeds
     it = torch.zeros(gi.numel(), dtype=torch.long, device=device)
     g_slot = goal[gi]
+    s_E = torch.full((gi.numel(),), math.inf, dtype=cdt, device=device)  # each seed's best in-limit point
+    s_q = q.clone()
     margin = 0.1  # rad outside the limits that marks a seed as headed out of limits
     near_E = 1e-4  # squared weighted error below which a seed has chosen its branch
 
@@ -248,6 +291,10 @@ def solve_lm(
         over = (qw - hi).amax(-1)  # > 0: outside the limits by that much (rad)
         inl = over <= 0
         iters_used += torch.bincount(gi, minlength=G)
+        key = torch.where(inl, E, math.inf)
+        better = key < s_E
+        s_E = torch.where(better, key, s_E)
+        s_q = torch.where(better.unsqueeze(-1), qw, s_q)
         it += 1
 
         ok = conv & inl
@@ -271,25 +318,27 @@ def solve_lm(
             pe_sol[gw] = pe[win]
             re_sol[gw] = re[win]
         if bool(end.any()):
-            # remember the best end of each target: in-limit ends, and any end (fallback)
+            # remember, per target, the best in-limit point of its ended seeds, and the best
+            # end point of any seed (the fallback when no seed was ever inside the limits)
             ends = end.nonzero().squeeze(-1)
             g_e = gi[ends]
-            for E_store, q_store, mask in ((best_E, best_q, inl[ends]), (any_E, any_q, None)):
-                sel = ends if mask is None else ends[mask]
-                gs = g_e if mask is None else g_e[mask]
+            for E_store, q_store, E_src, q_src in ((best_E, best_q, s_E, s_q), (any_E, any_q, E, qw)):
+                Es = E_src[ends]
+                fin = torch.isfinite(Es)
+                sel, gs, Es = ends[fin], g_e[fin], Es[fin]
                 if sel.numel() == 0:
                     continue
                 cand = torch.full((G,), math.inf, dtype=cdt, device=device)
-                cand.scatter_reduce_(0, gs, E[sel], reduce="amin", include_self=True)
+                cand.scatter_reduce_(0, gs, Es, reduce="amin", include_self=True)
                 better = cand < E_store
                 if bool(better.any()):
                     # slot holding the minimum (first one on ties)
-                    hit = E[sel] == cand[gs]
+                    hit = Es == cand[gs]
                     pick = torch.full((G,), -1, dtype=torch.long, device=device)
                     pick.scatter_reduce_(0, gs[hit], sel[hit], reduce="amin", include_self=False)
                     gb = better.nonzero().squeeze(-1)
                     E_store[gb] = cand[gb]
-                    q_store[gb] = qw[pick[gb]]
+                    q_store[gb] = q_src[pick[gb]]
 
         step = _step(J, dp, dw, rw, lambda_scale, lambda_min)
         q = q + step
@@ -314,10 +363,12 @@ def solve_lm(
                 if give.numel():
                     q[give] = random_q(give.numel())
                     it[give] = 0
+                    s_E[give] = math.inf
                     seeds_used.index_add_(0, g_r[allowed], torch.ones_like(g_r[allowed]))
                 alive[idx[~allowed]] = False
         if not bool(alive.all()):
             gi, q, it, g_slot = gi[alive], q[alive], it[alive], g_slot[alive]
+            s_E, s_q = s_E[alive], s_q[alive]
 
         # tail: few slots left -> give unsolved targets parallel seeds
         if 0 < gi.numel() < tail_pool:
@@ -331,6 +382,8 @@ def solve_lm(
                 gi = torch.cat((gi, add_g))
                 q = torch.cat((q, random_q(add_g.numel())))
                 it = torch.cat((it, torch.zeros_like(add_g)))
+                s_E = torch.cat((s_E, torch.full((add_g.numel(),), math.inf, dtype=cdt, device=device)))
+                s_q = torch.cat((s_q, q[-add_g.numel():]))
                 g_slot = torch.cat((g_slot, goal[add_g]))
 
     # ---- polish: one more Gauss-Newton step takes a solution at the tolerance (1e-5) to
@@ -354,29 +407,9 @@ def solve_lm(
     if fail.numel():
         use_any = ~torch.isfinite(best_E[fail])
         qf = torch.where(use_any.unsqueeze(-1), any_q[fail].clamp(lo, hi), best_q[fail])
-        gf = goal[fail]
-        q_f, pe_f, re_f = qf.clone(), pe_sol[fail], re_sol[fail]
-        E_f = torch.full_like(pe_f, math.inf)
-        done_f = torch.zeros_like(use_any)
-        for k in range(refine_iters + 1):
-            T, J = robot.fk_and_jacobian(qf)
-            dp, dw = _errors(T, gf, is_pose)
-            pe = torch.linalg.vector_norm(dp, dim=-1)
-            re = torch.linalg.vector_norm(dw, dim=-1) if dw is not None else torch.zeros_like(pe)
-            E = pe * pe + (rw * re) ** 2
-            conv = pe <= pos_tol
-            if dw is not None:
-                conv &= re <= rot_tol
-            take = ~done_f & ((E < E_f) | conv)
-            q_f = torch.where(take.unsqueeze(-1), qf, q_f)
-            pe_f, re_f = torch.where(take, pe, pe_f), torch.where(take, re, re_f)
-            E_f = torch.where(take, E, E_f)
-            done_f |= conv
-            if k == refine_iters or bool(done_f.all()):
-                break
-            qf = (qf + _step(J, dp, dw, rw, lambda_scale, lambda_min)).clamp(lo, hi)
-        q_sol[fail], pe_sol[fail], re_sol[fail] = q_f, pe_f, re_f
-        solved[fail] = done_f
+        q_sol[fail], pe_sol[fail], re_sol[fail], solved[fail] = _refine(
+            robot, qf, goal[fail], is_pose, rw, lo, hi, pos_tol, rot_tol, refine_iters, lambda_min
+        )
 
     return IKResult(
         q=q_sol.to(out_dtype).reshape(batch + (n,)),
