@@ -128,7 +128,7 @@ def _segment(xyz: tuple[float, float, float]) -> tuple[_Origin, float]:
     return _Origin(tuple(float(x) for x in v / 2), (0.0, pitch, yaw)), length  # type: ignore[arg-type]
 
 
-def _link_xml(name: str, next_xyz: tuple[float, float, float] | None) -> str:
+def _link_xml(name: str, next_xyz: tuple[float, float, float] | None, inertial: bool = True) -> str:
     lines = [f"  <link name={quoteattr(name)}>"]
     motor = f'<geometry><cylinder radius="{_fmt(_MOTOR_RADIUS)}" length="{_fmt(_MOTOR_LENGTH)}"/></geometry>'
     lines.append(f"    <visual>{_Origin((0, 0, 0), (0, 0, 0)).xml()}{motor}<material name=\"motor\"><color rgba=\"0.2 0.2 0.2 1\"/></material></visual>")
@@ -138,6 +138,9 @@ def _link_xml(name: str, next_xyz: tuple[float, float, float] | None) -> str:
         geom = f'<geometry><cylinder radius="{_fmt(_LINK_RADIUS)}" length="{_fmt(length)}"/></geometry>'
         lines.append(f"    <visual>{seg_origin.xml()}{geom}<material name=\"link\"><color rgba=\"0.8 0.5 0.1 1\"/></material></visual>")
         lines.append(f"    <collision>{seg_origin.xml()}{geom}</collision>")
+    if not inertial:
+        lines.append("  </link>")
+        return "\n".join(lines)
     m = _MOTOR_MASS + _LINEAR_DENSITY * length
     r = _LINK_RADIUS
     ixx = m * (3 * r * r + length * length) / 12.0
@@ -166,7 +169,9 @@ def robot_to_urdf(config: RobotConfig) -> str:
         f"<robot name={quoteattr(config.name)}>",
     ]
     for name, nxt in zip(names, next_xyz):
-        out.append(_link_xml(name, nxt))
+        # the base is bolted down: no inertia (KDL, under robot_state_publisher, rejects a root
+        # link with one)
+        out.append(_link_xml(name, nxt, inertial=name != BASE_LINK))
     for i, (j, o) in enumerate(zip(config.joints, origins)):
         out.append(f"  <joint name={quoteattr(j.name)} type=\"revolute\">")
         out.append(f"    <parent link={quoteattr(names[i])}/>")

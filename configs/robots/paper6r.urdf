@@ -4,7 +4,6 @@
   <link name="base_link">
     <visual><origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/><geometry><cylinder radius="0.04" length="0.08"/></geometry><material name="motor"><color rgba="0.2 0.2 0.2 1"/></material></visual>
     <collision><origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/><geometry><cylinder radius="0.04" length="0.08"/></geometry></collision>
-    <inertial><origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/><mass value="0.4"/><inertia ixx="9e-05" ixy="0.0" ixz="0.0" iyy="9e-05" iyz="0.0" izz="0.00017999999999999998"/></inertial>
   </link>
   <link name="link1">
     <visual><origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/><geometry><cylinder radius="0.04" length="0.08"/></geometry><material name="motor"><color rgba="0.2 0.2 0.2 1"/></material></visual>
