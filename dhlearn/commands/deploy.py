@@ -1,0 +1,65 @@
+"""``dhlearn deploy <policy.onnx> --port PATH --goal X Y Z``: the closed loop on the MCU."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+NAME = "deploy"
+HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch)"
+DESCRIPTION = """\
+Run an exported policy (dhlearn export) in closed loop on the microcontroller: each control
+period read JOINT_STATE, run the ONNX graph (observation with FK, policy, scaling and limit
+clipping inside) and send SET_JOINT_TARGETS. The policy's limits hash is checked in the
+handshake before the arm is enabled. Stops on success (tool within --tol-mm for --hold periods),
+on --timeout, Ctrl-C or link loss (the MCU's watchdog then holds the arm), and prints the final
+tool error in mm.
+
+exit codes: 0 reached, 1 timeout, 2 refused (mismatch, bad goal, latched fault), 3 link lost,
+4 MCU fault or e-stop, 130 interrupted.
+
+example:
+  dhlearn mcu-sim &                      # prints /dev/pts/N
+  dhlearn deploy runs/reach_ppo/policy.onnx --port /dev/pts/N --goal 0.30 0.10 -0.20
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("policy", help="policy.onnx (its policy.json must be beside it)")
+    p.add_argument("--port", required=True, help="MCU port: device, pty path or pyserial URL (socket://host:port)")
+    p.add_argument("--goal", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                   help="goal of the tool point in the base frame (m)")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="give up after S seconds (default 10)")
+    p.add_argument("--tol-mm", type=float, default=5.0, help="success radius (mm, default 5)")
+    p.add_argument("--hold", type=int, default=3, metavar="N", help="periods within the radius to stop (default 3)")
+    p.add_argument("--link-timeout", type=float, default=0.3, metavar="S",
+                   help="no answer within S seconds = link lost (default 0.3)")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+
+    from dhlearn.deploy import EXIT_CODES, DeployError, deploy
+
+    def _term(signum, frame):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: disable, then exit
+
+    signal.signal(signal.SIGTERM, _term)
+    try:
+        res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
+                     hold_periods=args.hold, link_timeout_s=args.link_timeout,
+                     echo=None if args.quiet else print)
+    except DeployError as e:
+        print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
+        return EXIT_CODES["refused"]
+    if args.json:
+        import json
+        from pathlib import Path
+
+        Path(args.json).write_text(json.dumps(res.to_dict()) + "\n")
+    stream = sys.stdout if res.ok else sys.stderr
+    print(res.summary(), file=stream)
+    print(f"final tool error: {res.error_m * 1e3:.2f} mm", file=stream)
+    return res.exit_code

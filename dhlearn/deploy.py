@@ -1,0 +1,373 @@
+"""The closed loop on the microcontroller: an exported policy driving the arm over the protocol.
+
+Torch-free: NumPy, ONNX Runtime (:class:`dhlearn.policy.runtime.PolicyRuntime`) and the protocol
+client (:class:`dhlearn.protocol.client.McuClient`). Everything the host computes per period is
+the exported graph, which holds the env's own observation code (FK inside); nothing here
+rebuilds an observation.
+
+Before anything moves:
+
+1. ``policy.json`` is read and the goal checked (3 finite numbers, within the arm's reach);
+2. HELLO with the policy's limits hash and joint count (the metadata serves as the handshake's
+   config, so no robot YAML is needed): a mismatch raises :class:`DeployError` and the MCU
+   itself refuses ENABLE; the INFO's hash is compared with the metadata once more, and the
+   watchdog must be longer than a control period;
+3. a latched fault or e-stop is not cleared here: the operator clears it (``dhlearn mcu clear``).
+
+Then ENABLE, and one period per control step (``1 / control.rate_hz``, 50 ms for paper6r)::
+
+    state  = GET_STATE                     -> q (rad, measured)
+    out    = graph(q, q_target, goal)       -> q_target_next, tool point of q
+    stop?  |goal - p| < tol for hold_periods periods in a row -> success
+    SET_JOINT_TARGETS(q_target_next)        (the MCU's echo confirms it was accepted)
+
+The env's step holds each target for exactly one period before it samples ``q``; so that the
+deployed trajectory is the env's (the tests compare them to 1e-4 rad), a state sample taken
+while the joints are still moving and less than one period plus one servo tick after the MCU
+accepted the target (measured on the MCU's clock, ``t_us``) is taken again once that time has
+passed (``settle``). Such waits happen only on saturated moves and cost at most about 2 ms.
+
+It stops safely on
+
+- success: DISABLE (the MCU holds the arm where it is);
+- timeout or Ctrl-C: DISABLE;
+- link loss (no answer within ``link_timeout_s``, or the port fails): nothing more can be sent;
+  the MCU's watchdog (``watchdog_ms`` of INFO) holds the arm and latches a fault;
+- a fault or e-stop reported by the MCU: it already holds the arm.
+
+:func:`deploy` returns a :class:`DeployResult` in every one of these cases (it raises only
+:class:`DeployError`, before enabling); ``dhlearn deploy`` maps outcomes to exit codes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from dhlearn.policy.metadata import PolicyError
+from dhlearn.policy.runtime import PolicyRuntime
+from dhlearn.protocol.client import (
+    HandshakeError,
+    McuClient,
+    McuError,
+    McuLinkError,
+    McuNackError,
+    McuTimeoutError,
+)
+from dhlearn.protocol.messages import ErrorCode, JointState, McuState, StatusFlags
+
+__all__ = ["deploy", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
+
+DEFAULT_TOL_M = 0.005  # m: success radius of the tool point
+DEFAULT_HOLD_PERIODS = 3  # consecutive periods within the radius
+DEFAULT_TIMEOUT_S = 10.0  # s: give up on the goal after this
+DEFAULT_LINK_TIMEOUT_S = 0.3  # s: no answer within this = link lost
+OUTCOMES = ("success", "timeout", "interrupted", "link_lost", "fault", "refused")
+EXIT_CODES = {"success": 0, "timeout": 1, "refused": 2, "link_lost": 3, "fault": 4, "interrupted": 130}
+
+
+class DeployError(RuntimeError):
+    """Deployment refused before the arm was enabled (nothing moved)."""
+
+
+@dataclass
+class DeployResult:
+    """What happened. Arrays: K targets sent, K + 1 states sampled (the first before any target).
+
+    Attributes:
+        outcome: one of :data:`OUTCOMES`; ``message`` says it in words.
+        goal: (3,) m.
+        q: (K + 1, n) measured joint positions at each period (rad).
+        tool: (K + 1, 3) tool point of each ``q`` (m), from the graph.
+        t: (K + 1,) host time of each sample, from the first (s).
+        targets: (K, n) joint targets sent (rad).
+        latency_s: (K,) one step: state received -> observation -> ONNX -> frame written (s).
+        settle_waits: samples retaken because the MCU had not held the target for a period.
+        overruns: periods that started late by more than a period (schedule reset).
+    """
+
+    outcome: str
+    message: str
+    goal: np.ndarray
+    q: np.ndarray
+    tool: np.ndarray
+    t: np.ndarray
+    targets: np.ndarray
+    latency_s: np.ndarray
+    settle_waits: int = 0
+    overruns: int = 0
+    wall_s: float = 0.0
+    mcu: dict[str, Any] = field(default_factory=dict)
+    link: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome == "success"
+
+    @property
+    def steps(self) -> int:
+        """Targets sent (K)."""
+        return int(self.targets.shape[0])
+
+    @property
+    def final_q(self) -> np.ndarray | None:
+        """(n,) the last measured joint positions (rad), None if no state was read."""
+        return self.q[-1] if len(self.q) else None
+
+    @property
+    def error_m(self) -> float:
+        """Distance of the last measured tool point from the goal (m); NaN if none."""
+        return float(np.linalg.norm(self.goal - self.tool[-1])) if len(self.tool) else math.nan
+
+    @property
+    def rate_hz(self) -> float:
+        """Mean control rate achieved over the run (Hz)."""
+        return (len(self.t) - 1) / (self.t[-1] - self.t[0]) if len(self.t) > 1 and self.t[-1] > self.t[0] else math.nan
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.outcome]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: scalars, the MCU's INFO, link counters and the trajectories as lists."""
+        return {
+            "outcome": self.outcome, "message": self.message, "exit_code": self.exit_code,
+            "goal_m": self.goal.tolist(), "error_m": self.error_m, "steps": self.steps, "wall_s": self.wall_s,
+            "rate_hz": self.rate_hz, "settle_waits": self.settle_waits, "overruns": self.overruns,
+            "latency_s": self.latency_s.tolist(), "q": self.q.tolist(), "tool_m": self.tool.tolist(),
+            "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu": self.mcu, "link": self.link,
+        }
+
+    def summary(self) -> str:
+        lat = self.latency_s
+        s = (f"{self.outcome}: {self.message}\n"
+             f"final tool error {self.error_m * 1e3:.2f} mm after {self.steps} steps in {self.wall_s:.2f} s "
+             f"({self.rate_hz:.1f} Hz)")
+        if lat.size:
+            s += (f"\nstep latency (state in -> frame out) p50 {np.median(lat) * 1e3:.3f} ms, "
+                  f"p99 {np.quantile(lat, 0.99) * 1e3:.3f} ms; settle waits {self.settle_waits}, overruns {self.overruns}")
+        return s
+
+
+def _check_goal(goal: Any, reach: float) -> np.ndarray:
+    g = np.asarray(goal, dtype=np.float64).reshape(-1)
+    if g.shape != (3,) or not np.all(np.isfinite(g)):
+        raise DeployError(f"the goal must be 3 finite numbers (x y z, m), got {goal!r}")
+    r = float(np.linalg.norm(g))
+    if r > reach:
+        raise DeployError(f"goal {g.tolist()} m is {r:.3f} m from the base, beyond the arm's reach ({reach:.3f} m)")
+    return g
+
+
+def _fault_text(st: JointState, watchdog_ms: int) -> str:
+    if st.state == McuState.ESTOP:
+        return "the MCU is in e-stop (latched); it holds the arm"
+    return (f"the MCU's watchdog tripped (no command for {watchdog_ms} ms); it holds the arm")
+
+
+def deploy(
+    policy: str | Path | PolicyRuntime,
+    port: str | McuClient,
+    goal: Any,
+    *,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    tol_m: float = DEFAULT_TOL_M,
+    hold_periods: int = DEFAULT_HOLD_PERIODS,
+    rate_hz: float | None = None,
+    link_timeout_s: float = DEFAULT_LINK_TIMEOUT_S,
+    settle: bool = True,
+    stop_on_success: bool = True,
+    echo: Callable[[str], None] | None = None,
+) -> DeployResult:
+    """Drive the arm to ``goal`` with an exported policy. See the module docstring.
+
+    Args:
+        policy: ``policy.onnx`` path or a loaded :class:`PolicyRuntime`.
+        port: device / pty path / pyserial URL, or an open :class:`McuClient` (not closed here).
+        goal: (3,) goal of the tool point in the base frame (m).
+        timeout_s: give up (outcome ``"timeout"``) after this long (s).
+        tol_m: success radius (m); ``hold_periods``: consecutive periods within it.
+        rate_hz: control rate (default: the policy's ``control.rate_hz``; others are for
+            benchmarks: the policy was trained at its own rate).
+        link_timeout_s: an answer later than this means the link is lost (s).
+        settle: retake early samples of a still-moving arm (env-exact periods, see above).
+        stop_on_success: False runs until ``timeout_s`` (benchmarks).
+        echo: progress lines (e.g. ``print``); None: silent.
+
+    Returns:
+        :class:`DeployResult`. Raises :class:`DeployError` (nothing enabled) on a bad goal, a
+        policy/MCU mismatch, a latched fault, or a port that cannot be opened.
+    """
+    t_wall = time.perf_counter()
+    try:
+        rt = policy if isinstance(policy, PolicyRuntime) else PolicyRuntime(policy)
+    except PolicyError as e:
+        raise DeployError(str(e)) from e
+    meta = rt.meta
+    g = _check_goal(goal, meta.reach)
+    if not (tol_m > 0 and hold_periods >= 1 and timeout_s > 0 and link_timeout_s > 0):
+        raise DeployError("tol_m, timeout_s and link_timeout_s must be > 0 and hold_periods >= 1")
+    rate = float(rate_hz) if rate_hz is not None else meta.rate_hz
+    if not (math.isfinite(rate) and rate > 0):
+        raise DeployError(f"rate_hz must be > 0, got {rate_hz!r}")
+    dt = 1.0 / rate
+
+    own = not isinstance(port, McuClient)
+    if own:
+        try:
+            client = McuClient(str(port), timeout=link_timeout_s)
+        except McuLinkError as e:
+            raise DeployError(str(e)) from e
+    else:
+        client = port
+    port_name = client.port_url
+    try:
+        return _run(rt, client, g, dt, timeout_s, tol_m, hold_periods, link_timeout_s, settle, stop_on_success,
+                    echo, t_wall, port_name)
+    finally:
+        if own:
+            client.close()  # sends DISABLE if still enabled here; harmless on a dead link
+
+
+def _handshake(rt: PolicyRuntime, client: McuClient, dt: float, link_timeout_s: float) -> Any:
+    meta = rt.meta
+    try:
+        info = client.handshake(meta, timeout=max(link_timeout_s, 0.5))
+    except HandshakeError as e:
+        raise DeployError(f"handshake refused: {e}; the policy was exported for {meta.name} "
+                          f"(limits hash 0x{meta.limits_hash():08x}, {meta.source})") from e
+    except McuError as e:
+        raise DeployError(f"no MCU answering on {client.port_url!r}: {e}") from e
+    if info.limits_hash != meta.limits_hash():  # handshake() checked it; say so explicitly here too
+        raise DeployError(f"MCU limits hash 0x{info.limits_hash:08x} != policy's 0x{meta.limits_hash():08x}")
+    if info.watchdog_ms <= dt * 1000:
+        raise DeployError(f"the MCU's watchdog ({info.watchdog_ms} ms) is not longer than a control period "
+                          f"({dt * 1000:.0f} ms): the loop could not keep it fed")
+    return info
+
+
+def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, timeout_s: float, tol_m: float,
+         hold_periods: int, link_timeout_s: float, settle: bool, stop_on_success: bool,
+         echo: Callable[[str], None] | None, t_wall: float, port_name: str) -> DeployResult:
+    info = _handshake(rt, client, dt, link_timeout_s)
+    mcu = {"fw_version": info.fw_version, "limits_hash": f"0x{info.limits_hash:08x}", "servo_rate_hz": info.servo_rate_hz,
+           "state_rate_hz": info.state_rate_hz, "watchdog_ms": info.watchdog_ms}
+    try:
+        st = client.get_state(timeout=link_timeout_s)
+    except McuError as e:
+        raise DeployError(f"no JOINT_STATE from {port_name!r}: {e}") from e
+    if st.state in (McuState.FAULT, McuState.ESTOP):
+        raise DeployError(f"{_fault_text(st, info.watchdog_ms)}; check the arm, then clear it "
+                          f"(dhlearn mcu clear --port {port_name}) and deploy again")
+    try:
+        client.enable(timeout=link_timeout_s)
+    except McuError as e:
+        raise DeployError(f"the MCU refused ENABLE: {e}") from e
+
+    n = rt.n
+    need_us = int(round(dt * 1e6)) + int(math.ceil(1e6 / max(info.servo_rate_hz, 1)))  # one period + one servo tick
+    qs: list[np.ndarray] = []
+    ps: list[np.ndarray] = []
+    ts: list[float] = []
+    sent: list[np.ndarray] = []
+    lat: list[float] = []
+    waits = overruns = 0
+    within = 0
+    q_target: np.ndarray | None = None
+    t_accept_us: int | None = None  # MCU time at which the last target was accepted
+    outcome, message = "timeout", ""
+    t0 = time.monotonic()
+    t_next = t0
+    last_echo = t0
+
+    def finish(disable: bool) -> None:
+        if disable:
+            try:
+                client.disable(timeout=link_timeout_s)
+            except McuError:
+                pass  # the watchdog holds the arm if DISABLE did not get through
+
+    try:
+        while True:
+            now = time.monotonic()
+            if t_next > now:
+                time.sleep(t_next - now)
+            st = client.get_state(timeout=link_timeout_s)
+            if settle and t_accept_us is not None and st.status & StatusFlags.MOVING:
+                elapsed = (st.t_us - t_accept_us) & 0xFFFFFFFF
+                if elapsed < need_us:
+                    time.sleep((need_us - elapsed) * 1e-6)
+                    st = client.get_state(timeout=link_timeout_s)
+                    waits += 1
+            t_in = time.perf_counter()
+            if st.state != McuState.ENABLED:
+                if st.state in (McuState.FAULT, McuState.ESTOP):
+                    outcome, message = "fault", f"{_fault_text(st, info.watchdog_ms)}; clear it with dhlearn mcu clear --port {port_name}"
+                else:
+                    outcome, message = "fault", "the MCU left ENABLED (disabled by another client?); it holds the arm"
+                break
+            q = st.q
+            if q_target is None:
+                q_target = q.astype(np.float32).astype(np.float64)  # the env starts with q_target = q
+            out = rt.step(q, q_target, goal)
+            d = float(np.linalg.norm(goal - out.tool_position))
+            qs.append(q)
+            ps.append(out.tool_position)
+            ts.append(time.monotonic() - t0)
+            within = within + 1 if d < tol_m else 0
+            if stop_on_success and within >= hold_periods:
+                outcome = "success"
+                message = f"tool within {tol_m * 1e3:g} mm of the goal for {hold_periods} periods; arm disabled (holding)"
+                finish(True)
+                break
+            if ts[-1] >= timeout_s:
+                outcome = "timeout" if stop_on_success else "success"
+                message = (f"goal not reached within {timeout_s:g} s; arm disabled (holding)" if stop_on_success
+                           else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
+                finish(True)
+                break
+            seq = client.set_joint_targets(out.q_target_next)
+            lat.append(time.perf_counter() - t_in)
+            reply = client.wait_state(seq, timeout=link_timeout_s)
+            t_accept_us = reply.t_us
+            q_target = out.q_target_next
+            sent.append(q_target)
+            if echo is not None and ts[-1] - (last_echo - t0) >= 0.5:
+                last_echo = time.monotonic()
+                echo(f"t {ts[-1]:5.2f} s  step {len(sent):4d}  tool error {d * 1e3:8.2f} mm")
+            t_next += dt
+            now = time.monotonic()
+            if t_next < now - dt:  # more than a period late: restart the schedule, do not burst
+                overruns += 1
+                t_next = now
+    except KeyboardInterrupt:
+        outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
+        finish(True)
+    except McuNackError as e:
+        if e.code in (ErrorCode.FAULT_LATCHED, ErrorCode.ESTOPPED):
+            outcome = "fault"
+            message = f"{e}: the MCU holds the arm; clear it with dhlearn mcu clear --port {port_name}"
+        else:
+            outcome, message = "refused", f"{e}; arm disabled (holding)"
+            finish(True)
+    except (McuTimeoutError, McuLinkError) as e:
+        outcome = "link_lost"
+        message = (f"link lost after {len(sent)} steps: {e}. The MCU's watchdog ({info.watchdog_ms} ms without a "
+                   f"command) holds the arm and latches a fault; restore the link, check the arm, then "
+                   f"dhlearn mcu clear --port {port_name}")
+    except PolicyError as e:
+        outcome, message = "refused", f"policy step refused: {e}; arm disabled (holding)"
+        finish(True)
+    stats = client.stats.as_dict() if client.is_open else {}
+    return DeployResult(
+        outcome=outcome, message=message, goal=goal,
+        q=np.asarray(qs, dtype=np.float64).reshape(-1, n), tool=np.asarray(ps, dtype=np.float64).reshape(-1, 3),
+        t=np.asarray(ts, dtype=np.float64), targets=np.asarray(sent, dtype=np.float64).reshape(-1, n),
+        latency_s=np.asarray(lat, dtype=np.float64), settle_waits=waits, overruns=overruns,
+        wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats,
+    )
