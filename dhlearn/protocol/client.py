@@ -414,9 +414,10 @@ class McuClient:
         self._send(GetState())
         return self.read_state(timeout)
 
-    def poll(self) -> int:
-        """Read and handle whatever has arrived, without blocking; returns frames handled."""
-        return self._pump(0.0)
+    def poll(self, timeout: float = 0.0) -> int:
+        """Read and handle whatever has arrived; if nothing has, wait up to ``timeout`` s for
+        bytes. Returns the number of frames handled (updates :attr:`latest_state`, :attr:`nacks`)."""
+        return self._pump(timeout)
 
     # ------------------------------------------------------------------ internals
     def _write(self, data: bytes) -> None:
