@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="goal of the tool point in the base frame (m)")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="give up after S seconds (default 10)")
     p.add_argument("--tol-mm", type=float, default=5.0, help="success radius (mm, default 5)")
-    p.add_argument("--hold", type=int, default=3, metavar="N", help="periods within the radius to stop (default 3)")
+    p.add_argument("--hold", type=int, default=1, metavar="N",
+                   help="consecutive periods within the radius to stop (default 1: the env's success)")
     p.add_argument("--link-timeout", type=float, default=0.3, metavar="S",
                    help="no answer within S seconds = link lost (default 0.3)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")

@@ -1,0 +1,242 @@
+"""Closed-loop deployment end to end: ``dhlearn mcu-sim`` on a real pty in its own process, and
+``dhlearn deploy`` in another, with torch poisoned there (``sys.modules['torch'] = None``).
+
+The reference for the trajectory is the env (``envs.reach.ReachEnv`` stepped with SB3's
+``predict`` on the env's own observation), not the exported graph. Budget: about 35 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dhlearn.deploy import DeployError, deploy
+from dhlearn.policy.export import export_policy
+from dhlearn.protocol.client import McuClient
+from dhlearn.protocol.messages import FaultFlags, McuState
+from policy_helpers import SHIPPED_RUNS, make_resolved_rate_run
+
+SHIPPED = SHIPPED_RUNS / "reach_ppo"
+TOL_REACH = 0.005  # m: the issue's figure
+TOL_PARITY = 1e-4  # rad: deployed joint trajectory vs the env rollout of the same policy and goal
+HOLD_TOL = 1e-6  # rad: a holding arm does not move between two reads (float32 on the wire)
+
+DEPLOY = r"""
+import sys
+sys.modules["torch"] = None  # the deploy host runs without torch
+from dhlearn.cli import main
+rc = main(sys.argv[1:])
+assert sys.modules["torch"] is None
+sys.exit(rc)
+"""
+
+
+class Sim:
+    """``dhlearn mcu-sim`` as a subprocess on a new pty."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.port = self.proc.stdout.readline().strip()  # type: ignore[union-attr]
+        assert self.port.startswith("/dev/"), self.proc.stderr.read()  # type: ignore[union-attr]
+
+    def state(self):
+        with McuClient(self.port, timeout=1.0) as c:
+            return c.get_state()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def sim():
+    sims: list[Sim] = []
+
+    def start(*args: str) -> Sim:
+        s = Sim(*args)
+        sims.append(s)
+        return s
+
+    yield start
+    for s in sims:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def resolved_rate(tmp_path_factory):
+    run = make_resolved_rate_run(tmp_path_factory.mktemp("rr") / "resolved_rate")
+    return run, export_policy(run, run / "export", check_states=100)[0]
+
+
+@pytest.fixture(scope="module")
+def slow_policy(tmp_path_factory):
+    """Resolved rate at gain 0.1: approaches slowly, so a run lasts long enough to interrupt."""
+    run = make_resolved_rate_run(tmp_path_factory.mktemp("slow") / "slow", gain=0.1)
+    return run, export_policy(run, run / "export", check_states=100)[0]
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory):
+    if not (SHIPPED / "model.zip").exists():
+        pytest.skip(f"no shipped policy at {SHIPPED}")
+    return SHIPPED, export_policy(SHIPPED, tmp_path_factory.mktemp("shipped"), check_states=100)[0]
+
+
+def _goal(seed: int) -> np.ndarray:
+    """A reachable goal: the tool point of a random in-limit configuration (as the env draws)."""
+    from envs.task import ReachTask
+
+    u = torch.from_numpy(np.random.default_rng(seed).random((1, 6)))
+    return ReachTask().goals_from_uniform(u)[0].double().numpy()
+
+
+def _env_rollout(run: Path, goal: np.ndarray, steps: int) -> np.ndarray:
+    """Joint positions of the env over ``steps`` steps of the run's deterministic policy: (steps + 1, n)."""
+    from stable_baselines3 import PPO
+
+    from envs.reach import ReachEnv
+
+    model = PPO.load(run / "model.zip", device="cpu")
+    env = ReachEnv(terminate_on_success=False)
+    obs, _ = env.reset(options={"goal": goal})
+    qs = [env._q[0].double().numpy()]
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(model.predict(obs, deterministic=True)[0])
+        qs.append(info["q"])
+    return np.asarray(qs)
+
+
+def _deploy_proc(onnx_path: Path, port: str, goal, out_json: Path, *extra: str) -> subprocess.Popen:
+    args = ["deploy", str(onnx_path), "--port", port, "--goal", *[repr(float(v)) for v in goal],
+            "--json", str(out_json), *extra]
+    return subprocess.Popen([sys.executable, "-c", DEPLOY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_progress(proc: subprocess.Popen, lines: int = 1) -> None:
+    """Block until deploy printed ``lines`` progress lines (one per 0.5 s of the loop)."""
+    for _ in range(lines):
+        line = proc.stdout.readline()  # type: ignore[union-attr]
+        assert line.startswith("t "), (line, proc.stderr.read() if proc.poll() is not None else "")  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("which", ["shipped", "resolved_rate"])
+def test_deploy_reaches_goal_and_matches_env(which, request, sim, tmp_path):
+    run, onnx_path = request.getfixturevalue(which)
+    goal = _goal(7)
+    s = sim()
+    proc = _deploy_proc(onnx_path, s.port, goal, tmp_path / "r.json", "--timeout", "8")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out + err
+    assert "final tool error:" in out
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["outcome"] == "success" and res["error_m"] < TOL_REACH
+    q = np.asarray(res["q"])
+    ref = _env_rollout(run, goal, res["steps"])
+    assert q.shape == ref.shape and res["steps"] >= 5
+    assert np.max(np.abs(q - ref)) < TOL_PARITY  # the whole trajectory, the final state included
+    # the env agrees that the goal is reached at that step
+    from dhlearn.robot import load_robot
+
+    p_env = load_robot().fk(torch.as_tensor(ref[-1]))[:3, 3].numpy()
+    assert np.linalg.norm(p_env - goal) < TOL_REACH
+    # the arm stays where deploy left it: disabled, holding
+    st1 = s.state()
+    time.sleep(0.1)
+    st2 = s.state()
+    assert st1.state == McuState.DISABLED
+    assert np.max(np.abs(st1.q - q[-1])) < HOLD_TOL and np.max(np.abs(st2.q - st1.q)) < HOLD_TOL
+
+
+def test_link_loss_watchdog_holds_and_deploy_exits_clearly(slow_policy, sim, tmp_path):
+    _, onnx_path = slow_policy
+    s = sim()
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    _wait_progress(proc)
+    s.proc.send_signal(signal.SIGSTOP)  # the MCU's link goes silent mid-run
+    try:
+        out, err = proc.communicate(timeout=20)
+    finally:
+        s.proc.send_signal(signal.SIGCONT)
+    assert proc.returncode == 3, out + err
+    assert "link lost" in err and "watchdog" in err
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["outcome"] == "link_lost" and res["steps"] >= 5
+    st1 = s.state()
+    time.sleep(0.15)
+    st2 = s.state()
+    assert st1.state == McuState.FAULT and st1.faults & FaultFlags.WATCHDOG
+    assert np.max(np.abs(st2.q - st1.q)) < HOLD_TOL  # holding
+    # it holds the last target it accepted (reached within its period), not home nor the goal
+    last = np.asarray(res["targets"][-1])
+    assert np.max(np.abs(st1.q - last)) < HOLD_TOL
+    assert np.max(np.abs(last - np.asarray(res["q"][0]))) > 0.01
+
+
+def test_sim_killed_mid_run(slow_policy, sim, tmp_path):
+    _, onnx_path = slow_policy
+    s = sim()
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    _wait_progress(proc)
+    s.proc.kill()
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 3, out + err
+    assert "link lost" in err
+
+
+def test_ctrl_c_disables_and_holds(slow_policy, sim, tmp_path):
+    _, onnx_path = slow_policy
+    s = sim()
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    _wait_progress(proc)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, out + err
+    assert "interrupted" in err
+    st1 = s.state()
+    time.sleep(0.1)
+    st2 = s.state()
+    assert st1.state == McuState.DISABLED and not st1.faults
+    assert np.max(np.abs(st2.q - st1.q)) < HOLD_TOL
+
+
+def test_limits_mismatch_refused_before_enable(resolved_rate, sim, tmp_path, root):
+    _, onnx_path = resolved_rate
+    text = (root / "configs/robots/paper6r.yaml").read_text()
+    assert "upper: 2.0943951, velocity: 2.0" in text
+    other = tmp_path / "paper6r_other.yaml"
+    other.write_text(text.replace("upper: 2.0943951, velocity: 2.0", "upper: 2.0, velocity: 2.0"))
+    s = sim("--robot", str(other))
+    proc = _deploy_proc(onnx_path, s.port, _goal(7), tmp_path / "r.json")
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2, out + err
+    assert "limits hash" in err and "refused" in err
+    st = s.state()
+    assert st.state == McuState.DISABLED  # never enabled, never moved
+    from dhlearn.config import load_robot_config
+
+    np.testing.assert_allclose(st.q, load_robot_config().home, atol=1e-6)
+
+
+def test_bad_goal_and_port_refused_before_connecting(resolved_rate, tmp_path):
+    _, onnx_path = resolved_rate
+    with pytest.raises(DeployError, match="beyond the arm's reach"):
+        deploy(onnx_path, "/nonexistent/port", [2.0, 0.0, 0.0])
+    with pytest.raises(DeployError, match="3 finite numbers"):
+        deploy(onnx_path, "/nonexistent/port", [0.1, float("nan"), 0.0])
+    with pytest.raises(DeployError, match="cannot open"):
+        deploy(onnx_path, str(tmp_path / "no_such_pty"), [0.3, 0.1, -0.2])
+    with pytest.raises(DeployError, match="no such policy file"):
+        deploy(tmp_path / "missing.onnx", "/nonexistent/port", [0.3, 0.1, -0.2])
