@@ -277,7 +277,8 @@ class McuClient:
         """Check that the MCU runs this protocol version and the same robot limits.
 
         Args:
-            config: the :class:`dhlearn.config.RobotConfig` this host will command.
+            config: what this host will command: a :class:`dhlearn.config.RobotConfig`, or any
+                object with ``limits_hash() -> int`` and ``n_joints`` (e.g. a policy's metadata).
 
         Returns the MCU's :class:`Info`. Raises :class:`ProtocolVersionError`,
         :class:`LimitsMismatchError` (joint count or ``limits_hash()`` differ) or
@@ -285,7 +286,8 @@ class McuClient:
         :class:`NotHandshakenError`, and the MCU itself refuses ENABLE.
         """
         self.info, self.config, self._n = None, None, None
-        want_hash = config.limits_hash()
+        want_hash = int(config.limits_hash())
+        what = f"config {getattr(config, 'name', '?')!r} ({getattr(config, 'source', '?')})"
         info = self.hello(want_hash, config.n_joints, timeout)
         if info.protocol_version != PROTOCOL_VERSION:
             raise ProtocolVersionError(
@@ -293,12 +295,12 @@ class McuClient:
             )
         if info.n_joints != config.n_joints:
             raise LimitsMismatchError(
-                f"MCU has {info.n_joints} joints, config {config.name!r} ({config.source}) has {config.n_joints}"
+                f"MCU has {info.n_joints} joints, {what} has {config.n_joints}"
             )
         if info.limits_hash != want_hash:
             raise LimitsMismatchError(
-                f"MCU limits hash 0x{info.limits_hash:08x} != 0x{want_hash:08x} of config {config.name!r} "
-                f"({config.source}): the firmware was built for other joint limits or velocities"
+                f"MCU limits hash 0x{info.limits_hash:08x} != 0x{want_hash:08x} of {what}: "
+                "the firmware was built for other joint limits or velocities"
             )
         if not info.hello_ok:
             raise HandshakeError("MCU refused the HELLO (hello_ok = 0)")
