@@ -181,35 +181,34 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     hi = [float(v) for v in robot.upper.tolist()]
 
     def fit(x: Tensor, j: int) -> tuple[Tensor, Tensor]:
-        x = x - off[j] if off[j] else x
-        k = torch.floor((x - lo[j]) * (1.0 / _TWO_PI))
+        """Angle -> (its representative in [lower - tol, lower - tol + 2 pi), outside-limit mask);
+        rounding-level excursions are clamped, out-of-limit branches keep their angle."""
+        if off[j]:
+            x = x - off[j]
+        k = torch.floor(x * (1.0 / _TWO_PI) - (lo[j] - _LIMIT_TOL) / _TWO_PI)
         xw = torch.addcmul(x, k, torch.full_like(x, -_TWO_PI))
-        # a hair below lower wraps to the far end: keep it at lower instead
-        back = (xw > hi[j] + _LIMIT_TOL) & (xw - _TWO_PI >= lo[j] - _LIMIT_TOL)
-        xw = torch.where(back, xw - _TWO_PI, xw)
-        ok = xw <= hi[j] + _LIMIT_TOL
-        # rounding-level excursions are clamped; out-of-limit branches keep their angle (same pose)
-        return torch.where(ok, xw.clamp(lo[j], hi[j]), xw), ok
+        out_of = xw > hi[j] + _LIMIT_TOL
+        return torch.where(out_of, xw, xw.clamp(lo[j], hi[j])), out_of
 
-    angles = (th1, th2, th3, th4, th5, th6)
-    flips = (None, None, None, math.pi, None, math.pi)  # wrist branch 1: add pi; theta5: negate
     B = th2.shape[0]
     out = torch.empty((B, 2, 2, 2, 6), dtype=dtype, device=device)
-    inside = torch.ones((B, 2, 2, 2), dtype=torch.bool, device=device)
-    for j, x in enumerate(angles):
-        branches = [x] if j < 3 else [x, x + flips[j] if flips[j] else -x]
-        for w, xb in enumerate(branches):
-            xw, ok = fit(xb, j)
-            if j == 0:
-                xw, ok = xw[:, :, None, None], ok[:, :, None, None]
-            elif j < 3:
-                xw, ok = xw.unsqueeze(-1), ok.unsqueeze(-1)
-            if j < 3:
-                out[..., j] = xw
-                inside &= ok
-            else:
-                out[..., w, j] = xw
-                inside[..., w] &= ok
+    x1, b1 = fit(th1, 0)  # (B, 2)
+    x2, b2 = fit(th2, 1)  # (B, 2, 2)
+    x3, b3 = fit(th3, 2)  # (B, 1, 2)
+    out[..., 0] = x1[:, :, None, None]
+    out[..., 1] = x2.unsqueeze(-1)
+    out[..., 2] = x3.unsqueeze(-1)
+    bad_arm = b1.unsqueeze(-1) | b2 | b3  # (B, 2, 2)
+    bad = []
+    for w, (a4, a5, a6) in enumerate(((th4, th5, th6), (th4 + math.pi, -th5, th6 + math.pi))):
+        x4, b4 = fit(a4, 3)
+        x5, b5 = fit(a5, 4)
+        x6, b6 = fit(a6, 5)
+        out[..., w, 3] = x4
+        out[..., w, 4] = x5
+        out[..., w, 5] = x6
+        bad.append(b4 | b5 | b6 | bad_arm)
+    inside = ~torch.stack(bad, -1)  # (B, 2, 2, 2)
     q = out.reshape(-1, N_BRANCHES, 6)
     inside = inside.reshape(-1, N_BRANCHES)
     reach = reach_s & reach_e

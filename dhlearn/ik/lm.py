@@ -39,7 +39,10 @@ DEFAULT_ROT_TOL = 1e-5  # rad
 _TWO_PI = 2.0 * math.pi
 _LAMBDA_MIN_F64 = 1e-9  # damping floor (m^2) in float64
 _LAMBDA_MIN_F32 = 1e-6  # and in float32, whose rounding is 1e-7 relative
-_ROTATION_TOL = 1e-4  # how far |R^T R - I| may be from 0 for a target to count as a pose
+_DUD_MARGIN = 0.1  # rad outside the limits that marks a seed close to a solution as a dud
+_NEAR_E = 1e-4  # m^2: squared weighted error below which a seed has chosen its solution branch
+_ROTATION_TOL = 1e-4
+_TRACE: Optional[list] = None  # diagnostics: set to a list to record the pool size of each iteration  # how far |R^T R - I| may be from 0 for a target to count as a pose
 
 
 def check_target(target: Tensor, pose_only: bool = False) -> bool:
@@ -65,7 +68,7 @@ def check_target(target: Tensor, pose_only: bool = False) -> bool:
         R = target[..., :3, :3]
         eye = torch.eye(3, dtype=target.dtype, device=target.device)
         ortho = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
-        det = torch.linalg.det(R)
+        det = (torch.linalg.cross(R[..., :, 0], R[..., :, 1], dim=-1) * R[..., :, 2]).sum(-1)
         bottom = target[..., 3, :] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=target.dtype, device=target.device)
         bad = (ortho > _ROTATION_TOL) | (det < 0) | (bottom.abs().amax(-1) > _ROTATION_TOL)
         if bool(bad.any()):
@@ -272,10 +275,12 @@ def solve_lm(
     g_slot = goal[gi]
     s_E = torch.full((gi.numel(),), math.inf, dtype=cdt, device=device)  # each seed's best in-limit point
     s_q = q.clone()
-    margin = 0.1  # rad outside the limits that marks a seed as headed out of limits
-    near_E = 1e-4  # squared weighted error below which a seed has chosen its branch
+    margin = _DUD_MARGIN  # rad outside the limits that marks a seed as headed out of limits
+    near_E = _NEAR_E  # squared weighted error below which a seed has chosen its branch
 
     while gi.numel() > 0:
+        if _TRACE is not None:
+            _TRACE.append(gi.numel())
         T, J = robot.fk_and_jacobian(q)
         dp, dw = _errors(T, g_slot, is_pose)
         pe = torch.linalg.vector_norm(dp, dim=-1)
