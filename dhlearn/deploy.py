@@ -90,6 +90,8 @@ class DeployResult:
         t: (K + 1,) host time of each sample, from the first (s).
         targets: (K, n) joint targets sent (rad).
         latency_s: (K,) one step: state received -> observation -> ONNX -> frame written (s).
+        cycle_s: (K,) the host's whole period: GET_STATE sent -> state received -> ... -> frame
+            written (s), settle waits included.
         settle_waits: samples retaken because the MCU had not held the target for a period.
         overruns: periods that started late by more than a period (schedule reset).
     """
@@ -102,6 +104,7 @@ class DeployResult:
     t: np.ndarray
     targets: np.ndarray
     latency_s: np.ndarray
+    cycle_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     settle_waits: int = 0
     overruns: int = 0
     wall_s: float = 0.0
@@ -142,7 +145,7 @@ class DeployResult:
             "outcome": self.outcome, "message": self.message, "exit_code": self.exit_code,
             "goal_m": self.goal.tolist(), "error_m": self.error_m, "steps": self.steps, "wall_s": self.wall_s,
             "rate_hz": self.rate_hz, "settle_waits": self.settle_waits, "overruns": self.overruns,
-            "latency_s": self.latency_s.tolist(), "q": self.q.tolist(), "tool_m": self.tool.tolist(),
+            "latency_s": self.latency_s.tolist(), "cycle_s": self.cycle_s.tolist(), "q": self.q.tolist(), "tool_m": self.tool.tolist(),
             "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu": self.mcu, "link": self.link,
         }
 
@@ -279,6 +282,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     ts: list[float] = []
     sent: list[np.ndarray] = []
     lat: list[float] = []
+    cyc: list[float] = []
     waits = overruns = 0
     within = 0
     q_target: np.ndarray | None = None
@@ -300,6 +304,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             now = time.monotonic()
             if t_next > now:
                 time.sleep(t_next - now)
+            t_req = time.perf_counter()
             st = client.get_state(timeout=link_timeout_s)
             if settle and t_accept_us is not None and st.status & StatusFlags.MOVING:
                 elapsed = (st.t_us - t_accept_us) & 0xFFFFFFFF
@@ -335,7 +340,9 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                 finish(True)
                 break
             seq = client.set_joint_targets(out.q_target_next)
-            lat.append(time.perf_counter() - t_in)
+            t_out = time.perf_counter()
+            lat.append(t_out - t_in)
+            cyc.append(t_out - t_req)
             reply = client.wait_state(seq, timeout=link_timeout_s)
             t_accept_us = reply.t_us
             q_target = out.q_target_next
@@ -371,6 +378,6 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome=outcome, message=message, goal=goal,
         q=np.asarray(qs, dtype=np.float64).reshape(-1, n), tool=np.asarray(ps, dtype=np.float64).reshape(-1, 3),
         t=np.asarray(ts, dtype=np.float64), targets=np.asarray(sent, dtype=np.float64).reshape(-1, n),
-        latency_s=np.asarray(lat, dtype=np.float64), settle_waits=waits, overruns=overruns,
+        latency_s=np.asarray(lat, dtype=np.float64), cycle_s=np.asarray(cyc, dtype=np.float64), settle_waits=waits, overruns=overruns,
         wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats,
     )

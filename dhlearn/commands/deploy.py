@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--link-timeout", type=float, default=0.3, metavar="S",
                    help="no answer within S seconds = link lost (default 0.3)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run the loop under SCHED_FIFO priority 20 (needs root or CAP_SYS_NICE): steadier periods on a busy host")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -48,6 +50,14 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: disable, then exit
 
     signal.signal(signal.SIGTERM, _term)
+    if args.realtime:
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        except (PermissionError, AttributeError, OSError) as e:
+            print(f"dhlearn deploy: cannot switch to SCHED_FIFO ({e}); run as root or drop --realtime", file=sys.stderr)
+            return EXIT_CODES["refused"]
     try:
         res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
                      hold_periods=args.hold, link_timeout_s=args.link_timeout,
