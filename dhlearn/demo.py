@@ -1,7 +1,21 @@
 """The main job (`dhlearn demo`): the whole chain on the embedded defaults, step by step.
 
-Each step is a function taking a :class:`DemoConfig` and returning rows for the summary, so
-later steps (IK, export, simulated microcontroller, deploy) slot in without touching others.
+Steps, in order (each a function of a :class:`DemoConfig` returning rows for the summary):
+
+1. ``fk-check``: dhlearn's FK against pytorch-kinematics on the generated URDF;
+2. ``poses-png``: the arm in four poses;
+3. ``ik-query``: a tool pose (FK of ``DemoConfig.ik_q``) solved in closed form (8 branches) and by
+   Levenberg-Marquardt (``robot.ik``); its position becomes the reach goal;
+4. ``export``: the shipped policy (``runs/reach_ppo``) to ``<out>/policy/policy.onnx`` + json;
+5. ``deploy``: the simulated microcontroller (``dhlearn mcu-sim``) started as a subprocess on a
+   pty, and the exported policy driving the arm to the goal over the protocol
+   (:func:`dhlearn.deploy.deploy`);
+6. ``reach-png``: the arm at the start and the end of the reach, the tool's path, the goal, and
+   the distance over time.
+
+Steps share results through ``DemoConfig.context``; a step whose input is missing (no shipped
+policy, IK step not run, no export) fails with a message that says what to run, and the steps
+after it report their own missing inputs: nothing is faked.
 """
 
 from __future__ import annotations
@@ -10,12 +24,24 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
-__all__ = ["DemoConfig", "run_demo", "STEPS"]
+__all__ = ["DemoConfig", "run_demo", "STEPS", "DemoStepError", "SHIPPED_RUN", "DEMO_IK_Q"]
 
 # FK agreement demanded of pytorch-kinematics (which parses the URDF in float32)
 PK_TOL = {"float64": 1e-7, "float32": 1e-5}
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED_RUN = REPO / "runs" / "reach_ppo"  # the shipped policy (dhlearn train configs/train/reach_ppo.yaml)
+# the IK query's configuration (rad); the tool pose there is the IK target and its position the reach goal
+DEMO_IK_Q = (0.6, -0.9, -0.6, 0.4, -0.7, 0.3)
+IK_POS_TOL = 1e-6  # m: a solution counts as exact below this (both solvers reach ~1e-12 here)
+IK_ROT_TOL = 1e-6  # rad
+REACH_TOL = 0.005  # m: the deployed reach must end within this of the goal
+SIM_START_TIMEOUT = 20.0  # s: for mcu-sim to print its pty path
+
+
+class DemoStepError(RuntimeError):
+    """A step could not run: a missing input or a failed check; the message says what to do."""
 
 
 @dataclass
@@ -25,6 +51,10 @@ class DemoConfig:
     n_check: int = 10_000
     seed: int = 0
     steps: list[str] = field(default_factory=list)  # empty: all
+    run: Path = SHIPPED_RUN  # the training run exported and deployed
+    ik_q: tuple[float, ...] = DEMO_IK_Q
+    deploy_timeout: float = 10.0  # s
+    context: dict[str, Any] = field(default_factory=dict)  # results passed between steps
 
 
 @dataclass
@@ -101,9 +131,181 @@ def step_poses_png(cfg: DemoConfig) -> StepResult:
     return StepResult("poses-png", True, rows, [path])
 
 
+def step_ik_query(cfg: DemoConfig) -> StepResult:
+    """IK query: closed form (8 branches) and Levenberg-Marquardt for one tool pose; sets the reach goal."""
+    import torch
+
+    from dhlearn.kinematics import pose_error
+    from dhlearn.robot import load_robot
+
+    robot = load_robot(cfg.robot)
+    q_ref = torch.tensor(cfg.ik_q, dtype=torch.float64)
+    if q_ref.shape != (robot.n_joints,) or not bool(robot.within_limits(q_ref)):
+        raise DemoStepError(f"ik_q {list(cfg.ik_q)} is not an in-limit configuration of {robot.name}")
+    T = robot.fk(q_ref)
+    rows = [("target pose", "FK of q = [" + ", ".join(f"{math.degrees(v):.0f}" for v in cfg.ik_q) + "] deg: p = ["
+             + ", ".join(f"{v:.4f}" for v in T[:3, 3].tolist()) + "] m")]
+    ok = True
+    methods = ["analytic", "lm"]
+    for method in methods:
+        t = time.perf_counter()
+        try:
+            res = robot.ik(T, method=method)
+        except (ValueError, NotImplementedError) as e:  # e.g. an arm without the paper's structure
+            if method == "analytic":
+                rows.append(("closed form", f"not available for this arm ({e})"))
+                continue
+            raise
+        wall = time.perf_counter() - t
+        dp, dw = pose_error(robot.fk(res.q), T)
+        pe, re = float(dp.norm()), float(dw.norm())
+        good = bool(res.converged) and pe < IK_POS_TOL and re < IK_ROT_TOL and bool(robot.within_limits(res.q))
+        ok &= good
+        rows.append((f"IK {method}", f"q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in res.q.tolist())
+                     + f"] deg, error {pe:.1e} m / {re:.1e} rad, {wall * 1e3:.1f} ms {'OK' if good else 'FAIL'}"))
+    try:
+        from dhlearn.ik import analytic_ik
+
+        sols = analytic_ik(robot, T)
+        rows.append(("closed-form branches", f"{int(sols.reachable.sum())} reachable, {int(sols.within_limits.sum())} within the limits"))
+    except (ImportError, ValueError):
+        pass
+    cfg.context["goal"] = T[:3, 3].numpy().copy()
+    cfg.context["ik_q"] = q_ref.numpy().copy()
+    rows.append(("reach goal (next steps)", "[" + ", ".join(f"{v:.4f}" for v in cfg.context["goal"].tolist()) + "] m"))
+    return StepResult("ik-query", ok, rows)
+
+
+def step_export(cfg: DemoConfig) -> StepResult:
+    """Export the shipped policy to ONNX (observation, scaling, clipping inside) + metadata."""
+    import json
+
+    run = Path(cfg.run)
+    if not (run / "model.zip").exists():
+        raise DemoStepError(f"no shipped policy at {run}/model.zip: train it with "
+                            "`dhlearn train configs/train/reach_ppo.yaml` (about 10 min)")
+    from dhlearn.policy.export import export_policy
+
+    onnx_path, meta_path = export_policy(run, cfg.out / "policy")
+    meta = json.loads(meta_path.read_text())
+    cfg.context["policy"] = onnx_path
+    d = meta["check"]["max_abs_diff"]
+    rows = [
+        ("run", f"{meta['run']['name']}: {meta['run']['algo']}, {meta['run']['timesteps']:,} steps, held-out success "
+                + (f"{meta['run']['eval_success_rate']:.1%}" if meta["run"]["eval_success_rate"] is not None else "n/a")),
+        ("graph", f"opset {meta['onnx']['opset']}, inputs {meta['inputs'][0]['name']}/{meta['inputs'][1]['name']}/"
+                  f"{meta['inputs'][2]['name']} -> {meta['outputs'][0]['name']}, {onnx_path.stat().st_size / 1024:.0f} KiB"),
+        (f"ONNX Runtime vs torch, {meta['check']['states']} states", f"max {d['q_target_next']:.1e} rad"),
+        ("robot", f"{meta['robot']['name']}, limits hash {meta['robot']['limits_hash_hex']}, {meta['control']['rate_hz']:g} Hz"),
+    ]
+    return StepResult("export", d["q_target_next"] < 1e-5, rows, [onnx_path, meta_path])
+
+
+def _start_sim(robot: str):
+    """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
+    import select
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--robot", robot, "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    r, _, _ = select.select([proc.stdout], [], [], SIM_START_TIMEOUT)
+    line = proc.stdout.readline().strip() if r else ""  # type: ignore[union-attr]
+    if not line:
+        proc.kill()
+        err = proc.stderr.read() if proc.stderr else ""  # type: ignore[union-attr]
+        raise DemoStepError(f"dhlearn mcu-sim did not start within {SIM_START_TIMEOUT:g} s: {err.strip()[-300:]}")
+    return proc, line
+
+
+def step_deploy(cfg: DemoConfig) -> StepResult:
+    """Simulated microcontroller on a pty (subprocess) and the exported policy reaching the goal over the protocol."""
+    import numpy as np
+
+    from dhlearn.deploy import deploy
+
+    if "goal" not in cfg.context:
+        raise DemoStepError("no reach goal: the ik-query step did not run or failed")
+    if "policy" not in cfg.context:
+        raise DemoStepError("no exported policy: the export step did not run or failed")
+    goal = cfg.context["goal"]
+    proc, port = _start_sim(cfg.robot)
+    try:
+        res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except Exception:
+            proc.kill()
+    cfg.context["deploy"] = res
+    lat = res.latency_s
+    rows = [
+        ("microcontroller", f"mcu-sim on {port}: firmware {res.mcu.get('fw_version')}, limits hash "
+                            f"{res.mcu.get('limits_hash')} (matches the policy), watchdog {res.mcu.get('watchdog_ms')} ms"),
+        ("outcome", res.message),
+        ("final tool error", f"{res.error_m * 1e3:.2f} mm (goal within {REACH_TOL * 1e3:g} mm)"),
+        ("steps", f"{res.steps} in {res.t[-1] if len(res.t) else 0:.2f} s at {res.rate_hz:.1f} Hz"),
+    ]
+    if lat.size:
+        rows.append(("step latency (state in -> frame out)",
+                     f"p50 {np.median(lat) * 1e3:.2f} ms, p99 {np.quantile(lat, 0.99) * 1e3:.2f} ms"))
+    rows.append(("link", f"{res.link.get('frames_tx', 0)} frames out, {res.link.get('frames_rx', 0)} in, "
+                         f"{res.link.get('frames_lost', 0)} lost, {res.link.get('corrupted', 0)} corrupted"))
+    return StepResult("deploy", res.ok and res.error_m < REACH_TOL, rows)
+
+
+def step_reach_png(cfg: DemoConfig) -> StepResult:
+    """PNGs of the deployed reach: the arm at start and end with the tool's path, and the distance over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from dhlearn.robot import load_robot
+    from dhlearn.viz import plot_poses
+
+    res = cfg.context.get("deploy")
+    if res is None or len(res.q) == 0:
+        raise DemoStepError("no deployed reach to draw: the deploy step did not run or failed")
+    robot = load_robot(cfg.robot)
+    qs = torch.as_tensor(np.stack([res.q[0], res.q[-1]]))
+    T, frames = robot.fk(qs, all_frames=True)
+    goal, path = res.goal, res.tool
+
+    def extra(ax) -> None:  # type: ignore[no-untyped-def]
+        ax.plot(path[:, 0], path[:, 1], path[:, 2], "-", color="C3", lw=1.5, label="tool path (measured)")
+        ax.scatter(*goal, color="k", marker="*", s=120, label="goal")
+
+    reach = float(sum(abs(j.a) + abs(j.d) for j in robot.config.joints)) * 1.05
+    p1 = plot_poses(frames.numpy(), T.numpy(), ["start (home)", f"end, {res.error_m * 1e3:.1f} mm from the goal"],
+                    cfg.out / "reach_path.png", f"{robot.name}: deployed reach over the protocol ({res.steps} steps)",
+                    reach, extra=extra)
+    d = np.linalg.norm(path - goal, axis=1)
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    ax.semilogy(res.t, np.maximum(d, 1e-6) * 1e3, "-o", ms=2)
+    ax.axhline(REACH_TOL * 1e3, color="C2", ls="--", label=f"{REACH_TOL * 1e3:g} mm")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("tool distance to goal (mm)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    ax.set_title("deployed reach: distance to the goal")
+    fig.tight_layout()
+    p2 = cfg.out / "reach_distance.png"
+    fig.savefig(p2)
+    plt.close(fig)
+    return StepResult("reach-png", True, [("path", f"{len(path)} tool points, from {d[0] * 1e3:.0f} mm to {d[-1] * 1e3:.2f} mm")], [p1, p2])
+
+
 STEPS: dict[str, Callable[[DemoConfig], StepResult]] = {
     "fk-check": step_fk_check,
     "poses-png": step_poses_png,
+    "ik-query": step_ik_query,
+    "export": step_export,
+    "deploy": step_deploy,
+    "reach-png": step_reach_png,
 }
 
 
@@ -117,7 +319,10 @@ def run_demo(cfg: DemoConfig, echo: Callable[[str], None] = print) -> bool:
     for n in names:
         echo(f"[{len(results) + 1}/{len(names)}] {n}: {STEPS[n].__doc__.strip().splitlines()[0]}")
         t = time.perf_counter()
-        r = STEPS[n](cfg)
+        try:
+            r = STEPS[n](cfg)
+        except DemoStepError as e:
+            r = StepResult(n, False, [("error", str(e))])
         r.rows.append(("step time", f"{time.perf_counter() - t:.1f} s"))
         results.append(r)
     width = max(len(k) for r in results for k, _ in r.rows)

@@ -330,7 +330,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             within = within + 1 if d < tol_m else 0
             if stop_on_success and within >= hold_periods:
                 outcome = "success"
-                message = f"tool within {tol_m * 1e3:g} mm of the goal for {hold_periods} periods; arm disabled (holding)"
+                message = (f"tool within {tol_m * 1e3:g} mm of the goal"
+                           + (f" for {hold_periods} periods" if hold_periods > 1 else "") + "; arm disabled (holding)")
                 finish(True)
                 break
             if ts[-1] >= timeout_s:

@@ -240,3 +240,31 @@ def test_bad_goal_and_port_refused_before_connecting(resolved_rate, tmp_path):
         deploy(onnx_path, str(tmp_path / "no_such_pty"), [0.3, 0.1, -0.2])
     with pytest.raises(DeployError, match="no such policy file"):
         deploy(tmp_path / "missing.onnx", "/nonexistent/port", [0.3, 0.1, -0.2])
+
+
+def test_demo_chain_steps(resolved_rate, tmp_path):
+    """The main job's chain (IK -> export -> mcu-sim on a pty -> deploy -> PNGs) on a given run."""
+    from dhlearn.demo import DemoConfig, run_demo
+
+    run, _ = resolved_rate
+    lines: list[str] = []
+    cfg = DemoConfig(out=tmp_path / "demo", run=run, steps=["ik-query", "export", "deploy", "reach-png"])
+    assert run_demo(cfg, echo=lines.append), "\n".join(lines)
+    text = "\n".join(lines)
+    assert "PASS  deploy" in text and "final tool error" in text
+    assert cfg.context["deploy"].error_m < TOL_REACH
+    for f in ("reach_path.png", "reach_distance.png", "policy/policy.onnx", "policy/policy.json"):
+        assert (tmp_path / "demo" / f).stat().st_size > 1000
+
+
+def test_demo_steps_fail_clearly_without_their_inputs(tmp_path):
+    from dhlearn.demo import DemoConfig, run_demo
+
+    lines: list[str] = []
+    cfg = DemoConfig(out=tmp_path / "demo", run=tmp_path / "no_run", steps=["export", "deploy", "reach-png"])
+    assert not run_demo(cfg, echo=lines.append)
+    text = "\n".join(lines)
+    assert "FAIL  export" in text and "no shipped policy" in text and "dhlearn train" in text
+    assert "FAIL  deploy" in text and "no reach goal" in text
+    assert "FAIL  reach-png" in text and "no deployed reach" in text
+    assert not (tmp_path / "demo" / "reach_path.png").exists()
