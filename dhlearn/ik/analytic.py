@@ -49,7 +49,8 @@ class AnalyticSolutions(NamedTuple):
 
     Attributes:
         q: (..., 8, 6) joint angles (rad), each shifted by a multiple of 2 pi into the joint
-            limits where one exists; NaN for unreachable branches.
+            limits where one exists; NaN for unreachable branches. A strided view of a
+            joint-major buffer (``.contiguous()`` makes it row-major).
         reachable: (..., 8) bool, the branch exists (target inside the workspace).
         within_limits: (..., 8) bool, the branch is reachable and ``q`` is inside the limits.
     """
@@ -190,30 +191,32 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
         out_of = xw > hi[j] + _LIMIT_TOL
         return torch.where(out_of, xw, xw.clamp(lo[j], hi[j])), out_of
 
+    # joint-major output (6, B, 2, 2, 2): each joint is one contiguous write (a (B, 8, 6) buffer
+    # would be swept once per joint); q is returned as the (B, 8, 6) view of it
     B = th2.shape[0]
-    out = torch.empty((B, 2, 2, 2, 6), dtype=dtype, device=device)
+    out = torch.empty((6, B, 2, 2, 2), dtype=dtype, device=device)
     x1, b1 = fit(th1, 0)  # (B, 2)
     x2, b2 = fit(th2, 1)  # (B, 2, 2)
     x3, b3 = fit(th3, 2)  # (B, 1, 2)
-    out[..., 0] = x1[:, :, None, None]
-    out[..., 1] = x2.unsqueeze(-1)
-    out[..., 2] = x3.unsqueeze(-1)
+    out[0] = x1[:, :, None, None]
+    out[1] = x2.unsqueeze(-1)
+    out[2] = x3.unsqueeze(-1)
     bad_arm = b1.unsqueeze(-1) | b2 | b3  # (B, 2, 2)
     bad = []
     for w, (a4, a5, a6) in enumerate(((th4, th5, th6), (th4 + math.pi, -th5, th6 + math.pi))):
         x4, b4 = fit(a4, 3)
         x5, b5 = fit(a5, 4)
         x6, b6 = fit(a6, 5)
-        out[..., w, 3] = x4
-        out[..., w, 4] = x5
-        out[..., w, 5] = x6
+        out[3, ..., w] = x4
+        out[4, ..., w] = x5
+        out[5, ..., w] = x6
         bad.append(b4 | b5 | b6 | bad_arm)
-    inside = ~torch.stack(bad, -1)  # (B, 2, 2, 2)
-    q = out.reshape(-1, N_BRANCHES, 6)
-    inside = inside.reshape(-1, N_BRANCHES)
+    inside = ~torch.stack(bad, -1).reshape(-1, N_BRANCHES)  # (B, 8)
     reach = reach_s & reach_e
+    out = out.view(6, B, N_BRANCHES)
     if not bool(reach.all()):
-        q = torch.where(reach[:, None, None], q, torch.full_like(q, math.nan))
+        out.masked_fill_(~reach[None, :, None], math.nan)
+    q = out.permute(1, 2, 0)  # (B, 8, 6), strided view
     reachable = reach.unsqueeze(-1).expand(-1, N_BRANCHES)
     return AnalyticSolutions(
         q=q.reshape(batch + (N_BRANCHES, 6)),

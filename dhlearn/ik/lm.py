@@ -156,7 +156,7 @@ def _refine(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float, lo: Tensor
         done = (pe <= pos_tol) & (re <= rot_tol)
         if bool(done.all()):
             break
-        # fixed damping lam * (trace / m) scales with the arm; no |e|^2 term: monotone by test
+        # classic LM: damping lam adapted by the accept test, so the error never rises
         qn = (q + _step(J.clone(), dp, dw, rw, 0.0, 0.0, lam)).clamp(lo, hi)
         Jn, dpn, dwn, pen, ren, En = _measure(robot, qn, goal, is_pose, rw)
         acc = (En < E) & ~done
@@ -182,7 +182,7 @@ def solve_lm(
     max_seeds: int = 64,
     max_iter: int = 30,
     initial_seeds: int = 1,
-    tail_pool: int = 512,
+    tail_pool: int = 2048,
     max_parallel: int = 16,
     lambda_scale: float = 0.01,
     lambda_min: Optional[float] = None,
