@@ -91,13 +91,15 @@ def run_ours(robot, T, tol, **kw):
     return res.q, time.perf_counter() - t0, time.process_time() - c0, res
 
 
-def make_pk(robot, chain, retries: int, iters: int, tol, dtype):
+def make_pk(robot, chain, retries: int, iters: int, tol, dtype, early_stop: bool = False):
+    """PseudoInverseIK with its defaults except retries, iterations, tolerances, the joint limits
+    it samples seeds in, and (optionally) stopping a goal as soon as one retry converged."""
     import pytorch_kinematics as pk
 
     limits = torch.stack((robot.lower, robot.upper), -1).to(dtype)
     return pk.PseudoInverseIK(
-        chain, pos_tolerance=tol[0], rot_tolerance=tol[1], num_retries=retries, max_iterations=iters,
-        joint_limits=limits, early_stopping_any_converged=True,
+        chain.to(dtype=dtype), pos_tolerance=tol[0], rot_tolerance=tol[1], num_retries=retries,
+        max_iterations=iters, joint_limits=limits, early_stopping_any_converged=early_stop,
     )
 
 
@@ -133,6 +135,8 @@ def main() -> int:
     ap.add_argument("--analytic-batch", type=int, default=100_000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="small sets, one round")
+    ap.add_argument("--calm", type=float, default=0.0,
+                    help="wait (up to 10 min) until the 1-min load average is below this before timing")
     ap.add_argument("--results", help="write a Markdown results file here")
     args = ap.parse_args()
     if args.quick:
@@ -141,7 +145,11 @@ def main() -> int:
     import pytorch_kinematics as pk
 
     robot = dhlearn.load_robot(args.robot)
-    chain = pk.build_serial_chain_from_urdf(robot.to_urdf().encode(), TOOL_LINK).to(dtype=torch.float64)
+    chain = pk.build_serial_chain_from_urdf(robot.to_urdf().encode(), TOOL_LINK)
+    if args.calm > 0:
+        t_wait = time.time()
+        while os.getloadavg()[0] >= args.calm and time.time() - t_wait < 600:
+            time.sleep(5)
     load0 = os.getloadavg()
     sets = goal_sets(robot, args.goals, args.singular_goals, seed=2026)
     qg = sets["random"]
@@ -183,14 +191,17 @@ def main() -> int:
     row("dhlearn LM (f32 compute)", T, TIGHT, [run_ours(robot, T, TIGHT, dtype=torch.float32) for _ in range(args.rounds)])
     row("dhlearn LM, pk's tolerance", T, LOOSE, [run_ours(robot, T, LOOSE) for _ in range(args.rounds)])
     row(f"dhlearn LM (f64), pk's {args.pk_goals:,}-goal subset", T_pk, TIGHT, [run_ours(robot, T_pk, TIGHT) for _ in range(args.rounds)])
+    f32, f64 = torch.float32, torch.float64
     pk_cfgs = [
-        ("pk PseudoInverseIK 10 retries x 30 it", 10, 30, LOOSE),
-        ("pk PseudoInverseIK 50 retries x 100 it", 50, 100, LOOSE),
-        ("pk PseudoInverseIK 50 retries x 100 it, tol 1e-5", 50, 100, TIGHT),
+        ("pk 10 retries x 30 it", 10, 30, LOOSE, f32, False),
+        ("pk 10 retries x 30 it, early stop", 10, 30, LOOSE, f32, True),
+        ("pk 50 retries x 100 it", 50, 100, LOOSE, f32, False),
+        ("pk 50 retries x 100 it, tol 1e-5", 50, 100, TIGHT, f64, True),
     ]
-    for name, R, it, tol in pk_cfgs:
-        ik = make_pk(robot, chain, R, it, tol, torch.float64)
-        row(name + f" (f64, {args.pk_goals:,} goals)", T_pk, tol, [run_pk(robot, ik, T_pk, torch.float64) for _ in range(args.pk_rounds)])
+    for name, R, it, tol, dtype, es in pk_cfgs:
+        ik = make_pk(robot, chain, R, it, tol, dtype, es)
+        label = f"{name} ({str(dtype).replace('torch.', '')}, {args.pk_goals:,} goals)"
+        row(label, T_pk, tol, [run_pk(robot, ik, T_pk, dtype) for _ in range(args.pk_rounds)])
     out()
     ours = rows["dhlearn LM (f64)"]
     out(f"Ours (f64, 1e-5): {int(res.converged.sum()):,} of {args.goals:,} converged; seeds per goal mean "
@@ -207,15 +218,15 @@ def main() -> int:
     out()
 
     # ---------------------------------------------------------------- near-singular goals
-    out(f"## 2. Near-singular goals ({args.singular_goals:,} each; pk: 50 retries x 100 it, its default tolerance)")
+    out(f"## 2. Near-singular goals ({args.singular_goals:,} each; pk: 10 retries x 30 it, float32, its default tolerance)")
     out()
     out("| goal set | ours success @1e-5 | ours @1 mm | ours solves/s | pk success @1e-5 | pk @1 mm | pk solves/s |")
     out("|---|---|---|---|---|---|---|")
-    ik_pk = make_pk(robot, chain, 50, 100, LOOSE, torch.float64)
+    ik_pk = make_pk(robot, chain, 10, 30, LOOSE, torch.float32)
     for name, qs in list(sets.items())[1:]:
         Ts = robot.fk(qs)
         q_o, w_o, _, _ = run_ours(robot, Ts, TIGHT)
-        q_p, w_p, _ = run_pk(robot, ik_pk, Ts, torch.float64)
+        q_p, w_p, _ = run_pk(robot, ik_pk, Ts, torch.float32)
         N = Ts.shape[0]
         so = [success(robot, q_o, Ts, t).double().mean().item() for t in (TIGHT, LOOSE)]
         sp = [success(robot, q_p, Ts, t).double().mean().item() for t in (TIGHT, LOOSE)]

@@ -227,6 +227,12 @@ def test_lm_float32(paper, ur5):
         pe, re = verified(robot, res.q, T)
         # float32 rounding of q and of the target adds about 1e-7
         assert bool((pe[res.converged] <= 2 * POS_TOL).all()) and bool((re[res.converged] <= 2 * ROT_TOL).all())
+    # float32 arithmetic for float64 targets: errors and convergence are reported in float64
+    _, T = goals(paper, 200, seed=15)
+    res = paper.ik(T, dtype=torch.float32)
+    assert res.q.dtype == torch.float64 and res.success_rate >= MIN_SUCCESS
+    pe, re = verified(paper, res.q, T)
+    assert torch.equal((pe <= POS_TOL) & (re <= ROT_TOL), res.converged)
 
 
 def test_lm_warm_start_and_batch_shape(paper):

@@ -416,6 +416,22 @@ def solve_lm(
             robot, qf, goal[fail], is_pose, rw, lo, hi, pos_tol, rot_tol, refine_iters, lambda_min
         )
 
+    if cdt != out_dtype:
+        # computed in another precision: report errors (and convergence) in the target's
+        q_out = q_sol.to(out_dtype).clamp(robot.lower.to(out_dtype), robot.upper.to(out_dtype))
+        g_out = target.detach().reshape(goal.shape)
+        J, dp, dw, pe_sol, re_sol, E = _measure(robot, q_out, g_out, is_pose, rw)
+        if polish:  # one step in the target's precision
+            lo_o, hi_o = robot.lower.to(out_dtype), robot.upper.to(out_dtype)
+            lam_o = _LAMBDA_MIN_F64 if out_dtype == torch.float64 else _LAMBDA_MIN_F32
+            qn = _wrap_into(q_out + _step(J, dp, dw, rw, lambda_scale, lam_o), lo_o)
+            _, _, _, pen, ren, En = _measure(robot, qn, g_out, is_pose, rw)
+            take = (qn <= hi_o).all(-1) & (En < E)
+            q_out = torch.where(take.unsqueeze(-1), qn, q_out)
+            pe_sol, re_sol = torch.where(take, pen, pe_sol), torch.where(take, ren, re_sol)
+        solved = (pe_sol <= pos_tol) & (re_sol <= rot_tol)
+        q_sol = q_out
+
     return IKResult(
         q=q_sol.to(out_dtype).reshape(batch + (n,)),
         converged=solved.reshape(batch),
