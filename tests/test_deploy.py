@@ -104,12 +104,12 @@ def _goal(seed: int) -> np.ndarray:
 
 def _env_rollout(run: Path, goal: np.ndarray, steps: int) -> np.ndarray:
     """Joint positions of the env over ``steps`` steps of the run's deterministic policy: (steps + 1, n)."""
-    from stable_baselines3 import PPO
-
+    from dhlearn.policy.export import load_run
     from envs.reach import ReachEnv
 
-    model = PPO.load(run / "model.zip", device="cpu")
-    env = ReachEnv(terminate_on_success=False)
+    loaded = load_run(run)  # the run's own algorithm and task settings
+    model = loaded["model"]
+    env = ReachEnv(**{**loaded["task_kwargs"], "terminate_on_success": False})
     obs, _ = env.reset(options={"goal": goal})
     qs = [env._q[0].double().numpy()]
     for _ in range(steps):
