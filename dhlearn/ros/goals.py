@@ -188,10 +188,10 @@ def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-
     rt = PolicyRuntime(spec)
     if config is not None:
         meta = rt.meta
-        if meta.n_joints != config.n_joints or int(meta.limits_hash) != int(config.limits_hash()):
+        if meta.n_joints != config.n_joints or meta.limits_hash() != config.limits_hash():
             raise ValueError(
                 f"policy {spec!r} was exported for robot {meta.name!r} ({meta.n_joints} joints, limits hash "
-                f"0x{int(meta.limits_hash):08x}), the bridge drives {config.name!r} ({config.n_joints} joints, "
+                f"0x{meta.limits_hash():08x}), the bridge drives {config.name!r} ({config.n_joints} joints, "
                 f"0x{config.limits_hash():08x})"
             )
     return RuntimePolicy(rt)
