@@ -20,7 +20,7 @@ Units: xyz in m; rpy in rad (URDF convention R = Rz(yaw) Ry(pitch) Rx(roll)), or
 --deg, which also prints the joint angles in degrees. Solutions are always within the joint
 limits; errors are |p_goal - p| (m) and the rotation angle between goal and solution (rad).
 --all lists every closed-form branch (paper's arm, full pose) or, otherwise, the distinct
-solutions of many random seeds. The exit status is 1 when no solution is found: the closest
+solutions of 64 random seeds (16 for a position, which has infinitely many solutions). The exit status is 1 when no solution is found: the closest
 in-limit configuration and its error are printed instead.
 """
 
@@ -58,7 +58,7 @@ def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
         branch = sol.within_limits.nonzero().squeeze(-1).tolist()
         source = "analytic"
     else:
-        k = 64
+        k = 64 if is_pose else 16  # position only: infinitely many solutions, show a sample
         res = solve_lm(robot, target.expand((k,) + target.shape), pos_tol=args.pos_tol, rot_tol=args.rot_tol,
                        seed=args.seed, max_seeds=16)
         qs = res.q[res.converged]
