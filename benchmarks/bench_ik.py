@@ -39,6 +39,15 @@ TIGHT = (1e-5, 1e-5)  # m, rad: TRAC-IK's published tolerance
 LOOSE = (1e-3, 1e-2)  # m, rad: pytorch-kinematics' defaults
 
 
+def _version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "?"
+
+
 def machine() -> str:
     try:
         model = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
@@ -133,7 +142,11 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=5, help="timing rounds for ours (median)")
     ap.add_argument("--pk-rounds", type=int, default=1)
     ap.add_argument("--analytic-batch", type=int, default=100_000)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--analytic-threads", type=int, nargs="+", default=[1, 2],
+                    help="torch thread counts to time the closed form with")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads for both sides (default 1: on a shared 2-core machine, an OpenMP "
+                    "thread that shares a core with another job stalls every small op)")
     ap.add_argument("--quick", action="store_true", help="small sets, one round")
     ap.add_argument("--calm", type=float, default=0.0,
                     help="wait (up to 10 min) until the 1-min load average is below this before timing")
@@ -168,7 +181,7 @@ def main() -> int:
     out()
     out("Success = returned q inside the limits and within tolerance, checked independently. Ours: "
         "random seeds within the limits, no analytic seeding; median of "
-        f"{args.rounds} rounds (wall), CPU s = process CPU time (both threads).")
+        f"{args.rounds} rounds (wall); CPU ms = process CPU time per solve.")
     out()
     out("| solver | goals | tolerance solved to | success @1e-5 m/1e-5 rad | success @1 mm/0.01 rad | wall s | solves/s | CPU ms/solve |")
     out("|---|---|---|---|---|---|---|---|")
@@ -198,23 +211,30 @@ def main() -> int:
         ("pk 50 retries x 100 it", 50, 100, LOOSE, f32, False),
         ("pk 50 retries x 100 it, tol 1e-5", 50, 100, TIGHT, f64, True),
     ]
+    paired = {}
     for name, R, it, tol, dtype, es in pk_cfgs:
         ik = make_pk(robot, chain, R, it, tol, dtype, es)
         label = f"{name} ({str(dtype).replace('torch.', '')}, {args.pk_goals:,} goals)"
+        # ours on the 10,000 goals right before and after this pk run: the load of the shared
+        # machine drifts over minutes, so each ratio compares runs that saw the same load
+        before = run_ours(robot, T, TIGHT)[1]
         row(label, T_pk, tol, [run_pk(robot, ik, T_pk, dtype) for _ in range(args.pk_rounds)])
+        after = run_ours(robot, T, TIGHT)[1]
+        paired[label] = args.goals / (0.5 * (before + after))
     out()
     ours = rows["dhlearn LM (f64)"]
     out(f"Ours (f64, 1e-5): {int(res.converged.sum()):,} of {args.goals:,} converged; seeds per goal mean "
         f"{res.seeds.double().mean():.2f}, max {int(res.seeds.max())}; LM iterations per goal mean "
         f"{res.iterations.double().mean():.1f}, max {int(res.iterations.max())}.")
     out()
-    out("Throughput ratios (ours f64 at 1e-5 on 10,000 goals vs each pk run; success in brackets):")
+    out(f"Throughput ratios: ours (f64, 1e-5, all {args.goals:,} goals) timed right before and after each "
+        "pk run (mean of the two), vs that pk run; success in brackets:")
     out()
     for name, r in rows.items():
-        if name.startswith("pk"):
-            out(f"- vs {name}: **{ours['sps'] / r['sps']:.0f}x** solves/s "
-                f"(ours {100 * ours['tight']:.2f} % @1e-5 / {100 * ours['loose']:.2f} % @1 mm; "
-                f"pk {100 * r['tight']:.2f} % / {100 * r['loose']:.2f} %)")
+        if name in paired:
+            out(f"- vs {name}: **{paired[name] / r['sps']:.0f}x** solves/s (ours {paired[name]:,.0f}/s "
+                f"at {100 * ours['tight']:.2f} % @1e-5 / {100 * ours['loose']:.2f} % @1 mm; "
+                f"pk {r['sps']:,.0f}/s at {100 * r['tight']:.2f} % / {100 * r['loose']:.2f} %)")
     out()
 
     # ---------------------------------------------------------------- near-singular goals
@@ -237,22 +257,27 @@ def main() -> int:
     B = args.analytic_batch
     out(f"## 3. Closed-form IK throughput ({B:,} poses, all 8 branches, joint-limit filter included)")
     out()
-    out("| dtype | median ms | poses/s | branches/s | max FK error of in-limit branches | targets with >= 1 in-limit branch |")
-    out("|---|---|---|---|---|---|")
+    out("| dtype | threads | median ms | poses/s | branches/s | max FK error of in-limit branches | targets with >= 1 in-limit branch |")
+    out("|---|---|---|---|---|---|---|")
     qa = robot.random_q(B, torch.Generator().manual_seed(7))
     Ta = robot.fk(qa)
     for dtype in (torch.float64, torch.float32):
         Tt = Ta.to(dtype)
         sol = analytic_ik(robot, Tt)
-        ts = []
-        for _ in range(max(args.rounds, 3)):
-            t0 = time.perf_counter()
-            analytic_ik(robot, Tt)
-            ts.append(time.perf_counter() - t0)
         ok = sol.within_limits
         err = (robot.fk(sol.q.double())[ok] - Ta.unsqueeze(1).expand(-1, 8, 4, 4)[ok]).abs().max().item()
-        w = median(ts)
-        out(f"| {str(dtype).replace('torch.', '')} | {1e3 * w:.1f} | {B / w:,.0f} | {8 * B / w:,.0f} | {err:.1e} | {100 * ok.any(-1).double().mean():.2f} % |")
+        for threads in args.analytic_threads:
+            torch.set_num_threads(threads)
+            analytic_ik(robot, Tt)
+            ts = []
+            for _ in range(max(args.rounds, 5)):
+                t0 = time.perf_counter()
+                analytic_ik(robot, Tt)
+                ts.append(time.perf_counter() - t0)
+            w = median(ts)
+            out(f"| {str(dtype).replace('torch.', '')} | {threads} | {1e3 * w:.1f} | {B / w:,.0f} | {8 * B / w:,.0f} | "
+                f"{err:.1e} | {100 * ok.any(-1).double().mean():.2f} % |")
+    torch.set_num_threads(args.threads)
     out()
     load1 = os.getloadavg()
 
@@ -261,8 +286,8 @@ def main() -> int:
             "# IK benchmark",
             "",
             f"- date: {dt.datetime.now().isoformat(timespec='seconds')}",
-            f"- machine: {machine()}; torch {torch.__version__}, pytorch-kinematics {pk.__version__ if hasattr(pk, '__version__') else '?'}, "
-            f"{args.threads} threads; **shared with other engineers' jobs** (load average at start "
+            f"- machine: {machine()}; torch {torch.__version__}, pytorch-kinematics {_version('pytorch-kinematics')}, "
+            f"{args.threads} thread(s) for sections 1-2; **shared with other engineers' jobs** (load average at start "
             f"{load0[0]:.2f}, at end {load1[0]:.2f}: timings are pessimistic and noisy)",
             f"- command: `python {' '.join(sys.argv)}`",
             f"- pytorch-kinematics runs on the first {args.pk_goals:,} of the goals (it is too slow for all "

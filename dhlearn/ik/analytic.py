@@ -42,6 +42,7 @@ _GEOMETRY_TOL = 1e-9  # rad / m: how close a DH table must be to the paper's str
 _REACH_SLACK = 1e-12  # relative slack on the reach conditions (rounding at the workspace boundary)
 _WRIST_SINGULAR = 1e-12  # |sin theta5| below which theta4 is set to 0 (only theta4 +- theta6 is defined)
 _LIMIT_TOL = 1e-12  # rad: a solution this close outside a limit still counts as inside
+_BLOCK = 8192  # poses per block on CPU: the temporaries of a block stay in cache
 
 
 class AnalyticSolutions(NamedTuple):
@@ -114,10 +115,37 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     batch = target.shape[:-2]
     dtype, device = target.dtype, target.device
     T = target.reshape(-1, 4, 4)
+    B = T.shape[0]
     tool = robot._tool()
+    tool = None if tool is None else tool.detach().to(dtype=dtype, device=device)
+    lo = [float(v) for v in robot.lower.tolist()]
+    hi = [float(v) for v in robot.upper.tolist()]
+    # joint-major output (6, B, 8): each joint is one contiguous write (a (B, 8, 6) buffer would
+    # be swept once per joint); q is returned as the (B, 8, 6) view of it. Large batches go in
+    # blocks that stay in cache (memory bandwidth, not arithmetic, limits this kernel on CPU).
+    out = torch.empty((6, B, N_BRANCHES), dtype=dtype, device=device)
+    inside = torch.empty((B, N_BRANCHES), dtype=torch.bool, device=device)
+    reach = torch.empty((B,), dtype=torch.bool, device=device)
+    step = B if device.type != "cpu" else _BLOCK
+    for s0 in range(0, B, step):
+        s1 = min(B, s0 + step)
+        _block(T[s0:s1], tool, d2, a2, d4, off, lo, hi, out[:, s0:s1], inside[s0:s1], reach[s0:s1])
+    if not bool(reach.all()):
+        out.masked_fill_(~reach[None, :, None], math.nan)
+    q = out.permute(1, 2, 0)  # (B, 8, 6), strided view
+    reachable = reach.unsqueeze(-1).expand(-1, N_BRANCHES)
+    return AnalyticSolutions(
+        q=q.reshape(batch + (N_BRANCHES, 6)),
+        reachable=reachable.reshape(batch + (N_BRANCHES,)),
+        within_limits=(reachable & inside).reshape(batch + (N_BRANCHES,)),
+    )
+
+
+def _block(T: Tensor, tool, d2: float, a2: float, d4: float, off, lo, hi, out: Tensor, inside: Tensor, reach: Tensor) -> None:
+    """Closed form for poses T (B, 4, 4); writes joint-major angles into out (6, B, 8), the
+    in-limit mask into inside (B, 8) and the reachable mask into reach (B,)."""
     if tool is not None:  # T_0_6 = T_target T_tool^-1
-        Tt = tool.detach().to(dtype=dtype, device=device)
-        Rt, pt = Tt[:3, :3], Tt[:3, 3]
+        Rt, pt = tool[:3, :3], tool[:3, 3]
         R = T[:, :3, :3] @ Rt.transpose(0, 1)
         p = T[:, :3, 3] - R @ pt
     else:
@@ -178,9 +206,6 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     th6 = torch.atan2(-(s4 * M00 + c4 * M20), (c4 * M00 - s4 * M20) * M12 + s5 * M10)
 
     # --- joint limits: the representative of each angle in [lower, lower + 2 pi), tested per level
-    lo = [float(v) for v in robot.lower.tolist()]
-    hi = [float(v) for v in robot.upper.tolist()]
-
     def fit(x: Tensor, j: int) -> tuple[Tensor, Tensor]:
         """Angle -> (its representative in [lower - tol, lower - tol + 2 pi), outside-limit mask);
         rounding-level excursions are clamped, out-of-limit branches keep their angle."""
@@ -191,35 +216,22 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
         out_of = xw > hi[j] + _LIMIT_TOL
         return torch.where(out_of, xw, xw.clamp(lo[j], hi[j])), out_of
 
-    # joint-major output (6, B, 2, 2, 2): each joint is one contiguous write (a (B, 8, 6) buffer
-    # would be swept once per joint); q is returned as the (B, 8, 6) view of it
-    B = th2.shape[0]
-    out = torch.empty((6, B, 2, 2, 2), dtype=dtype, device=device)
+    o = out.view(6, -1, 2, 2, 2)
     x1, b1 = fit(th1, 0)  # (B, 2)
     x2, b2 = fit(th2, 1)  # (B, 2, 2)
     x3, b3 = fit(th3, 2)  # (B, 1, 2)
-    out[0] = x1[:, :, None, None]
-    out[1] = x2.unsqueeze(-1)
-    out[2] = x3.unsqueeze(-1)
+    o[0] = x1[:, :, None, None]
+    o[1] = x2.unsqueeze(-1)
+    o[2] = x3.unsqueeze(-1)
     bad_arm = b1.unsqueeze(-1) | b2 | b3  # (B, 2, 2)
     bad = []
     for w, (a4, a5, a6) in enumerate(((th4, th5, th6), (th4 + math.pi, -th5, th6 + math.pi))):
         x4, b4 = fit(a4, 3)
         x5, b5 = fit(a5, 4)
         x6, b6 = fit(a6, 5)
-        out[3, ..., w] = x4
-        out[4, ..., w] = x5
-        out[5, ..., w] = x6
+        o[3, ..., w] = x4
+        o[4, ..., w] = x5
+        o[5, ..., w] = x6
         bad.append(b4 | b5 | b6 | bad_arm)
-    inside = ~torch.stack(bad, -1).reshape(-1, N_BRANCHES)  # (B, 8)
-    reach = reach_s & reach_e
-    out = out.view(6, B, N_BRANCHES)
-    if not bool(reach.all()):
-        out.masked_fill_(~reach[None, :, None], math.nan)
-    q = out.permute(1, 2, 0)  # (B, 8, 6), strided view
-    reachable = reach.unsqueeze(-1).expand(-1, N_BRANCHES)
-    return AnalyticSolutions(
-        q=q.reshape(batch + (N_BRANCHES, 6)),
-        reachable=reachable.reshape(batch + (N_BRANCHES,)),
-        within_limits=(reachable & inside).reshape(batch + (N_BRANCHES,)),
-    )
+    inside.copy_(~torch.stack(bad, -1).reshape(-1, N_BRANCHES))
+    reach.copy_(reach_s & reach_e)
