@@ -109,13 +109,29 @@ def _training_section() -> list[str]:
         f"| final distance median / p90 / p99 / max (mm) | {fd['median'] * 1e3:.2f} / {fd['p90'] * 1e3:.2f} / "
         f"{fd['p99'] * 1e3:.2f} / {fd['max'] * 1e3:.1f} |",
         "",
-        "Success curve (held-out curve goals, 200, deterministic; training episodes, stochastic):",
+        "Success curve (held-out curve goals, 200, deterministic; training episodes: stochastic policy, and from "
+        "2 min on 30% of them replay recently failed goals, so that column falls as the curriculum bites):",
         "",
         "| wall (s) | env steps | held-out success | training-episode success |",
         "|---|---|---|---|",
     ]
     for p in curve:
         lines.append(f"| {p['wall_s']:.0f} | {p['timesteps']:,} | {p['eval_success_rate']:.1%} | {p['train_success_rate']:.1%} |")
+    # what the learning adds: the same goals, following the observation's DLS feature greedily
+    from dhlearn.evaluate import evaluate_policy
+    from dhlearn.train import load_train_config
+
+    cfg = load_train_config(run / "config.yaml")
+    n = 6
+    greedy = evaluate_policy(lambda obs: obs[:, 2 * n + 13 : 3 * n + 13], cfg.env.task_kwargs(), rep["n_goals"])
+    gfd = greedy["final_distance_m"]
+    lines += [
+        "",
+        "Reference without learning, same goals: the action set to the observation's damped least-squares "
+        f"feature (a resolved-rate controller): success {greedy['success_rate']:.1%}, final < 5 mm "
+        f"{greedy['success_final_rate']:.1%}, final distance median {gfd['median'] * 1e3:.3f} mm, "
+        f"p99 {gfd['p99'] * 1e3:.1f} mm. Its failures are goals where the greedy path runs a joint into its limit.",
+    ]
     return lines
 
 

@@ -59,6 +59,7 @@ class EnvConfig:
     success_threshold: float = 0.005  # m
     terminate_on_success: bool = True
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides
+    hard_goal_fraction: float = 0.0  # curriculum: share of resets replaying failed goals (training only)
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`envs.task.ReachTask` (reward as a RewardWeights)."""
@@ -97,7 +98,7 @@ class TrainConfig:
     policy: PolicyConfig
     eval: EvalConfig
     learning_rate: float = 3e-4
-    lr_schedule: str = "linear"  # constant | linear (to 0 at total_timesteps)
+    lr_schedule: str = "linear"  # constant | linear (to 0 at total_timesteps, or at max_wall_s if sooner)
     max_wall_s: float | None = None  # stop early at this training wall time (s)
     torch_threads: int = 1
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -200,7 +201,10 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
         success_threshold=_get(e, "success_threshold", float, 0.005, src, "env"),
         terminate_on_success=_get(e, "terminate_on_success", bool, True, src, "env"),
         reward={k: float(v) for k, v in reward.items()},
+        hard_goal_fraction=_get(e, "hard_goal_fraction", float, 0.0, src, "env"),
     )
+    if not 0.0 <= env.hard_goal_fraction < 1.0:
+        raise ConfigError(src, "env.hard_goal_fraction", f"must be in [0, 1), got {env.hard_goal_fraction}")
     _positive(env.num_envs, src, "env.num_envs")
     _positive(env.action_scale, src, "env.action_scale")
     _positive(env.success_threshold, src, "env.success_threshold")
@@ -296,9 +300,16 @@ def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
     lr: Any = cfg.learning_rate
     if cfg.lr_schedule == "linear":
         lr0 = cfg.learning_rate
+        t0 = time.perf_counter()
+        wall = cfg.max_wall_s
 
         def lr(progress_remaining: float) -> float:  # noqa: F811 - SB3 schedule: 1 -> 0
-            return lr0 * progress_remaining
+            # linear to 0 at total_timesteps, or at max_wall_s if that comes first (a slow, shared
+            # machine then still ends training with a decayed rate rather than cut off mid-way)
+            left = progress_remaining
+            if wall is not None:
+                left = min(left, 1.0 - (time.perf_counter() - t0) / wall)
+            return lr0 * max(left, 0.0)
 
     common = dict(learning_rate=lr, seed=cfg.seed, device="cpu", verbose=0, tensorboard_log=str(tb_dir))
     if cfg.algo == "ppo":
@@ -317,7 +328,8 @@ def _plot_curve(points: list[dict[str, Any]], path: Path, title: str) -> None:
     ax = fig.add_subplot()
     t = [p["wall_s"] / 60 for p in points]
     ax.plot(t, [p["eval_success_rate"] for p in points], "-o", ms=3, label="held-out goals, deterministic (5 mm)")
-    ax.plot(t, [p["train_success_rate"] for p in points], "-", alpha=0.7, label="training episodes, stochastic")
+    ax.plot(t, [p["train_success_rate"] for p in points], "-", alpha=0.7,
+            label="training episodes, stochastic (incl. replayed hard goals)")
     ax.plot(t, [p["eval_within_1cm"] for p in points], ":", label="held-out, final distance < 1 cm")
     ax.set_xlabel("training wall time (min)")
     ax.set_ylabel("success rate")
@@ -368,7 +380,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     torch.set_num_threads(cfg.torch_threads)
     _seed_everything(cfg.seed)
     task_kwargs = cfg.env.task_kwargs()
-    venv = ReachVecEnv(cfg.env.num_envs, **task_kwargs, seed=cfg.seed)
+    venv = ReachVecEnv(cfg.env.num_envs, **task_kwargs, seed=cfg.seed, hard_goal_fraction=cfg.env.hard_goal_fraction)
     venv.action_space.seed(cfg.seed)
     model = _make_model(cfg, VecMonitor(venv), run / "tb")
 

@@ -75,7 +75,9 @@ class StepResult:
 
 def _as_robot(robot: str | RobotConfig | Robot) -> Robot:
     if isinstance(robot, Robot):
-        return robot
+        import copy
+
+        return copy.deepcopy(robot)  # the task casts its robot's dtype: never the caller's module
     if isinstance(robot, RobotConfig):
         return Robot(robot)
     return Robot(load_robot_config(robot))

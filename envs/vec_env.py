@@ -44,6 +44,11 @@ class ReachVecEnv(VecEnv):
         max_episode_steps: truncation limit (100, as the registered single env).
         seed: seeds env i with ``seed + i`` at the first reset (or call :meth:`seed`).
         render_mode: None or ``"rgb_array"`` (renders env 0).
+        hard_goal_fraction: a training curriculum, off by default: this fraction of resets
+            replays a goal from a ring buffer of recently failed episodes (episode ended without
+            the tool within the success radius) instead of a fresh goal. Its draws come from a
+            separate generator, so env streams (and the equality with single envs at 0) are kept.
+        hard_goal_buffer: capacity of that ring buffer.
 
     The state is public as tensors: ``q``, ``q_target`` (N, n) rad, ``goal`` (N, 3) m,
     ``elapsed`` (N,) steps.
@@ -63,7 +68,13 @@ class ReachVecEnv(VecEnv):
         max_episode_steps: int = MAX_EPISODE_STEPS,
         seed: int | None = None,
         render_mode: str | None = None,
+        hard_goal_fraction: float = 0.0,
+        hard_goal_buffer: int = 4096,
     ) -> None:
+        if not 0.0 <= hard_goal_fraction < 1.0:
+            raise ValueError(f"hard_goal_fraction must be in [0, 1), got {hard_goal_fraction}")
+        if hard_goal_buffer < 1:
+            raise ValueError(f"hard_goal_buffer must be >= 1, got {hard_goal_buffer}")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if max_episode_steps < 1:
@@ -92,6 +103,10 @@ class ReachVecEnv(VecEnv):
         self._rngs: list[np.random.Generator] = []
         self._draws = np.zeros((num_envs, _BLOCK, self.task.n_draw))
         self._next = np.zeros(num_envs, dtype=np.int64)
+        self.hard_goal_fraction = float(hard_goal_fraction)
+        self._hard = torch.zeros((int(hard_goal_buffer), 3), dtype=dtype)
+        self._hard_count = 0  # goals ever stored (the ring holds the last len(_hard))
+        self._hard_rng = np.random.default_rng(None if seed is None else [seed, 0x4A2D])
         if seed is not None:
             self.seed(seed)
 
@@ -121,8 +136,20 @@ class ReachVecEnv(VecEnv):
         self._next[idx] += 1
         return torch.from_numpy(u)
 
+    def _store_failed(self, goals: torch.Tensor) -> None:
+        k, cap = goals.shape[0], self._hard.shape[0]
+        pos = (self._hard_count + torch.arange(k)) % cap
+        self._hard[pos] = goals[-cap:] if k > cap else goals
+        self._hard_count += k
+
     def _reset_envs(self, idx: np.ndarray) -> None:
         q, qt, g = self.task.reset_from_uniform(self._take(idx))
+        if self.hard_goal_fraction > 0 and self._hard_count > 0:
+            pick = self._hard_rng.random(idx.size) < self.hard_goal_fraction
+            if pick.any():
+                held = min(self._hard_count, self._hard.shape[0])
+                src = torch.from_numpy(self._hard_rng.integers(0, held, int(pick.sum())))
+                g[torch.from_numpy(pick)] = self._hard[src]
         t = torch.from_numpy(idx)
         self.q[t], self.q_target[t], self.goal[t] = q, qt, g
         self.elapsed[t] = 0
@@ -153,7 +180,7 @@ class ReachVecEnv(VecEnv):
         terminated = success if self.task.terminate_on_success else torch.zeros_like(success)
         truncated = (self.elapsed >= self.max_episode_steps) & ~terminated
         done = terminated | truncated
-        obs = self._obs.numpy().astype(np.float32)
+        obs = self._obs.numpy().astype(np.float32, copy=True)
         rewards = res.reward.numpy().astype(np.float32)
         dones = done.numpy()
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
@@ -162,6 +189,10 @@ class ReachVecEnv(VecEnv):
             succ = success.numpy()
             trunc = truncated.numpy()
             dist = res.distance.numpy()  # type: ignore[union-attr]
+            if self.hard_goal_fraction > 0:
+                failed = torch.from_numpy(idx[~succ[idx]])
+                if failed.numel():
+                    self._store_failed(self.goal[failed].clone())
             for i in idx.tolist():
                 infos[i] = {
                     "terminal_observation": obs[i].copy(),

@@ -320,3 +320,31 @@ def test_observation_and_action_map_export_to_onnx(tmp_path):
     ref_obs, ref_qt = Graph()(q2, q2, goal2, a2)
     np.testing.assert_allclose(out_obs, ref_obs.numpy(), atol=ONNX_TOL)
     np.testing.assert_allclose(out_qt, ref_qt.numpy(), atol=ONNX_TOL)
+
+
+def test_hard_goal_curriculum_replays_failed_goals_and_leaves_env_streams_alone():
+    zeros = np.zeros((32, 6), np.float32)  # holding still at home fails nearly every goal
+    plain = ReachVecEnv(32, seed=2, max_episode_steps=3)
+    hard = ReachVecEnv(32, seed=2, max_episode_steps=3, hard_goal_fraction=0.5)
+    plain.reset()
+    hard.reset()
+    failed: set[tuple[float, ...]] = set()
+    replayed = 0
+    for t in range(12):
+        goals_before = hard.goal.clone()
+        _, _, dones_p, _ = plain.step(zeros)
+        _, _, dones_h, infos = hard.step(zeros)
+        assert (dones_p == dones_h).all()
+        for i in np.flatnonzero(dones_h):
+            if not infos[i]["is_success"]:
+                failed.add(tuple(goals_before[i].tolist()))
+        if dones_h.any():
+            new = hard.goal[torch.from_numpy(np.flatnonzero(dones_h))]
+            fresh = plain.goal[torch.from_numpy(np.flatnonzero(dones_p))]
+            same = (new == fresh).all(-1)
+            for g in new[~same]:  # every goal that differs from the fresh draw is a failed one
+                assert tuple(g.tolist()) in failed
+            replayed += int((~same).sum())
+    assert replayed > 0
+    with pytest.raises(ValueError, match="hard_goal_fraction"):
+        ReachVecEnv(4, hard_goal_fraction=1.0)

@@ -1,4 +1,4 @@
-# The shipped reach policy for the paper's arm: PPO on 256 batched arms, about 6-8 minutes on a
+# The shipped reach policy for the paper's arm: PPO on 256 batched arms, 5-9 minutes on a shared
 # 2-core CPU. `dhlearn train configs/train/reach_ppo.yaml` writes runs/reach_ppo/.
 #
 # What makes it work (a plain PPO baseline on joint-target increments reached ~50% at 5 mm):
@@ -6,12 +6,16 @@
 #    direction, log distance) and carries the damped least-squares joint step toward the goal,
 #    computed from the differentiable Jacobian: the policy still outputs joint targets, but the
 #    linear part of the answer is in its input;
-#  - a log-distance precision term in the reward, episodes that end on success;
+#  - a log-distance precision term in the reward;
+#  - episodes do NOT end on success: the policy must hold the goal (ending on first touch trained
+#    faster, 98.2%, but the arm then drifted off: final distance median 6 mm);
+#  - a curriculum: 30% of resets replay a goal that an episode recently failed (the rare goals
+#    that need a large base rotation or a detour around a joint limit);
 #  - low initial action noise (std 0.22) and a learning rate decaying linearly to 0.
 name: reach_ppo
 algo: ppo
 seed: 0
-total_timesteps: 8000000
+total_timesteps: 10000000
 max_wall_s: 570            # hard stop under 10 minutes of training wall time
 torch_threads: 1           # the env and the small MLP are faster on one thread of a shared 2-core box
 learning_rate: 3.0e-4
@@ -22,7 +26,8 @@ env:
   start: home
   action_scale: 1.0
   success_threshold: 0.005
-  terminate_on_success: true
+  terminate_on_success: false
+  hard_goal_fraction: 0.3
   reward: {distance: 10.0, precision: 0.2, precision_eps: 0.001, success: 1.0, action: 0.01}
 policy:
   net_arch: [64, 64]
