@@ -23,6 +23,9 @@ _EPILOG = """\
 examples:
   dhlearn demo                          run the main job on the paper's arm
   dhlearn fk 0 -30 -20 0 45 0 --deg     tool pose for joint angles in degrees
+  dhlearn ik --xyz 0.3 0.1 -0.2 --rpy 0 90 0 --deg --all
+                                        every IK solution of a pose within the limits
+  dhlearn mcu-sim                       simulated microcontroller on a pty
   dhlearn urdf -o paper6r.urdf          write the URDF generated from the config
   dhlearn <command> --help              options of one command
 """
