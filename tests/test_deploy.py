@@ -89,8 +89,8 @@ def slow_policy(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def shipped(tmp_path_factory):
-    if not (SHIPPED / "model.zip").exists():
-        pytest.skip(f"no shipped policy at {SHIPPED}")
+    # the policy is shipped in the repository: its absence is a failure, not a skip
+    assert (SHIPPED / "model.zip").exists(), f"no shipped policy at {SHIPPED}: run dhlearn train configs/train/reach_ppo.yaml"
     return SHIPPED, export_policy(SHIPPED, tmp_path_factory.mktemp("shipped"), check_states=100)[0]
 
 

@@ -285,8 +285,8 @@ def test_goal_env_trains_with_sb3_her_replay_buffer():
 
 
 def test_observation_and_action_map_export_to_onnx(tmp_path):
-    onnx = pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
+    import onnx
+    import onnxruntime as ort
     robot = load_robot().float()
     task = ReachTask()
 
