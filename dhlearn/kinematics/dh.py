@@ -83,7 +83,7 @@ _BASIS_CACHE: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
 
 
 def _basis(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
-    """Constant columns (3, 1): e_x, e_y, e_z, 0, and the homogeneous row (4, 1, 1) [0 0 0 1].
+    """Constant columns (3, 1): e_x, e_y, e_z and 0.
 
     Cached per dtype/device because building them costs more than a batch-1 FK. They are never
     written to (every update in the chain makes a new tensor).
@@ -92,21 +92,33 @@ def _basis(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
     if key not in _BASIS_CACHE:
         eye = torch.eye(3, dtype=dtype, device=device).unsqueeze(-1)
         zero = torch.zeros((3, 1), dtype=dtype, device=device)
-        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device).reshape(4, 1, 1)
-        _BASIS_CACHE[key] = (eye[0], eye[1], eye[2], zero, bottom)
+        _BASIS_CACHE[key] = (eye[0], eye[1], eye[2], zero)
     return _BASIS_CACHE[key]
+
+
+def _to_batch_major(x: Tensor) -> Tensor:
+    """(C, B) -> (B, C) contiguous: the transposition between the two layouts.
+
+    Done as an NCHW -> channels-last conversion of a (1, C, B, 1) image, whose kernel is
+    a blocked transpose: 1.5-3x faster here than ``x.t().contiguous()`` at B = 100k.
+    """
+    C, B = x.shape
+    y = x.reshape(1, C, B, 1).contiguous(memory_format=torch.channels_last)
+    return y.permute(0, 2, 3, 1).reshape(B, C)
 
 
 def _assemble(x: Tensor, y: Tensor, z: Tensor, p: Tensor, batch: torch.Size) -> Tensor:
     """Columns (3, B) (or (3, 1)) x4 -> (*batch, 4, 4).
 
-    Built components-first as a contiguous (4, 4, B) block and transposed in one copy: much
-    faster than strided writes or a stack along the last axis.
+    Built components-first as a contiguous (4 rows, 4 columns, B) block, then transposed once.
     """
     B = math.prod(batch)
-    bottom = _basis(x.dtype, x.device)[4].expand(4, 1, B)
-    cols = torch.stack(torch.broadcast_tensors(x, y, z, p)).expand(4, 3, B)
-    return torch.cat((cols, bottom), 1).permute(2, 1, 0).contiguous().reshape(batch + (4, 4))
+    buf = x.new_empty((4, 4, B))
+    for k, col in enumerate((x, y, z, p)):
+        buf[:3, k] = col
+    buf[3, :3] = 0.0
+    buf[3, 3] = 1.0
+    return _to_batch_major(buf.reshape(16, B)).reshape(batch + (4, 4))
 
 
 def _cross(u: Tensor, v: Tensor) -> Tensor:
@@ -181,16 +193,15 @@ def _walk(
         [float(v) for v in t] if _is_const(t) else t.to(dtype=dtype, device=device).unbind(-1)  # type: ignore[union-attr]
         for t in (alpha, a, d, theta_offset)
     )
-    qt = q.reshape(-1, n).t()  # (n, B)
+    qt = torch.stack(q.reshape(-1, n).unbind(-1))  # (n, B); faster than .t().contiguous()
     if _is_const(theta_offset):
         if any(off_):
             qt = qt + torch.tensor(off_, dtype=dtype, device=device).unsqueeze(-1)
     else:
         qt = qt + theta_offset.to(dtype=dtype, device=device).unsqueeze(-1)  # type: ignore[union-attr]
-    qt = qt.contiguous()
     cs, ss = qt.cos().unbind(0), qt.sin().unbind(0)
 
-    x, y, z, p, _ = _basis(dtype, device)  # (3, 1) each: broadcast over B
+    x, y, z, p = _basis(dtype, device)  # (3, 1) each: broadcast over B
     frames = [(x, y, z, p)] if want_frames else None
     axes: list[Tensor] = []
     origins: list[Tensor] = []
@@ -235,7 +246,7 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: 
     for i, (z, o) in enumerate(zip(axes, origins)):
         buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
         buf[3:, i] = z
-    return buf.permute(2, 0, 1).contiguous().reshape(batch + (6, n))
+    return _to_batch_major(buf.reshape(6 * n, B)).reshape(batch + (6, n))
 
 
 # Below this many configurations, with constant DH parameters, FK is a product of 4x4 matrices
