@@ -161,7 +161,7 @@ def main() -> int:
         date = time.strftime("%Y-%m-%d %H:%M %Z")
         out(f"## Deploy loop, {date}{' (SCHED_FIFO)' if args.realtime else ''}")
         out("")
-        out(f"Machine: {_machine()}, **shared with other engineers' jobs** (load average {_load()} at start). "
+        out(f"Machine: {_machine()}, a shared VM (load average {_load()} at start; above 1, other jobs held a core). "
             f"Policy: {run}. Python {platform.python_version()}.")
         out("")
         out(f"### One control step in process, batch 1, {args.states} states (same inputs for every peer)")

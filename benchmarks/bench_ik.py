@@ -287,8 +287,8 @@ def main() -> int:
             "",
             f"- date: {dt.datetime.now().isoformat(timespec='seconds')}",
             f"- machine: {machine()}; torch {torch.__version__}, pytorch-kinematics {_version('pytorch-kinematics')}, "
-            f"{args.threads} thread(s) for sections 1-2; **shared with other engineers' jobs** (load average at start "
-            f"{load0[0]:.2f}, at end {load1[0]:.2f}: timings are pessimistic and noisy)",
+            f"{args.threads} thread(s) for sections 1-2; a shared VM: load average at start "
+            f"{load0[0]:.2f}, at end {load1[0]:.2f} (above 1, other jobs held a core and timings are pessimistic)",
             f"- command: `python {' '.join(sys.argv)}`",
             f"- pytorch-kinematics runs on the first {args.pk_goals:,} of the goals (it is too slow for all "
             f"{args.goals:,} in a benchmark run); ours is shown on both.",

@@ -386,7 +386,7 @@ def main() -> int:
     out("# MCU protocol benchmark")
     out()
     out(f"- date: {dt.datetime.now().isoformat(timespec='seconds')}")
-    out(f"- machine: {machine()}; **shared with other engineers' jobs** (load average at start: "
+    out(f"- machine: {machine()}; a shared VM (load average at start, above 1 when other jobs held a core: "
         f"{', '.join(f'{x:.2f}' for x in os.getloadavg())})")
     out(f"- command: `python benchmarks/bench_protocol.py {' '.join(sys.argv[1:])}`")
     out()
