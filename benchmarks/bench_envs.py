@@ -163,8 +163,8 @@ def main() -> None:
     lines = [
         "# Env throughput: single env, SB3 DummyVecEnv, batched ReachVecEnv",
         "",
-        f"- machine: {_cpu()}, nproc {__import__('os').cpu_count()}; **shared** with other engineers' jobs "
-        f"(load average at the end {' '.join(load)}), run under `nice`",
+        f"- machine: {_cpu()}, nproc {__import__('os').cpu_count()}; a shared VM "
+        f"(load average at the end {' '.join(load)}; above 1, other jobs held a core)",
         f"- date: {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}; torch {torch.__version__}, "
         f"{args.threads} torch thread(s); float32 state",
         f"- command: `nice .venv/bin/python benchmarks/bench_envs.py --threads {args.threads} --out benchmarks/results/envs.md`",
