@@ -43,7 +43,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from dhlearn.policy.metadata import FORMAT, FORMAT_VERSION, metadata_path_for
+from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for
 
 __all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "observation_layout",
            "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
@@ -261,7 +261,7 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
     module = ExportedReachPolicy(model.policy, task, loaded["obs_norm"]).eval()
     n = task.n
     q, qt, goal = random_states(task, 4, seed)
-    dyn = {k: {0: "batch"} for k in INPUTS + OUTPUTS}
+    dyn = {k: {0: BATCH_DIM} for k in INPUTS + OUTPUTS}
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # TorchScript exporter deprecation and tracer notes
         torch.onnx.export(module, (q, qt, goal), str(onnx_path), dynamo=False, opset_version=OPSET,
@@ -303,18 +303,18 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
             "action_scale": task.action_scale, "dtype": str(task.dtype).removeprefix("torch."),
         },
         "inputs": [
-            {"name": "q", "shape": ["batch", n], "dtype": "float32", "unit": "rad", "meaning": "measured joint positions"},
-            {"name": "q_target", "shape": ["batch", n], "dtype": "float32", "unit": "rad",
+            {"name": "q", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "rad", "meaning": "measured joint positions"},
+            {"name": "q_target", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "rad",
              "meaning": "joint targets currently commanded (at start: q)"},
-            {"name": "goal", "shape": ["batch", 3], "dtype": "float32", "unit": "m",
+            {"name": "goal", "shape": [BATCH_DIM, 3], "dtype": "float32", "unit": "m",
              "meaning": "goal position of the tool point in the base frame"},
         ],
         "outputs": [
-            {"name": "q_target_next", "shape": ["batch", n], "dtype": "float32", "unit": "rad",
+            {"name": "q_target_next", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "rad",
              "meaning": "next joint targets, clipped to the joint limits"},
-            {"name": "tool_position", "shape": ["batch", 3], "dtype": "float32", "unit": "m",
+            {"name": "tool_position", "shape": [BATCH_DIM, 3], "dtype": "float32", "unit": "m",
              "meaning": "tool point of the input q (forward kinematics)"},
-            {"name": "action", "shape": ["batch", n], "dtype": "float32", "unit": "1",
+            {"name": "action", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "1",
              "meaning": "the policy's action as applied, in [-1, 1]"},
         ],
         "observation": {

@@ -22,6 +22,7 @@ __all__ = ["PolicyError", "PolicyMetadata", "load_metadata", "FORMAT", "FORMAT_V
 
 FORMAT = "dhlearn-policy"
 FORMAT_VERSION = 1
+BATCH_DIM = "batch"  # name of the graph's symbolic batch axis
 # top-level keys every policy.json has
 REQUIRED = ("format", "format_version", "robot", "control", "inputs", "outputs", "observation", "action", "onnx")
 

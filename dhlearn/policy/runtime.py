@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from dhlearn.policy.metadata import PolicyError, PolicyMetadata, load_metadata, metadata_path_for
+from dhlearn.policy.metadata import BATCH_DIM, PolicyError, PolicyMetadata, load_metadata, metadata_path_for
 
 __all__ = ["PolicyRuntime", "PolicyStep", "PolicyError", "LIMIT_SLACK"]
 
@@ -70,6 +70,15 @@ class PolicyRuntime:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
             self.session = ort.InferenceSession(blob, sess_options=opts, providers=["CPUExecutionProvider"])
+            # The control loop runs batch 1. A session with the symbolic batch fixed to 1 lets ONNX
+            # Runtime fold the graph's shape arithmetic (FK, Jacobian): about 2.5x faster per step.
+            opts1 = ort.SessionOptions()
+            opts1.intra_op_num_threads = int(threads)
+            opts1.inter_op_num_threads = 1
+            opts1.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            opts1.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            opts1.add_free_dimension_override_by_name(BATCH_DIM, 1)
+            self._session1 = ort.InferenceSession(blob, sess_options=opts1, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types
             raise PolicyError(f"{self.path}: ONNX Runtime cannot load it: {e}") from e
         got_in = [i.name for i in self.session.get_inputs()]
@@ -105,7 +114,8 @@ class PolicyRuntime:
         batch = {v.shape[0] for v in feed.values()}
         if len(batch) != 1:
             raise PolicyError(f"inputs have different batch sizes: { {k: v.shape for k, v in feed.items()} }")
-        outs = self.session.run(self._outputs, feed)
+        session = self._session1 if batch == {1} else self.session
+        outs = session.run(self._outputs, feed)
         res = {name: np.asarray(o, dtype=np.float64) for name, o in zip(self._outputs, outs)}
         for name, v in res.items():
             if not np.all(np.isfinite(v)):
