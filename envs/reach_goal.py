@@ -85,14 +85,21 @@ class ReachGoalEnv(ReachEnv):
         }
 
     def step(self, action: Any):  # type: ignore[override]
-        reward, terminated, info = self._step_tensors(action, action_term=False)
-        return self._observation(), reward, terminated, False, info
+        _, terminated, info = self._step_tensors(action, action_term=False)
+        obs = self._observation()
+        # As in Gymnasium-Robotics, the reward is compute_reward() of the returned (float32) goals,
+        # so that HER's relabelled rewards and the env's own agree bit for bit; the terms in info
+        # are recomputed from the same goals so that they still sum to it.
+        terms = self._terms(obs["achieved_goal"], obs["desired_goal"])
+        info.update({k: float(v) for k, v in terms.items()})
+        return obs, float(sum_terms(terms).numpy().astype(np.float32)), terminated, False, info
 
-    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> np.ndarray:
-        """Vectorised reward: achieved_goal, desired_goal (..., 3) m -> (...,) float32."""
+    def _terms(self, achieved_goal: Any, desired_goal: Any) -> dict[str, torch.Tensor]:
         a = torch.as_tensor(np.asarray(achieved_goal), dtype=torch.float64)
         d = torch.as_tensor(np.asarray(desired_goal), dtype=torch.float64)
         dist = (a - d).square().sum(-1).sqrt()
-        terms = self.task.reward_terms(dist, None)
-        r = sum_terms(terms)
-        return r.numpy().astype(np.float32)
+        return self.task.reward_terms(dist, None)
+
+    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> np.ndarray:
+        """Vectorised reward: achieved_goal, desired_goal (..., 3) m -> (...,) float32."""
+        return sum_terms(self._terms(achieved_goal, desired_goal)).numpy().astype(np.float32)
