@@ -30,6 +30,7 @@ __all__ = [
     "RobotConfig",
     "load_robot_config",
     "robot_config_path",
+    "read_yaml",
     "ROBOTS_DIR",
 ]
 
@@ -295,18 +296,22 @@ def robot_config_path(name_or_path: str | Path) -> Path:
     return candidate
 
 
-def load_robot_config(name_or_path: str | Path = "paper6r") -> RobotConfig:
-    """Load and validate a robot YAML by name (``paper6r``) or path."""
+def read_yaml(path: str | Path) -> Any:
+    """Parse a YAML file; an unreadable file or bad YAML raises :class:`ConfigError` naming it."""
     import yaml  # local: keeps `import dhlearn` light
 
-    path = robot_config_path(name_or_path)
     source = str(path)
     try:
-        text = path.read_text()
+        text = Path(path).read_text()
     except OSError as e:
         raise ConfigError(source, "<file>", f"cannot read: {e.strerror}") from e
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise ConfigError(source, "<yaml>", f"not valid YAML: {e}") from e
-    return _parse_robot(data, source)
+
+
+def load_robot_config(name_or_path: str | Path = "paper6r") -> RobotConfig:
+    """Load and validate a robot YAML by name (``paper6r``) or path."""
+    path = robot_config_path(name_or_path)
+    return _parse_robot(read_yaml(path), str(path))

@@ -255,19 +255,10 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
 
 def load_train_config(path: str | Path) -> TrainConfig:
     """Read and validate a training recipe YAML. Raises :class:`ConfigError`."""
-    import yaml
+    from dhlearn.config import read_yaml
 
-    p = Path(path)
-    src = str(p)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(src, "<file>", f"cannot read: {e.strerror}") from e
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError(src, "<yaml>", f"not valid YAML: {e}") from e
-    cfg = parse_train_config(data, src)
+    src = str(path)
+    cfg = parse_train_config(read_yaml(path), src)
     # fail now, not after training, if the robot is unknown
     from dhlearn.config import load_robot_config
 
