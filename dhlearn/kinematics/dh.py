@@ -235,16 +235,23 @@ def _walk(
     return (x, y, z, p), frames, axes, origins
 
 
-def _jacobian(axes: list[Tensor], origins: list[Tensor], p_tool: Tensor, batch: torch.Size) -> Tensor:
-    """Columns ``[z_i x (p_tool - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n).
+def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch.Size) -> Tensor:
+    """Columns ``[z_i x (p - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n).
 
+    ``p`` is the tool point as the walk left it. An origin that *is* that tensor (the chain
+    added no offset after joint i: a spherical wrist with the tool at its centre) has a zero
+    lever arm, so its linear column is exactly zero and the cross product is skipped.
     Each column is written into a contiguous (6, n, B) block, then one transposing copy.
     """
     B = math.prod(batch)
     n = len(axes)
+    p_tool = p.expand(3, B)
     buf = p_tool.new_empty((6, n, B))
     for i, (z, o) in enumerate(zip(axes, origins)):
-        buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
+        if o is p:
+            buf[:3, i] = 0.0
+        else:
+            buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
         buf[3:, i] = z
     return _to_batch_major(buf.reshape(6 * n, B)).reshape(batch + (6, n))
 
@@ -358,7 +365,6 @@ def fk_and_jacobian(
     """
     (x, y, z, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True)
     batch = q.shape[:-1]
-    p = p.expand(3, math.prod(batch))
     return _assemble(x, y, z, p, batch), _jacobian(axes, origins, p, batch)
 
 
@@ -377,4 +383,4 @@ def jacobian_chain(
     """
     (_, _, _, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True)
     batch = q.shape[:-1]
-    return _jacobian(axes, origins, p.expand(3, math.prod(batch)), batch)
+    return _jacobian(axes, origins, p, batch)
