@@ -247,3 +247,20 @@ def test_small_batch_path_equals_column_walk(convention):
     paper = dhlearn.load_robot("paper6r")
     qp = paper.random_q(3, torch.Generator().manual_seed(1))
     assert np.abs(paper.fk(qp).numpy() - paper_fk(qp.numpy())).max() < CLOSED_FORM_TOL
+
+
+def test_jacobian_with_autograd_equals_without():
+    """The Jacobian takes a different write path when gradients are needed; both must agree."""
+    robot = dhlearn.load_robot("paper6r", learnable=True)
+    q = robot.random_q(300, torch.Generator().manual_seed(12))
+    with torch.no_grad():
+        J_plain = robot.jacobian(q)
+    J = robot.jacobian(q)
+    assert J.requires_grad
+    assert torch.allclose(J, J_plain, atol=1e-15)
+    J.sum().backward()
+    assert robot.a.grad is not None and torch.isfinite(robot.a.grad).all()
+    qg = q.clone().requires_grad_(True)
+    J_q = dhlearn.load_robot("paper6r").jacobian(qg)
+    assert torch.allclose(J_q, J_plain, atol=1e-15)
+    assert torch.autograd.grad(J_q.square().sum(), qg)[0].abs().sum() > 0

@@ -173,6 +173,7 @@ def _walk(
     T_last_tool: Tensor | None,
     want_frames: bool,
     want_jacobian: bool,
+    want_pose: bool = True,
 ):
     """Compose the chain over the flattened batch.
 
@@ -212,7 +213,9 @@ def _walk(
             # T <- T RotX(alpha_{i-1}) TransX(a_{i-1}) RotZ(theta_i) TransZ(d_i)
             p = _add_scaled(p, a_[i], x)
             y, z = _rot_x(y, z, alpha_[i])
-            x, y = _rot_z(x, y, c, s)
+            # the last RotZ only turns x and y, which a Jacobian-only call never reads
+            if want_pose or want_frames or T_last_tool is not None or i < n - 1:
+                x, y = _rot_z(x, y, c, s)
             p = _add_scaled(p, d_[i], z)
             if want_jacobian:
                 axes.append(z)
@@ -247,9 +250,15 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch
     n = len(axes)
     p_tool = p.expand(3, B)
     buf = p_tool.new_empty((6, n, B))
+    # without autograd, the cross products are written straight into the block
+    direct = not torch.is_grad_enabled() or not (p.requires_grad or any(z.requires_grad for z in axes))
     for i, (z, o) in enumerate(zip(axes, origins)):
         if o is p:
             buf[:3, i] = 0.0
+        elif direct:
+            z, r = z.expand(3, B), p_tool - o
+            for k, (u, v) in enumerate(((1, 2), (2, 0), (0, 1))):
+                torch.addcmul(z[u] * r[v], z[v], r[u], value=-1.0, out=buf[k, i])
         else:
             buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
         buf[3:, i] = z
@@ -381,6 +390,7 @@ def jacobian_chain(
 
     Column i is ``[z_i x (p_tool - o_i); z_i]`` with z_i, o_i the axis and a point of joint i.
     """
-    (_, _, _, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True)
+    (_, _, _, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True,
+                                           want_pose=False)
     batch = q.shape[:-1]
     return _jacobian(axes, origins, p, batch)
