@@ -269,7 +269,7 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch
 # with the constant parts pre-multiplied: ~20 torch dispatches instead of ~65, which is what
 # bounds latency at batch 1. Larger batches use the column walk (far less memory traffic).
 _FEW = 4
-_FEW_CACHE: dict[tuple, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+_FEW_CACHE: dict[tuple, tuple] = {}
 
 
 def _few_constants(alpha, a, d, off, convention: DHConvention, dtype, device):
@@ -300,22 +300,24 @@ def _few_constants(alpha, a, d, off, convention: DHConvention, dtype, device):
     Es[1, 0], Es[0, 1] = 1.0, -1.0
     E0 = torch.zeros(4, 4, dtype=f64)
     E0[2, 2] = E0[3, 3] = 1.0
-    out = (C.to(dtype=dtype, device=device), torch.tensor(off, dtype=dtype, device=device),
-           torch.stack((Ec, Es)).to(dtype=dtype, device=device), E0.to(dtype=dtype, device=device))
+    cast = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
+    # None marks factors that are identities (skipped: each torch call costs ~2 us at batch 1)
+    C0 = None if torch.equal(C[0], torch.eye(4, dtype=f64)) else cast(C[0])
+    off_t = cast(torch.tensor(off, dtype=f64)) if any(off) else None
+    out = (C0, cast(C[1:]), off_t, cast(Ec), cast(Es), cast(E0))
     _FEW_CACHE[key] = out
     return out
 
 
 def _fk_few(q: Tensor, alpha, a, d, off, convention: DHConvention, T_last_tool: Tensor | None) -> Tensor:
     """FK for a handful of configurations: q (..., n) -> (..., 4, 4); constant parameters only."""
-    n = len(alpha)
-    C, off_t, E, E0 = _few_constants(alpha, a, d, off, convention, q.dtype, q.device)
-    theta = (q + off_t).unsqueeze(-1).unsqueeze(-1)  # (..., n, 1, 1)
-    Rz = torch.addcmul(torch.addcmul(E0, theta.cos(), E[0]), theta.sin(), E[1])  # (..., n, 4, 4)
-    M = Rz @ C[1:]
-    T = C[0] @ M[..., 0, :, :]
-    for i in range(1, n):
-        T = T @ M[..., i, :, :]
+    C0, C_rest, off_t, Ec, Es, E0 = _few_constants(alpha, a, d, off, convention, q.dtype, q.device)
+    theta = (q if off_t is None else q + off_t)[..., None, None]  # (..., n, 1, 1)
+    Rz = torch.addcmul(torch.addcmul(E0, theta.cos(), Ec), theta.sin(), Es)  # (..., n, 4, 4)
+    Ms = (Rz @ C_rest).unbind(-3)
+    T = Ms[0] if C0 is None else C0 @ Ms[0]
+    for M in Ms[1:]:
+        T = T @ M
     if T_last_tool is not None:
         T = T @ T_last_tool.to(dtype=q.dtype, device=q.device)
     return T
