@@ -264,3 +264,30 @@ def test_jacobian_with_autograd_equals_without():
     J_q = dhlearn.load_robot("paper6r").jacobian(qg)
     assert torch.allclose(J_q, J_plain, atol=1e-15)
     assert torch.autograd.grad(J_q.square().sum(), qg)[0].abs().sum() > 0
+
+
+def test_fk_and_jacobian_export_to_onnx(tmp_path):
+    """The kernels trace into ONNX (the deployed policy graph has them inside) and ONNX Runtime
+    gives the same pose and Jacobian."""
+    import warnings
+
+    import onnxruntime as ort
+
+    robot = dhlearn.load_robot("paper6r")
+
+    class Kin(torch.nn.Module):
+        def forward(self, q):
+            T, J = robot.fk_and_jacobian(q)
+            return T, J, robot.jacobian(q)
+
+    q = robot.random_q(64, torch.Generator().manual_seed(3)).float()
+    path = tmp_path / "kin.onnx"
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(Kin(), (q[:4],), str(path), dynamo=False, opset_version=17, input_names=["q"],
+                          output_names=["T", "J", "J_only"], dynamic_axes={"q": {0: "b"}, "T": {0: "b"}, "J": {0: "b"}, "J_only": {0: "b"}})
+    T, J, J_only = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"q": q.numpy()})
+    T_ref, J_ref = robot.fk_and_jacobian(q)
+    assert np.abs(T - T_ref.numpy()).max() < 1e-5
+    assert np.abs(J - J_ref.numpy()).max() < 1e-5
+    assert np.abs(J_only - J_ref.numpy()).max() < 1e-5

@@ -250,8 +250,11 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch
     n = len(axes)
     p_tool = p.expand(3, B)
     buf = p_tool.new_empty((6, n, B))
-    # without autograd, the cross products are written straight into the block
-    direct = not torch.is_grad_enabled() or not (p.requires_grad or any(z.requires_grad for z in axes))
+    # without autograd, the cross products are written straight into the block; not while
+    # tracing (ONNX export), where out= writes into views are not recorded faithfully
+    direct = not torch.jit.is_tracing() and (
+        not torch.is_grad_enabled() or not (p.requires_grad or any(z.requires_grad for z in axes))
+    )
     for i, (z, o) in enumerate(zip(axes, origins)):
         if o is p:
             buf[:3, i] = 0.0
