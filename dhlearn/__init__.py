@@ -5,7 +5,9 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dhlearn._lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -26,9 +28,4 @@ if TYPE_CHECKING:  # pragma: no cover
     from dhlearn.robot import Robot, load_robot
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'dhlearn' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)

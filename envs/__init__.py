@@ -14,7 +14,9 @@ Without importing this package first, ``gym.make("envs:dhlearn/Reach-v0")`` impo
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dhlearn._lazy import lazy_getattr
 
 import gymnasium as gym
 
@@ -47,9 +49,4 @@ if TYPE_CHECKING:  # pragma: no cover
     from envs.vec_env import ReachVecEnv
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'envs' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -7,7 +7,9 @@ deployment host never loads torch.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dhlearn._lazy import lazy_getattr
 
 __all__ = ["export_policy", "PolicyRuntime", "PolicyStep", "PolicyMetadata", "PolicyError", "load_metadata"]
 
@@ -26,9 +28,4 @@ if TYPE_CHECKING:  # pragma: no cover
     from dhlearn.policy.runtime import PolicyRuntime, PolicyStep
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'dhlearn.policy' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)
