@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -32,17 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-
-def _machine() -> str:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} CPUs"
+from dhlearn.machine import machine_summary  # noqa: E402  (after the path insert)
 
 
 def _load() -> str:
@@ -63,7 +52,6 @@ def _timeit(f, n: int) -> np.ndarray:
 
 def bench_step(run: Path, onnx_path: Path, n: int) -> list[tuple[str, float, float]]:
     import torch
-    from stable_baselines3 import PPO, SAC
 
     from dhlearn.policy.export import ExportedReachPolicy, load_run, random_states
     from dhlearn.policy.runtime import PolicyRuntime
@@ -161,8 +149,8 @@ def main() -> int:
         date = time.strftime("%Y-%m-%d %H:%M %Z")
         out(f"## Deploy loop, {date}{' (SCHED_FIFO)' if args.realtime else ''}")
         out("")
-        out(f"Machine: {_machine()}, a shared VM (load average {_load()} at start; above 1, other jobs held a core). "
-            f"Policy: {run}. Python {platform.python_version()}.")
+        out(f"Machine: {machine_summary()}, a shared VM (load average {_load()} at start; above 1, other jobs held a core). "
+            f"Policy: {run}.")
         out("")
         out(f"### One control step in process, batch 1, {args.states} states (same inputs for every peer)")
         out("")

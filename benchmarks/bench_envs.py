@@ -13,9 +13,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -25,6 +23,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
+from dhlearn.machine import machine_summary
 from envs.vec_env import ReachVecEnv
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,17 +69,6 @@ def bench_batched(n: int, actions: np.ndarray, min_s: float) -> float:
     for a in actions[:5]:
         venv.step(a)
     return _time_steps(venv.step, actions, min_s)
-
-
-def _cpu() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor()
 
 
 def _training_section() -> list[str]:
@@ -163,7 +151,7 @@ def main() -> None:
     lines = [
         "# Env throughput: single env, SB3 DummyVecEnv, batched ReachVecEnv",
         "",
-        f"- machine: {_cpu()}, nproc {__import__('os').cpu_count()}; a shared VM "
+        f"- machine: {machine_summary()}; a shared VM "
         f"(load average at the end {' '.join(load)}; above 1, other jobs held a core)",
         f"- date: {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}; torch {torch.__version__}, "
         f"{args.threads} torch thread(s); float32 state",

@@ -12,24 +12,15 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import platform
 import statistics
-import subprocess
 import time
 
 import pytorch_kinematics as pk
 import torch
 
 import dhlearn
+from dhlearn.machine import machine_summary
 from dhlearn.urdf import TOOL_LINK
-
-
-def machine() -> str:
-    try:
-        model = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor()
-    return f"{model}, {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores, {platform.system()} {platform.release()}"
 
 
 def timed(f, min_time: float) -> float:
@@ -90,7 +81,7 @@ def main() -> None:
             "# FK / Jacobian benchmark: dhlearn vs pytorch-kinematics",
             "",
             f"- date: {dt.datetime.now().strftime('%Y-%m-%d %H:%M')}",
-            f"- machine: {machine()}",
+            f"- machine: {machine_summary()}",
             f"- torch {torch.__version__}, pytorch-kinematics {getattr(pk, '__version__', '0.10')}, {args.threads} threads, float32",
             f"- robot: {args.robot}; inputs: random in-limit configurations, the same for both",
             f"- method: the two sides alternate, {args.rounds} rounds of >= {args.min_time} s each; medians",

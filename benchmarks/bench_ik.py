@@ -22,9 +22,7 @@ import argparse
 import datetime as dt
 import math
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 
@@ -33,6 +31,7 @@ import torch
 import dhlearn
 from dhlearn.ik import analytic_ik, solve_lm
 from dhlearn.kinematics import rotation_angle
+from dhlearn.machine import machine_summary
 from dhlearn.urdf import TOOL_LINK
 
 TIGHT = (1e-5, 1e-5)  # m, rad: TRAC-IK's published tolerance
@@ -46,15 +45,6 @@ def _version(dist: str) -> str:
         return version(dist)
     except PackageNotFoundError:
         return "?"
-
-
-def machine() -> str:
-    try:
-        model = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor()
-    nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
-    return f"{model}, {nproc} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
 def errors(robot, q: torch.Tensor, T_goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -286,7 +276,7 @@ def main() -> int:
             "# IK benchmark",
             "",
             f"- date: {dt.datetime.now().isoformat(timespec='seconds')}",
-            f"- machine: {machine()}; torch {torch.__version__}, pytorch-kinematics {_version('pytorch-kinematics')}, "
+            f"- machine: {machine_summary()}; torch {torch.__version__}, pytorch-kinematics {_version('pytorch-kinematics')}, "
             f"{args.threads} thread(s) for sections 1-2; a shared VM: load average at start "
             f"{load0[0]:.2f}, at end {load1[0]:.2f} (above 1, other jobs held a core and timings are pessimistic)",
             f"- command: `python {' '.join(sys.argv)}`",

@@ -26,7 +26,6 @@ import argparse
 import binascii
 import datetime as dt
 import os
-import platform
 import random
 import select
 import signal
@@ -40,6 +39,7 @@ from collections import Counter
 import numpy as np
 
 from dhlearn.config import load_robot_config
+from dhlearn.machine import machine_summary
 from dhlearn.mcu.firmware import Firmware, FirmwareSettings
 from dhlearn.protocol import cobs
 from dhlearn.protocol.client import McuClient
@@ -55,14 +55,6 @@ from dhlearn.protocol.messages import (
 )
 
 CFG = load_robot_config("paper6r")
-
-
-def machine() -> str:
-    try:
-        model = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor()
-    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
 
 
 # ----------------------------------------------------------------------------- fuzz
@@ -386,7 +378,7 @@ def main() -> int:
     out("# MCU protocol benchmark")
     out()
     out(f"- date: {dt.datetime.now().isoformat(timespec='seconds')}")
-    out(f"- machine: {machine()}; a shared VM (load average at start, above 1 when other jobs held a core: "
+    out(f"- machine: {machine_summary()}; a shared VM (load average at start, above 1 when other jobs held a core: "
         f"{', '.join(f'{x:.2f}' for x in os.getloadavg())})")
     out(f"- command: `python benchmarks/bench_protocol.py {' '.join(sys.argv[1:])}`")
     out()

@@ -438,12 +438,6 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
 def _machine() -> dict[str, Any]:
     import os
 
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "nproc": os.cpu_count(), "python": platform.python_version()}
+    from dhlearn.machine import cpu_model
+
+    return {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version()}
