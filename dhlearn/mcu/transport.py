@@ -51,6 +51,26 @@ def _wait_time(fw: Firmware, now: float) -> float:
     return min(max(fw.next_deadline() - now, 0.0), _MAX_WAIT)
 
 
+def _send(out: bytearray, reply: bytes, write: Callable[[bytearray], int], max_backlog: int,
+          counters: "TransportCounters") -> None:
+    """Queue the firmware's reply behind what the peer has not read yet, then write what the
+    non-blocking ``write`` takes. A reply that would push the backlog past ``max_backlog`` is
+    dropped whole (and its frames counted), so a peer that stops reading never gets stale states.
+    Other ``OSError`` s from ``write`` propagate: the caller decides what a broken link means."""
+    if reply:
+        if len(out) + len(reply) <= max_backlog:
+            out += reply
+        else:
+            counters.frames_dropped_tx += reply.count(0)
+    if out:
+        try:
+            n = write(out)
+            counters.bytes_out += n
+            del out[:n]
+        except (BlockingIOError, InterruptedError):
+            pass
+
+
 def serve_pty(
     fw: Firmware, *, on_ready: Callable[[str], None], should_stop: Callable[[], bool],
     clock: Callable[[], float] = time.monotonic, max_backlog: int = _BACKLOG,
@@ -74,18 +94,7 @@ def serve_pty(
                     time.sleep(_MAX_WAIT)
                 counters.bytes_in += len(data)
             reply = fw.step(data, clock())
-            if reply:
-                if len(out) + len(reply) <= max_backlog:
-                    out += reply
-                else:
-                    counters.frames_dropped_tx += reply.count(0)
-            if out:
-                try:
-                    n = os.write(master, out)
-                    counters.bytes_out += n
-                    del out[:n]
-                except (BlockingIOError, InterruptedError):
-                    pass
+            _send(out, reply, lambda b: os.write(master, b), max_backlog, counters)
     finally:
         os.close(master)
         os.close(slave)
@@ -141,21 +150,11 @@ def serve_tcp(
             reply = fw.step(data, clock())
             if conn is None:
                 continue
-            if reply:
-                if len(out) + len(reply) <= max_backlog:
-                    out += reply
-                else:
-                    counters.frames_dropped_tx += reply.count(0)
-            if out:
-                try:
-                    n = conn.send(out)
-                    counters.bytes_out += n
-                    del out[:n]
-                except (BlockingIOError, InterruptedError):
-                    pass
-                except OSError:
-                    conn.close()
-                    conn = None
+            try:
+                _send(out, reply, conn.send, max_backlog, counters)
+            except OSError:  # the peer went away (reset, broken pipe): wait for the next one
+                conn.close()
+                conn = None
     finally:
         if conn is not None:
             conn.close()
