@@ -161,7 +161,7 @@ def step_ik_query(cfg: DemoConfig) -> StepResult:
         pe, re = float(dp.norm()), float(dw.norm())
         good = bool(res.converged) and pe < IK_POS_TOL and re < IK_ROT_TOL and bool(robot.within_limits(res.q))
         ok &= good
-        rows.append((f"IK {method}", f"q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in res.q.tolist())
+        rows.append((f"IK {method}", "q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in res.q.tolist())
                      + f"] deg, error {pe:.1e} m / {re:.1e} rad, {wall * 1e3:.1f} ms {'OK' if good else 'FAIL'}"))
     try:
         from dhlearn.ik import analytic_ik

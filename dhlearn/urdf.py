@@ -185,7 +185,7 @@ def robot_to_urdf(config: RobotConfig) -> str:
         out.append("  </joint>")
     parent = names[-1]
     if flange is not None:
-        out.append(f'  <link name="flange"/>')
+        out.append('  <link name="flange"/>')
         out.append(f'  <joint name="flange_joint" type="fixed"><parent link={quoteattr(parent)}/><child link="flange"/>{flange.xml()}</joint>')
         parent = "flange"
     out.append(f"  <link name={quoteattr(TOOL_LINK)}/>")

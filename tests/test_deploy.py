@@ -8,7 +8,6 @@ The reference for the trajectory is the env (``envs.reach.ReachEnv`` stepped wit
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -41,8 +41,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
     """Every distinct solution (analytic branches where they exist, else many LM seeds)."""
-    import torch
-
     from dhlearn.ik import analytic_ik, solve_lm
     from dhlearn.ik.analytic import paper6r_geometry
 
@@ -76,8 +74,6 @@ def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
 
 
 def _describe(robot, q, target, is_pose: bool, source: str, branch=None) -> dict:
-    import torch
-
     from dhlearn.ik.lm import _errors
 
     T = robot.fk(q)

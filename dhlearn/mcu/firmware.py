@@ -47,7 +47,6 @@ from dhlearn.protocol.messages import (
     JointState,
     McuState,
     MessageError,
-    MsgType,
     Nack,
     SetGripper,
     SetJointTargets,
@@ -362,7 +361,7 @@ class Firmware:
             self._nack(frame, ErrorCode.WRONG_JOINT_COUNT, self.n, out)
             return
         # plain floats: six comparisons are cheaper than NumPy's call overhead
-        lo, hi, tol = self._lo_tol, self._hi_tol, self.settings.range_tolerance
+        lo, hi = self._lo_tol, self._hi_tol
         for i, v in enumerate(msg.positions):
             if not math.isfinite(v):
                 self._nack(frame, ErrorCode.NOT_FINITE, i, out)

@@ -32,7 +32,7 @@ from dhlearn.config import RobotConfig
 from dhlearn.protocol.client import McuClient
 from dhlearn.protocol.messages import JointState as McuJointState
 from dhlearn.ros import require_ros
-from dhlearn.ros.core import COMMANDS, LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, BridgeCore, Diagnostics
+from dhlearn.ros.core import COMMANDS, LEVEL_OK, LEVEL_WARN, BridgeCore, Diagnostics
 from dhlearn.ros.goals import GoalHandler
 from dhlearn.ros.validate import RejectedMessage, check_point_goal, check_pose_goal
 
