@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
-from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain
+from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
 from dhlearn.kinematics.rotations import make_pose
 
 __all__ = ["Robot", "load_robot"]
@@ -113,6 +113,11 @@ class Robot(nn.Module):
     def fk_and_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(T_base_tool (..., 4, 4), J (..., 6, n))`` in one pass."""
         return fk_and_jacobian(q, *self._dh(), self.convention, self._tool())
+
+    def position_jacobian_columns(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """Tool point and position Jacobian, components-first: q (B, n) -> ``(p (3, B) m,
+        Jp (3, n, B) m/rad)`` (see :func:`dhlearn.kinematics.position_jacobian_columns`)."""
+        return position_jacobian_columns(q, *self._dh(), self.convention, self._tool())
 
     def forward(self, q: Tensor) -> Tensor:
         """Same as :meth:`fk`: q (..., n) -> (..., 4, 4)."""

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dhlearn.config import ConfigError
+from dhlearn.pretrain import TEACHERS, PretrainConfig
 
 __all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "load_train_config", "parse_train_config",
            "train", "ALGOS", "CURVE_SEED"]
@@ -60,6 +61,7 @@ class EnvConfig:
     terminate_on_success: bool = True
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides
     hard_goal_fraction: float = 0.0  # curriculum: share of resets replaying failed goals (training only)
+    ik_feature: bool | None = None  # closed-form IK slices in the observation; None: where the arm has them
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`envs.task.ReachTask` (reward as a RewardWeights)."""
@@ -68,7 +70,7 @@ class EnvConfig:
         return {
             "robot": self.robot, "start": self.start, "action_scale": self.action_scale,
             "success_threshold": self.success_threshold, "terminate_on_success": self.terminate_on_success,
-            "reward": RewardWeights(**self.reward),
+            "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
         }
 
 
@@ -102,6 +104,7 @@ class TrainConfig:
     max_wall_s: float | None = None  # stop early at this training wall time (s)
     torch_threads: int = 1
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    pretrain: PretrainConfig = PretrainConfig()
     source: str = "<memory>"
 
     def to_dict(self) -> dict[str, Any]:
@@ -152,6 +155,17 @@ def _positive(v: float, src: str, path: str, strict: bool = True) -> None:
         raise ConfigError(src, path, f"must be {'>' if strict else '>='} 0, got {v}")
 
 
+def _check_ik_feature(robot: Any, src: str) -> None:
+    """ConfigError at env.ik_feature when the arm (a RobotConfig) has no closed-form IK feature."""
+    from dhlearn.robot import Robot
+    from envs.observation import ik_feature_available
+
+    why = ik_feature_available(Robot(robot))
+    if why is not None:
+        raise ConfigError(src, "env.ik_feature", f"true, but not available for robot {robot.name!r}: {why} "
+                          "(set it to false or leave it out)")
+
+
 def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     """Validate plain data (as loaded from YAML) into a :class:`TrainConfig`."""
     from dhlearn.evaluate import EVAL_SEED
@@ -160,7 +174,7 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     if not isinstance(data, Mapping):
         raise ConfigError(src, "<root>", f"expected a mapping, got {type(data).__name__}")
     top = {"name", "algo", "seed", "total_timesteps", "env", "policy", "eval", "learning_rate", "lr_schedule",
-           "max_wall_s", "torch_threads", "algo_kwargs"}
+           "max_wall_s", "torch_threads", "algo_kwargs", "pretrain"}
     extra = sorted(set(data) - top)
     if extra:
         raise ConfigError(src, extra[0], f"unknown field (allowed: {', '.join(sorted(top))})")
@@ -202,6 +216,7 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
         terminate_on_success=_get(e, "terminate_on_success", bool, True, src, "env"),
         reward={k: float(v) for k, v in reward.items()},
         hard_goal_fraction=_get(e, "hard_goal_fraction", float, 0.0, src, "env"),
+        ik_feature=_get(e, "ik_feature", (bool, type(None)), None, src, "env"),
     )
     if not 0.0 <= env.hard_goal_fraction < 1.0:
         raise ConfigError(src, "env.hard_goal_fraction", f"must be in [0, 1), got {env.hard_goal_fraction}")
@@ -235,6 +250,26 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     _positive(evc.curve_goals, src, "eval.curve_goals")
     _positive(evc.curve_every_s, src, "eval.curve_every_s")
 
+    pt = _section(data, "pretrain", set(PretrainConfig.__dataclass_fields__), src)
+    pre = PretrainConfig(
+        teacher=_get(pt, "teacher", str, "none", src, "pretrain"),
+        steps=_get(pt, "steps", int, 200, src, "pretrain"),
+        epochs=_get(pt, "epochs", int, 10, src, "pretrain"),
+        batch_size=_get(pt, "batch_size", int, 2048, src, "pretrain"),
+        learning_rate=_get(pt, "learning_rate", float, 1e-3, src, "pretrain"),
+        noise=_get(pt, "noise", float, 0.2, src, "pretrain"),
+        value=_get(pt, "value", bool, True, src, "pretrain"),
+    )
+    if pre.teacher not in TEACHERS:
+        raise ConfigError(src, "pretrain.teacher", f"must be one of {', '.join(TEACHERS)}, got {pre.teacher!r}")
+    if pre.enabled and algo != "ppo":
+        raise ConfigError(src, "pretrain.teacher", f"behaviour cloning warm-starts PPO's actor-critic, not {algo}")
+    if pre.enabled and env.ik_feature is False:
+        raise ConfigError(src, "pretrain.teacher", "the ik teacher reads the observation's IK feature: env.ik_feature is false")
+    for k in ("steps", "epochs", "batch_size", "learning_rate"):
+        _positive(getattr(pre, k), src, f"pretrain.{k}")
+    _positive(pre.noise, src, "pretrain.noise", strict=False)
+
     ak = data.get("algo_kwargs", {}) or {}
     if not isinstance(ak, Mapping):
         raise ConfigError(src, "algo_kwargs", f"expected a mapping, got {type(ak).__name__}")
@@ -249,7 +284,7 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     return TrainConfig(
         name=name, algo=algo, seed=seed, total_timesteps=total, env=env, policy=policy, eval=evc,
         learning_rate=lr, lr_schedule=sched, max_wall_s=max_wall, torch_threads=threads, algo_kwargs=kwargs,
-        source=src,
+        pretrain=pre, source=src,
     )
 
 
@@ -263,9 +298,18 @@ def load_train_config(path: str | Path) -> TrainConfig:
     from dhlearn.config import load_robot_config
 
     try:
-        load_robot_config(cfg.env.robot)
+        robot = load_robot_config(cfg.env.robot)
     except FileNotFoundError as e:
         raise ConfigError(src, "env.robot", str(e)) from e
+    if cfg.env.ik_feature:
+        _check_ik_feature(robot, src)
+    if cfg.pretrain.enabled and cfg.env.ik_feature is None:
+        from dhlearn.robot import Robot
+        from envs.observation import ik_feature_available
+
+        why = ik_feature_available(Robot(robot))
+        if why is not None:
+            raise ConfigError(src, "pretrain.teacher", f"the ik teacher needs the IK feature, which {robot.name} lacks: {why}")
     return cfg
 
 
@@ -415,6 +459,12 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
 
     cb = Curve()
     curve_point(model, 0, log=False)
+    pretrain_report = None
+    if cfg.pretrain.enabled:
+        from dhlearn.pretrain import pretrain_policy
+
+        pretrain_report = pretrain_policy(model, venv, cfg.pretrain, gamma=float(model.gamma), seed=cfg.seed)
+        curve_point(model, 0, log=False)
     model.learn(cfg.total_timesteps, callback=cb, progress_bar=progress, tb_log_name="train")
     train_wall = time.perf_counter() - t_start
     curve_point(model, model.num_timesteps, log=False)
@@ -425,6 +475,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         run=cfg.name, algo=cfg.algo, seed=cfg.seed, timesteps=int(model.num_timesteps),
         train_wall_s=train_wall, curve_eval_wall_s=eval_time[0], stopped_by_max_wall=cb.stopped_by_wall,
         torch_threads=cfg.torch_threads, machine=_machine(), date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        pretrain=pretrain_report,
     )
     (run / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     (run / "curve.json").write_text(json.dumps(points, indent=1) + "\n")

@@ -6,7 +6,8 @@ the DH kernels: they trace into one ONNX graph (opset 17) together with the poli
 deployed controller feeds the raw joint state and the goal and gets joint targets back, with no
 observation code of its own.
 
-Observation layout (``obs_dim = 4 n + 13``; all dimensionless):
+Observation layout (``obs_dim = 4 n + 13``, ``+ 7`` with the IK feature; all dimensionless;
+:func:`observation_layout` is the same table as data, used by the env's bounds and the export):
 
 ========================  =====  ===============================================================
 slice                     size   meaning
@@ -22,6 +23,13 @@ slice                     size   meaning
                                  action step, scaled so its largest component is at most 1
 ``dls_unit``              n      its direction: the same scaled so its largest component is
                                  +-1, as informative at 1 mm as at 1 m
+``ik_step``               3      only with ``ik_feature``: ``clip((q_ik - q_target)_{1..3} / step,
+                                 -1, 1)``, q_ik the closed-form wrist-centre IK solution nearest
+                                 in travel time (below)
+``ik_fine``               3      the same divided by ``IK_FINE`` (0.1) before clipping: resolves
+                                 the last millimetres
+``ik_valid``              1      1 if the goal has an in-limit IK solution, else 0 (then both IK
+                                 slices are 0)
 ========================  =====  ===============================================================
 
 ``dls`` is ``J^T (J J^T + lambda^2 I)^-1 e`` with J the (3, n) position Jacobian at the tool
@@ -29,11 +37,24 @@ point, solved in closed form (3x3 adjugate): the resolved-rate step a kinematic 
 take. The policy still chooses the joint targets; the feature makes the linear part of the
 answer easy to learn, and the policy's job becomes precision and the cases where that greedy step
 runs into a joint limit.
+
+That greedy step fails on goals behind the arm: it turns the base toward the goal until joint 1
+pins at its limit, where the answer is to keep the base near 0 and reach back over the top. The
+optional IK feature gives the policy the global answer instead. For the paper's arm (spherical
+wrist, tool point at the wrist centre) joints 1..3 alone place the tool point, and
+:func:`dhlearn.ik.analytic.wrist_centre_ik` gives their 4 closed-form branches (shoulder x
+elbow). Of the in-limit ones the feature takes the branch the joints reach soonest,
+``min_b max_j |q_b,j - q_j| / v_max,j`` (a straight joint-space move stays in the box of the
+limits, so every in-limit branch is reachable without a detour), and reports the target change
+that leads there. The choice is stable along the way: moving toward a branch only makes it
+nearer. It is on by default (``ik_feature=None``) where it exists: the paper's DH structure
+and a tool offset of zero.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -41,16 +62,72 @@ from torch import Tensor, nn
 from dhlearn.actuator import clamp_targets
 from dhlearn.robot import Robot
 
-__all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "reach_of", "ERROR_SCALE", "DLS_DAMPING"]
+__all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
+           "resolve_ik_feature", "reach_of", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
 
 ERROR_SCALE = 0.01  # m: errors are amplified by 1/ERROR_SCALE (100x) before clipping
 DIRECTION_EPS = 1e-4  # m: smooths the unit direction and the log distance at zero error
 DLS_DAMPING = 0.01  # m/rad: lambda of the damped least-squares feature (keeps singular poses finite)
+IK_FINE = 0.1  # fraction of the action step at which ik_fine saturates
+IK_JOINTS = 3  # joints placed by the wrist-centre IK (the wrist does not move the tool point)
+_NO_BRANCH = 1e6  # s: travel time given to invalid IK branches (finite: keeps argmin and ONNX simple)
+
+_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
+    # name, size ("n" or a number), |bound| of the Box (None: unbounded), meaning
+    ("q_norm", "n", 1.0, "joint positions mapped to [-1, 1] over the limits"),
+    ("lag", "n", 1.0, "(q_target - q) / step, clipped to [-1, 1]"),
+    ("goal", "3", 1.0, "goal position / reach"),
+    ("error", "3", 2.0, "(goal - p) / reach, p the tool point"),
+    ("error_mm", "3", 1.0, "clip((goal - p) / 1 cm, -1, 1)"),
+    ("direction", "3", 1.0, "(goal - p) / (|goal - p| + 0.1 mm)"),
+    ("log_distance", "1", None, "log10(|goal - p| + 0.1 mm) / 4"),
+    ("dls", "n", 1.0, "damped least-squares joint step to the goal / step, max-abs <= 1"),
+    ("dls_unit", "n", 1.0, "the same scaled so its largest component is +-1"),
+)
+_IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
+    ("ik_step", "3", 1.0, "clip((q_ik - q_target)[:3] / step, -1, 1), q_ik the nearest in-limit wrist-centre IK branch"),
+    ("ik_fine", "3", 1.0, "clip((q_ik - q_target)[:3] / (0.1 step), -1, 1)"),
+    ("ik_valid", "1", 1.0, "1 if an in-limit IK branch exists, else 0 (then the IK slices are 0)"),
+)
 
 
-def obs_dim(n_joints: int) -> int:
+def observation_layout(n: int, ik_feature: bool = False) -> list[dict[str, Any]]:
+    """The observation's slices: ``name``, ``start``, ``size``, ``bound`` (Box bound, +-; None: unbounded) and ``meaning``."""
+    out, start = [], 0
+    for name, size, bound, meaning in _LAYOUT + (_IK_LAYOUT if ik_feature else ()):
+        k = n if size == "n" else int(size)
+        out.append({"name": name, "start": start, "size": k, "bound": bound, "meaning": meaning})
+        start += k
+    return out
+
+
+def obs_dim(n_joints: int, ik_feature: bool = False) -> int:
     """Length of the observation vector for an ``n_joints`` arm."""
-    return 4 * n_joints + 13
+    return 4 * n_joints + 13 + (2 * IK_JOINTS + 1 if ik_feature else 0)
+
+
+def ik_feature_available(robot: Robot) -> str | None:
+    """None if the IK feature works for this arm, else the reason it does not."""
+    from dhlearn.ik.analytic import paper6r_geometry
+
+    try:
+        paper6r_geometry(robot)
+    except ValueError as e:
+        return str(e)
+    if any(abs(float(v)) > 0.0 for v in robot.config.tool.xyz):
+        return (f"{robot.config.name} has a tool offset {list(robot.config.tool.xyz)} m: the wrist-centre IK "
+                "places the wrist, not the tool point")
+    return None
+
+
+def resolve_ik_feature(robot: Robot, ik_feature: bool | None) -> bool:
+    """``None`` -> whether the arm supports the IK feature; ``True`` on an arm without it -> ValueError."""
+    why = ik_feature_available(robot)
+    if ik_feature is None:
+        return why is None
+    if ik_feature and why is not None:
+        raise ValueError(f"ik_feature: not available for this arm: {why}")
+    return bool(ik_feature)
 
 
 def reach_of(robot: Robot) -> float:
@@ -59,37 +136,37 @@ def reach_of(robot: Robot) -> float:
     return sum(abs(j.a) + abs(j.d) for j in c.joints) + math.sqrt(sum(v * v for v in c.tool.xyz))
 
 
-def _dls_step(Jp: tuple[Tensor, Tensor, Tensor], e: Tensor, damping: float) -> Tensor:
-    """Damped least-squares joint step ``Jp^T (Jp Jp^T + damping^2 I)^-1 e``.
+def _dls_step(Jp: Tensor, e: Tensor, damping: float) -> Tensor:
+    """Damped least-squares joint step ``Jp^T (Jp Jp^T + damping^2 I)^-1 e``, components-first.
 
     The 3x3 system is solved by its adjugate (elementwise ops only, so it exports to any ONNX
-    runtime; its determinant is >= damping^6 > 0).
+    runtime; its determinant is >= damping^6 > 0). Every op runs over contiguous rows of B.
 
     Args:
-        Jp: the three rows of the position Jacobian, each (B, n) (m/rad).
-        e: (B, 3) position error (m).
+        Jp: (3, n, B) position Jacobian (m/rad), as :meth:`Robot.position_jacobian_columns` gives it.
+        e: (3, B) position error (m).
     Returns:
-        (B, n) joint step (rad).
+        (n, B) joint step (rad).
     """
-    J0, J1, J2 = Jp
+    J0, J1, J2 = Jp.unbind(0)  # (n, B) each
     lam2 = damping * damping
-    a00 = (J0 * J0).sum(-1) + lam2
-    a11 = (J1 * J1).sum(-1) + lam2
-    a22 = (J2 * J2).sum(-1) + lam2
-    a01 = (J0 * J1).sum(-1)
-    a02 = (J0 * J2).sum(-1)
-    a12 = (J1 * J2).sum(-1)
+    a00 = (J0 * J0).sum(0) + lam2
+    a11 = (J1 * J1).sum(0) + lam2
+    a22 = (J2 * J2).sum(0) + lam2
+    a01 = (J0 * J1).sum(0)
+    a02 = (J0 * J2).sum(0)
+    a12 = (J1 * J2).sum(0)
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    b0, b1, b2 = e[:, 0], e[:, 1], e[:, 2]
-    x0 = ((c00 * b0 + c01 * b1 + c02 * b2) / det).unsqueeze(-1)
-    x1 = ((c01 * b0 + c11 * b1 + c12 * b2) / det).unsqueeze(-1)
-    x2 = ((c02 * b0 + c12 * b1 + c22 * b2) / det).unsqueeze(-1)
+    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    b0, b1, b2 = e.unbind(0)
+    x0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv_det
+    x1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv_det
+    x2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv_det
     return J0 * x0 + J1 * x1 + J2 * x2
 
 
@@ -99,28 +176,83 @@ class ReachObservation(nn.Module):
     Args:
         robot: the arm (its FK, Jacobian and limits are used).
         step: (n,) joint-target change per control period at action 1 (rad).
+        ik_feature: append the IK slices (see the module docstring); None: where the arm has them.
 
     Forward:
         q: (B, n) joint positions (rad); q_target: (B, n) joint targets (rad);
-        goal: (B, 3) goal position in the base frame (m). -> (B, 4 n + 13), dtype of q.
+        goal: (B, 3) goal position in the base frame (m). -> (B, obs_dim), dtype of q.
     """
 
-    def __init__(self, robot: Robot, step: Tensor) -> None:
+    def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None) -> None:
         super().__init__()
         self.robot = robot
+        self.ik_feature = resolve_ik_feature(robot, ik_feature)
+        self.layout = observation_layout(robot.config.n_joints, self.ik_feature)
         self.reach = reach_of(robot)
         lo, hi = robot.lower, robot.upper
         self.register_buffer("center", (lo + hi) / 2)
         self.register_buffer("half_range", ((hi - lo) / 2).clamp(min=1e-9))
         self.register_buffer("step", step.to(torch.float64))
+        if self.ik_feature:
+            from dhlearn.ik.analytic import WristGeometry
+
+            self._wrist = WristGeometry.of(robot)  # fixed at construction, like the limits above
+            self.register_buffer("ik_bounds", self._wrist.row_bounds())  # (3, 8, 1)
+            self._v_ik = tuple(float(v) for v in robot.velocity_limit.tolist()[:IK_JOINTS])  # rad/s
+
+    def ik_target(self, q: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        """The in-limit wrist-centre IK branch the joints reach soonest.
+
+        Args:
+            q: (B, n) joint positions (rad); goal: (B, 3) goal position (m).
+        Returns:
+            ``(q_ik (B, 3) rad, ok (B, 1))``: joints 1..3 of that branch, and 1.0 where one
+            exists (else 0.0, and q_ik is a finite, meaningless angle set). dtype of q.
+        """
+        from dhlearn.ik.analytic import wrist_centre_branches
+
+        x, out_of, reach = wrist_centre_branches(self._wrist, goal, self.ik_bounds.to(q))  # (8, B) rows
+        # travel time of each row's joint (s), then of branch (s, e): its slowest joint
+        v1, v2, v3 = self._v_ik
+        t = torch.cat(((x[0:2] - q[:, 0]).abs() * (1.0 / v1), (x[2:6] - q[:, 1]).abs() * (1.0 / v2),
+                       (x[6:8] - q[:, 2]).abs() * (1.0 / v3)), 0)
+        branch = [(s, 2 + 2 * s + e, 6 + e) for s in (0, 1) for e in (0, 1)]
+        t00, t01, t10, t11 = (
+            torch.maximum(torch.maximum(t[i], t[j]), t[k])
+            + (out_of[i] | out_of[j] | out_of[k] | ~reach).to(q.dtype) * _NO_BRANCH
+            for i, j, k in branch
+        )
+        # argmin over the 4 branches as comparisons on rows of B (a reduction over the leading
+        # axis is 20x slower on CPU); ties go to the lower index, as argmin's do
+        e0 = t01 < t00  # best elbow for shoulder 0
+        e1 = t11 < t10
+        best0, best1 = torch.minimum(t00, t01), torch.minimum(t10, t11)
+        s = best1 < best0
+        e = (s & e1) | (~s & e0)  # (ONNX Runtime has no bool Where)
+        q_ik = torch.stack((
+            torch.where(s, x[1], x[0]),
+            torch.where(s, torch.where(e1, x[5], x[4]), torch.where(e0, x[3], x[2])),
+            torch.where(e, x[7], x[6]),
+        ), -1)  # (B, 3)
+        ok = torch.minimum(best0, best1) < _NO_BRANCH
+        return q_ik, ok.unsqueeze(-1).to(q.dtype)
+
+    def ik_slices(self, q: Tensor, q_target: Tensor, goal: Tensor) -> list[Tensor]:
+        """The IK feature: ``[ik_step (B, 3), ik_fine (B, 3), ik_valid (B, 1)]`` (see the module docstring)."""
+        k = IK_JOINTS
+        q_ik, ok = self.ik_target(q, goal)
+        delta = (q_ik - q_target[:, :k]) / self.step[:k].to(q) * ok
+        return [delta.clamp(-1.0, 1.0), (delta / IK_FINE).clamp(-1.0, 1.0), ok]
 
     def forward(self, q: Tensor, q_target: Tensor, goal: Tensor) -> Tensor:
         step = self.step.to(q)
-        T, J = self.robot.fk_and_jacobian(q)  # (B, 4, 4), (B, 6, n)
-        e = goal - T[:, :3, 3]  # (B, 3) m
-        dist = e.square().sum(-1, keepdim=True).sqrt()  # (B, 1)
+        # the kernels' components-first layout (rows of B): no 4x4 assembly, no transposes
+        p, Jp = self.robot.position_jacobian_columns(q)  # (3, B) m, (3, n, B) m/rad
+        e_rows = goal.t() - p  # (3, B) m
+        e = e_rows.t()  # (B, 3) view
+        dist = e_rows.square().sum(0).sqrt().unsqueeze(-1)  # (B, 1)
         inv_reach = 1.0 / self.reach
-        r = _dls_step((J[:, 0], J[:, 1], J[:, 2]), e, DLS_DAMPING) / step  # (B, n) action units
+        r = (_dls_step(Jp, e_rows, DLS_DAMPING) / step.unsqueeze(-1)).t()  # (B, n) action units
         m = r.abs().amax(-1, keepdim=True)
         feats = [
             (q - self.center.to(q)) / self.half_range.to(q),
@@ -133,6 +265,8 @@ class ReachObservation(nn.Module):
             r / m.clamp(min=1.0),  # the step itself, saturated to the action range
             r / m.clamp(min=1e-12),  # its direction, largest component +-1 at any error size
         ]
+        if self.ik_feature:
+            feats += self.ik_slices(q, q_target, goal)
         return torch.cat(feats, dim=-1)
 
 

@@ -20,21 +20,9 @@ from envs.task import REWARD_TERMS, ReachTask, RewardWeights, SUCCESS_THRESHOLD
 __all__ = ["ReachEnv", "observation_bounds"]
 
 
-def observation_bounds(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Box bounds of the :mod:`envs.observation` layout: (obs_dim,) low and high, float32."""
-    inf = np.inf
-    parts = [
-        (1.0, n),  # q_norm
-        (1.0, n),  # lag
-        (1.0, 3),  # goal / reach (reach bounds |goal|)
-        (2.0, 3),  # error / reach
-        (1.0, 3),  # error_mm
-        (1.0, 3),  # direction
-        (inf, 1),  # log_distance (about -1 .. 0.1)
-        (1.0, n),  # dls
-        (1.0, n),  # dls_unit
-    ]
-    high = np.concatenate([np.full(k, b) for b, k in parts]).astype(np.float32)
+def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Box bounds of an :func:`envs.observation.observation_layout`: (obs_dim,) low and high, float32."""
+    high = np.concatenate([np.full(part["size"], np.inf if part["bound"] is None else part["bound"]) for part in layout]).astype(np.float32)
     return -high, high
 
 
@@ -59,8 +47,10 @@ class ReachEnv(gym.Env):
 
     ## Observation space
 
-    ``Box((4 n + 13,), float32)``, built by :class:`envs.observation.ReachObservation` from
-    ``(q, q_target, goal)`` (FK inside; exportable with the policy). For n = 6: 37 values.
+    ``Box((4 n + 13,), float32)``, or ``(4 n + 20,)`` with the IK feature (on by default where
+    the arm has it: the paper's arm, 44 values), built by
+    :class:`envs.observation.ReachObservation` from ``(q, q_target, goal)`` (FK inside;
+    exportable with the policy). Without it, for n = 6: 37 values.
 
     | slice | size | observation | unit |
     |-------|------|-------------|------|
@@ -73,6 +63,9 @@ class ReachEnv(gym.Env):
     | 2n+12 | 1 | ``log10(distance + 0.1 mm) / 4`` | - |
     | 2n+13:3n+13 | n | damped least-squares joint step to the goal / step, max-abs <= 1 | - |
     | 3n+13:4n+13 | n | its direction: scaled so the largest component is +-1 | - |
+    | 4n+13:4n+16 | 3 | IK feature: ``clip((q_ik - q_target)[:3] / step, -1, 1)``, q_ik the in-limit closed-form branch for joints 1-3 reached soonest | - |
+    | 4n+16:4n+19 | 3 | IK feature: the same at 10x gain, ``clip(... / (0.1 step), -1, 1)`` | - |
+    | 4n+19 | 1 | IK feature: 1 if the goal has an in-limit IK branch, else 0 | - |
 
     (``reach`` is the sum of link lengths, 0.557 m for paper6r.) The ``info`` of ``step`` holds the
     reward terms (``reward_distance``, ``reward_precision``, ``reward_success``,
@@ -91,8 +84,8 @@ class ReachEnv(gym.Env):
     Args:
         robot: robot name, YAML path, :class:`~dhlearn.config.RobotConfig` or :class:`~dhlearn.robot.Robot`.
         render_mode: None or ``"rgb_array"``.
-        success_threshold, start, action_scale, terminate_on_success, reward, dtype: see
-            :class:`envs.task.ReachTask`.
+        success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature: see
+            :class:`envs.task.ReachTask` (``ik_feature=False`` gives the 37-value observation).
 
     ``reset(options={"goal": xyz})`` sets the goal (m) instead of sampling it; ``options={"q": q}``
     sets the start configuration (rad, clipped to the limits).
@@ -111,6 +104,7 @@ class ReachEnv(gym.Env):
         terminate_on_success: bool = True,
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
+        ik_feature: bool | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -118,6 +112,7 @@ class ReachEnv(gym.Env):
         self.task = ReachTask(
             robot, success_threshold=success_threshold, start=start, action_scale=action_scale,
             terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
+            ik_feature=ik_feature,
         )
         self.metadata = dict(self.metadata, render_fps=int(round(self.task.config.control.rate_hz)))
         n = self.task.n
@@ -127,7 +122,7 @@ class ReachEnv(gym.Env):
         self._obs: torch.Tensor | None = None
 
     def _make_observation_space(self) -> spaces.Space:
-        low, high = observation_bounds(self.task.n)
+        low, high = observation_bounds(self.task.observation.layout)
         return spaces.Box(low, high, dtype=np.float32)
 
     # ------------------------------------------------------------------ state helpers

@@ -54,15 +54,17 @@ class ReachGoalEnv(ReachEnv):
         terminate_on_success: bool = False,
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
+        ik_feature: bool | None = None,
     ) -> None:
         super().__init__(
             robot, render_mode, success_threshold=success_threshold, start=start, action_scale=action_scale,
             terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
+            ik_feature=ik_feature,
         )
 
     def _make_observation_space(self) -> spaces.Space:
         n = self.task.n
-        low, high = observation_bounds(n)
+        low, high = observation_bounds(self.task.observation.layout)
         reach = self.task.observation.reach
         obs_low = np.concatenate([low[: 2 * n], -np.ones(3, np.float32)])
         goal_box = spaces.Box(-reach, reach, (3,), dtype=np.float32)

@@ -96,6 +96,8 @@ class ReachTask:
         reward: reward weights.
         dtype: torch dtype of the state and the observation kernels (float32 is 2x faster than
             float64 and far finer than the 5 mm success radius).
+        ik_feature: add the closed-form IK slices to the observation
+            (:mod:`envs.observation`); None (default): wherever the arm has them (the paper's arm).
     """
 
     def __init__(
@@ -108,6 +110,7 @@ class ReachTask:
         terminate_on_success: bool = True,
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
+        ik_feature: bool | None = None,
     ) -> None:
         if start not in ("home", "random"):
             raise ValueError(f"start must be 'home' or 'random', got {start!r}")
@@ -130,9 +133,10 @@ class ReachTask:
         self.v_max = self.robot.velocity_limit.to(dtype)
         self.home = self.robot.home.to(dtype)
         step = self.robot.velocity_limit * self.dt * self.action_scale
-        self.observation = ReachObservation(self.robot, step)
+        self.observation = ReachObservation(self.robot, step, ik_feature)
+        self.ik_feature = self.observation.ik_feature
         self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
-        self.obs_dim = obs_dim(self.n)
+        self.obs_dim = obs_dim(self.n, self.ik_feature)
         # uniform draws per reset: n for the goal configuration (+ n for a random start)
         self.n_draw = self.n * (2 if start == "random" else 1)
 

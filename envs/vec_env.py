@@ -39,7 +39,7 @@ class ReachVecEnv(VecEnv):
 
     Args:
         num_envs: N.
-        robot, success_threshold, start, action_scale, terminate_on_success, reward, dtype: see
+        robot, success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature: see
             :class:`envs.task.ReachTask`.
         max_episode_steps: truncation limit (100, as the registered single env).
         seed: seeds env i with ``seed + i`` at the first reset (or call :meth:`seed`).
@@ -65,6 +65,7 @@ class ReachVecEnv(VecEnv):
         terminate_on_success: bool = True,
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
+        ik_feature: bool | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         seed: int | None = None,
         render_mode: str | None = None,
@@ -84,9 +85,10 @@ class ReachVecEnv(VecEnv):
         self.task = ReachTask(
             robot, success_threshold=success_threshold, start=start, action_scale=action_scale,
             terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
+            ik_feature=ik_feature,
         )
         n = self.task.n
-        low, high = observation_bounds(n)
+        low, high = observation_bounds(self.task.observation.layout)
         self.render_mode = render_mode
         super().__init__(
             num_envs,

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import torch
 
-from envs.observation import obs_dim
 
 __all__ = ["make_trained_run", "make_resolved_rate_run", "SHIPPED_RUNS"]
 
@@ -66,8 +65,8 @@ def make_resolved_rate_run(run: Path, gain: float = 1.0) -> Path:
                 policy_kwargs=dict(net_arch=[2 * n], activation_fn=torch.nn.ReLU))
     hidden = model.policy.mlp_extractor.policy_net[0]
     out = model.policy.action_net
-    assert hidden.in_features == obs_dim(n)
-    dls = 2 * n + 13  # start of the dls slice (envs.observation layout)
+    assert hidden.in_features == venv.task.obs_dim
+    dls = next(p["start"] for p in venv.task.observation.layout if p["name"] == "dls")
     with torch.no_grad():
         for p in (hidden.weight, hidden.bias, out.weight, out.bias):
             p.zero_()

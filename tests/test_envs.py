@@ -15,7 +15,7 @@ import torch
 import envs
 from dhlearn import load_robot
 from dhlearn.actuator import track_targets
-from envs.observation import ActionToTargets, ReachObservation, obs_dim, reach_of
+from envs.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim, reach_of
 from envs.reach import ReachEnv
 from envs.reach_goal import ReachGoalEnv
 from envs.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
@@ -55,7 +55,8 @@ def test_spaces_and_dtypes():
     env = ReachEnv()
     n = env.task.n
     assert env.action_space.dtype == np.float32 and env.action_space.shape == (n,)
-    assert env.observation_space.dtype == np.float32 and env.observation_space.shape == (obs_dim(n),)
+    assert env.task.ik_feature  # on by default for the paper's arm
+    assert env.observation_space.dtype == np.float32 and env.observation_space.shape == (obs_dim(n, True),) == (4 * n + 20,)
     obs, info = env.reset(seed=0)
     assert obs.dtype == np.float32 and env.observation_space.contains(obs)
     obs, r, term, trunc, info = env.step(env.action_space.sample())
@@ -191,6 +192,75 @@ def test_greedy_use_of_the_dls_feature_reaches_most_goals():
         if len(done_success) >= 256:
             break
     assert np.mean(done_success) > 0.9
+
+
+def _ik_slices(task: ReachTask) -> tuple[slice, slice, slice]:
+    lay = {part["name"]: part for part in task.observation.layout}
+    return tuple(slice(lay[k]["start"], lay[k]["start"] + lay[k]["size"]) for k in ("ik_step", "ik_fine", "ik_valid"))
+
+
+def test_ik_feature_points_at_the_soonest_in_limit_solution():
+    """Checked with FK (not the IK code): q_ik puts the tool point on the goal inside the limits,
+    it is no farther in travel time than the configuration the goal was made from (an in-limit
+    solution the feature must not lose to), and the slices are its clipped target changes."""
+    robot = load_robot()
+    task = ReachTask(dtype=torch.float64)
+    g = torch.Generator().manual_seed(4)
+    q = robot.random_q(500, generator=g)
+    q_goal = robot.random_q(500, generator=g)
+    goal = robot.fk(q_goal)[:, :3, 3]
+    q_ik, ok = task.observation.ik_target(q, goal)
+    assert bool((ok == 1).all())
+    full = torch.cat([q_ik, q[:, 3:]], -1)
+    assert bool(robot.within_limits(full).all())
+    torch.testing.assert_close(robot.fk(full)[:, :3, 3], goal, atol=1e-10, rtol=0)
+    v = robot.velocity_limit[:3]
+    t_ik = ((q_ik - q[:, :3]).abs() / v).amax(-1)
+    t_goal = ((q_goal[:, :3] - q[:, :3]).abs() / v).amax(-1)
+    assert bool((t_ik <= t_goal + 1e-12).all())
+    qt = (q + 0.05 * torch.randn(q.shape, generator=g, dtype=torch.float64)).clamp(robot.lower, robot.upper)
+    obs = task.observe(q, qt, goal)
+    s_step, s_fine, s_ok = _ik_slices(task)
+    delta = (q_ik - qt[:, :3]) / task.observation.step[:3]
+    torch.testing.assert_close(obs[:, s_step], delta.clamp(-1, 1), atol=1e-12, rtol=0)
+    torch.testing.assert_close(obs[:, s_fine], (delta / IK_FINE).clamp(-1, 1), atol=1e-12, rtol=0)
+    assert bool((obs[:, s_ok] == 1).all())
+    # unreachable goal: the flag is 0 and the IK slices hold the target (0), nothing non-finite
+    far = task.observe(q[:2], q[:2], torch.tensor([[3.0, 0.0, 0.0], [0.0, 0.0, -2.0]], dtype=torch.float64))
+    assert bool(torch.isfinite(far).all()) and bool((far[:, s_ok] == 0).all())
+    assert bool((far[:, s_step] == 0).all() and (far[:, s_fine] == 0).all())
+
+
+def test_following_the_ik_feature_reaches_every_goal():
+    """What the IK feature is for: the fixed controller a = (ik_step, 0, 0, 0) reaches the goals
+    behind the arm that following the DLS feature misses (benchmark: 1,000 of 1,000)."""
+    venv = ReachVecEnv(256, seed=11)
+    s_step = _ik_slices(venv.task)[0]
+    obs = venv.reset()
+    done_success = []
+    for _ in range(MAX_EPISODE_STEPS):
+        a = np.zeros((256, 6), np.float32)
+        a[:, :3] = obs[:, s_step]
+        obs, _, dones, infos = venv.step(a)
+        done_success += [info["is_success"] for info, d in zip(infos, dones) if d]
+        if len(done_success) >= 256:
+            break
+    assert len(done_success) >= 256 and np.mean(done_success) >= 0.99
+
+
+def test_ik_feature_only_where_the_arm_has_it():
+    from dataclasses import replace
+
+    assert not ReachTask("ur5").ik_feature and ReachTask("ur5").obs_dim == obs_dim(6) == 37
+    with pytest.raises(ValueError, match="ik_feature"):
+        ReachTask("ur5", ik_feature=True)
+    cfg = load_robot().config
+    offset = replace(cfg, tool=replace(cfg.tool, xyz=(0.0, 0.0, 0.1)))
+    assert not ReachTask(offset).ik_feature  # the wrist-centre IK would place the wrist, not the tool
+    with pytest.raises(ValueError, match="tool offset"):
+        ReachTask(offset, ik_feature=True)
+    env = ReachEnv(ik_feature=False)
+    assert env.observation_space.shape == (37,) and env.reset(seed=0)[0].shape == (37,)
 
 
 def _run_single(seed: int, actions_fn, steps: int):

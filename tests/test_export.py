@@ -103,7 +103,7 @@ def test_metadata_contents(exported):
     lay = meta["observation"]["layout"]
     assert lay[0]["start"] == 0
     assert all(a["start"] + a["size"] == b["start"] for a, b in zip(lay, lay[1:]))
-    assert lay[-1]["start"] + lay[-1]["size"] == meta["observation"]["dim"] == 4 * 6 + 13
+    assert lay[-1]["start"] + lay[-1]["size"] == meta["observation"]["dim"] == 4 * 6 + 20  # with the IK slices
     # inputs/outputs as in the graph, opset 17, hash of the file
     model = onnx.load(str(onnx_path))
     assert [i.name for i in model.graph.input] == [i["name"] for i in meta["inputs"]] == ["q", "q_target", "goal"]

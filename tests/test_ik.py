@@ -75,6 +75,37 @@ def test_analytic_limit_flags_are_exact(paper):
     assert not bool(fits.all(-1).any())
 
 
+def test_wrist_centre_ik_places_the_wrist_and_flags_limits_exactly(paper):
+    """The 4 arm branches (joints 1..3), checked with the paper's own FK: each valid branch puts
+    the wrist centre on the target whatever the wrist joints are (each branch is valid for some
+    goals, so every formula is exercised), the generating configuration is one of the valid
+    branches, and ``valid`` is exactly "inside the limits of joints 1..3"."""
+    from dhlearn.ik import wrist_centre_ik
+
+    q, T = goals(paper, 1000, seed=5)
+    p = T[:, :3, 3]
+    q_b, valid = wrist_centre_ik(paper, p)
+    assert q_b.shape == (1000, 4, 3) and valid.shape == (1000, 4) and bool(torch.isfinite(q_b).all())
+    full = torch.cat([q_b, q[:, None, 3:].expand(-1, 4, 3)], -1)  # any wrist: use the target's
+    Tb = paper_fk(full.reshape(-1, 6).numpy()).reshape(1000, 4, 4, 4)
+    assert bool((valid.sum(0) > 50).all())
+    assert np.abs(Tb[..., :3, 3] - p.unsqueeze(1).numpy())[valid.numpy()].max() < ANALYTIC_TOL
+    d = (q_b - q[:, None, :3]).abs().amax(-1)
+    assert bool((torch.where(valid, d, torch.inf).min(-1).values < RECOVER_TOL).all())
+    assert bool(((full >= paper.lower) & (full <= paper.upper)).all())  # out-of-limit branches are clamped
+    # valid == "joints 1..3 of that branch fit the limits", as the full-pose closed form (its own
+    # limit code) finds for the same arm branch (index 4 s + 2 e + wrist 0)
+    arm = analytic_ik(paper, T).q[:, 0::2, :3]
+    inside = ((arm >= paper.lower[:3]) & (arm <= paper.upper[:3])).all(-1)
+    assert torch.equal(inside, valid)
+    # out of reach: no valid branch, but finite angles (the reach policy's feature relies on it)
+    far = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    q_far, v_far = wrist_centre_ik(paper, far)
+    assert not bool(v_far.any()) and bool(torch.isfinite(q_far).all())
+    with pytest.raises(ValueError, match="paper's"):
+        wrist_centre_ik(dhlearn.load_robot("ur5"), p)
+
+
 def test_analytic_near_singular_targets(paper):
     q = paper.random_q(300, torch.Generator().manual_seed(3))
     q[:100, 4] = 0.0  # wrist singular: only theta4 + theta6 defined

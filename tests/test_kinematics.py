@@ -124,6 +124,11 @@ def test_jacobian_matches_autograd(name, convention):
         assert torch.allclose(J[b, 3:], omega, atol=AUTOGRAD_TOL)
     T2, J2 = robot.fk_and_jacobian(q)
     assert torch.equal(J2, J) and torch.allclose(T2, robot.fk(q))
+    # the components-first variant the reach env uses: same numbers, rows of B
+    p_rows, Jp_rows = robot.position_jacobian_columns(q)
+    assert p_rows.shape == (3, 20) and Jp_rows.shape == (3, n, 20)
+    assert torch.allclose(p_rows.t(), T2[:, :3, 3], atol=1e-15)
+    assert torch.allclose(Jp_rows.permute(2, 0, 1), J[:, :3], atol=1e-15)
 
 
 def test_batch_shapes_all_frames_and_errors(robot):

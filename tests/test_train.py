@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -42,6 +43,11 @@ def test_shipped_recipes_validate():
         ({"total_timesteps": -5}, "total_timesteps"),
         ({"env": {"num_envs": 0}}, "env.num_envs"),
         ({"env": {"start": "sideways"}}, "env.start"),
+        ({"env": {"ik_feature": "yes"}}, "env.ik_feature"),
+        ({"pretrain": {"teacher": "oracle"}}, "pretrain.teacher"),
+        ({"pretrain": {"teacher": "ik"}, "env": {"ik_feature": False}}, "pretrain.teacher"),
+        ({"pretrain": {"steps": 0}}, "pretrain.steps"),
+        ({"pretrain": {"epochs": 2, "colour": 1}}, "pretrain.colour"),
         ({"env": {"reward": {"distanse": 1.0}}}, "env.reward.distanse"),
         ({"policy": {"net_arch": [64, -1]}}, "policy.net_arch"),
         ({"algo_kwargs": {"buffer_size": 10}}, "algo_kwargs.buffer_size"),  # a SAC option in a PPO recipe
@@ -62,6 +68,9 @@ def test_unknown_robot_and_bad_yaml_are_config_errors(tmp_path):
     p.write_text(yaml.safe_dump(_smoke_data(env={"robot": "no_such_arm"})))
     with pytest.raises(ConfigError, match="env.robot"):
         load_train_config(p)
+    p.write_text(yaml.safe_dump(_smoke_data(env={"robot": "ur5", "ik_feature": True})))
+    with pytest.raises(ConfigError, match="env.ik_feature"):
+        load_train_config(p)
     p.write_text("name: [unclosed")
     with pytest.raises(ConfigError, match="<yaml>"):
         load_train_config(p)
@@ -79,6 +88,7 @@ def test_smoke_training_writes_a_complete_run_and_eval_cli_reads_it(tmp_path, ca
     rep = json.loads((run / "eval.json").read_text())
     assert rep["n_goals"] == 64 and rep["goal_seed"] == EVAL_SEED and 0.0 <= rep["success_rate"] <= 1.0
     assert rep["timesteps"] >= 1024
+    assert rep["pretrain"]["teacher"] == "ik" and rep["pretrain"]["samples"] == 8 * 16
     curve = json.loads((run / "curve.json").read_text())
     assert curve[0]["timesteps"] == 0 and curve[-1]["timesteps"] == rep["timesteps"]
     # a second run of the same name refuses to overwrite without --force
@@ -105,10 +115,38 @@ def test_training_is_reproducible_from_the_seed(tmp_path):
         torch.testing.assert_close(params[0][key], params[1][key], rtol=0, atol=0)
 
 
+def test_behaviour_cloning_copies_the_ik_teacher(tmp_path):
+    """The warm start makes the untrained policy act like the IK-feature controller: its
+    deterministic actions on fresh states are far closer to the teacher's than before."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from dhlearn.pretrain import PretrainConfig, ik_teacher, pretrain_policy
+    from envs.vec_env import ReachVecEnv
+
+    torch.manual_seed(0)
+    venv = ReachVecEnv(64, seed=3)
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [64, 64], "log_std_init": -1.5})
+    teacher = ik_teacher(venv.task)
+    probe = ReachVecEnv(256, seed=100)  # fresh goals, from the home pose as in training
+    obs = probe.reset()
+
+    def gap() -> float:
+        return float(np.mean((model.predict(obs, deterministic=True)[0] - teacher(obs).numpy()) ** 2))
+
+    before = gap()
+    rep = pretrain_policy(model, venv, PretrainConfig(teacher="ik", steps=60, epochs=30, batch_size=256),
+                          gamma=0.98, seed=0)
+    assert rep["samples"] == 60 * 64 and rep["teacher_episodes"] > 0
+    assert gap() < 0.2 * before
+
+
 def test_sac_smoke_training(tmp_path):
     data = _smoke_data(
         name="sac_smoke", algo="sac", total_timesteps=192,
         env={"num_envs": 4}, algo_kwargs={"learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
+        pretrain={"teacher": "none"},
         eval={"goals": 8, "curve_goals": 8, "curve_every_s": 100.0},
     )
     run = train(parse_train_config(data, "sac.yaml"), tmp_path, progress=False, config_text="x")
@@ -127,6 +165,7 @@ def test_shipped_policy_reproduces_its_evaluation_report():
     cfg = load_train_config(SHIPPED_RUN / "config.yaml")
     rep = json.loads((SHIPPED_RUN / "eval.json").read_text())
     assert rep["n_goals"] == 1000 and rep["goal_seed"] == EVAL_SEED
+    assert rep["success_rate"] >= 0.99  # issue 4's target, within 5 mm
     model = PPO.load(model_path, device="cpu")
     again = evaluate_model(model, cfg.env.task_kwargs(), n_goals=1000)
     assert again["success_rate"] == pytest.approx(rep["success_rate"], abs=RATE_TOL)

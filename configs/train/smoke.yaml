@@ -10,6 +10,10 @@ env:
   num_envs: 16
 policy:
   net_arch: [16, 16]
+pretrain:          # a few teacher steps: exercises the behaviour-cloning warm start
+  teacher: ik
+  steps: 8
+  epochs: 1
 algo_kwargs:
   n_steps: 32
   batch_size: 256

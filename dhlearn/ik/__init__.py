@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from dhlearn.ik.analytic import N_BRANCHES, AnalyticSolutions, analytic_ik
+from dhlearn.ik.analytic import N_BRANCHES, AnalyticSolutions, analytic_ik, wrist_centre_ik
 from dhlearn.ik.gradient import pose_loss, solve_gradient
 from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, check_target, solve_lm
 from dhlearn.ik.result import IKResult
@@ -26,6 +26,7 @@ __all__ = [
     "solve_analytic",
     "pose_loss",
     "analytic_ik",
+    "wrist_centre_ik",
     "AnalyticSolutions",
     "N_BRANCHES",
     "check_target",

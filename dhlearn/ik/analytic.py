@@ -33,7 +33,7 @@ from torch import Tensor
 
 from dhlearn.ik.lm import check_target
 
-__all__ = ["AnalyticSolutions", "analytic_ik", "paper6r_geometry", "N_BRANCHES"]
+__all__ = ["AnalyticSolutions", "analytic_ik", "wrist_centre_ik", "wrist_centre_branches", "WristGeometry", "paper6r_geometry", "N_BRANCHES"]
 
 N_BRANCHES = 8
 _TWO_PI = 2.0 * math.pi
@@ -80,13 +80,15 @@ def paper6r_geometry(robot) -> tuple[float, float, float, tuple[float, ...]]:
             f"analytic IK needs the paper's 6R structure (modified DH, 6 joints); {cfg.name} is "
             f"{cfg.convention.value} with {cfg.n_joints} joints: use robot.ik (gradient IK)"
         )
+    # float32 buffers hold -pi/2 only to about 4e-8: compare at the buffers' own precision
+    tol = max(_GEOMETRY_TOL, 8.0 * torch.finfo(robot.alpha.dtype).eps)
     alpha = [float(v) for v in robot.alpha.detach().tolist()]
     a = [float(v) for v in robot.a.detach().tolist()]
     d = [float(v) for v in robot.d.detach().tolist()]
     want_alpha = [0.0, -_HALF_PI, 0.0, -_HALF_PI, _HALF_PI, -_HALF_PI]
-    ok = all(abs(x - y) < _GEOMETRY_TOL for x, y in zip(alpha, want_alpha))
-    ok &= all(abs(a[i]) < _GEOMETRY_TOL for i in (0, 1, 3, 4, 5))
-    ok &= all(abs(d[i]) < _GEOMETRY_TOL for i in (0, 2, 4, 5))
+    ok = all(abs(x - y) < tol for x, y in zip(alpha, want_alpha))
+    ok &= all(abs(a[i]) < tol for i in (0, 1, 3, 4, 5))
+    ok &= all(abs(d[i]) < tol for i in (0, 2, 4, 5))
     ok &= a[2] > 0 and d[3] > 0
     if not ok:
         raise ValueError(
@@ -141,6 +143,148 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     )
 
 
+def _fit_limits(x: Tensor, offset: float, lo: float, hi: float) -> tuple[Tensor, Tensor]:
+    """Raw DH angle -> (joint value shifted by k 2 pi into [lo - tol, lo - tol + 2 pi), outside mask).
+
+    The joint value is ``theta - offset``; rounding-level excursions past a limit are clamped,
+    out-of-limit branches keep their angle. Elementwise only (exportable). Shapes: x (...) rad.
+    """
+    if offset:
+        x = x - offset
+    k = torch.floor(x * (1.0 / _TWO_PI) - (lo - _LIMIT_TOL) / _TWO_PI)
+    xw = torch.addcmul(x, k, torch.full_like(x, -_TWO_PI))
+    out_of = xw > hi + _LIMIT_TOL
+    return torch.where(out_of, xw, xw.clamp(lo, hi)), out_of
+
+
+_ROW_JOINT = (0, 0, 1, 1, 1, 1, 2, 2)  # joint of each row of wrist_centre_branches' (8, B) block
+
+
+class WristGeometry(NamedTuple):
+    """What :func:`wrist_centre_ik` needs of an arm with the paper's structure (m, rad)."""
+
+    d2: float
+    a2: float
+    d4: float
+    offset: tuple[float, float, float]  # theta offsets of joints 1..3
+    lower: tuple[float, float, float]  # limits of joints 1..3
+    upper: tuple[float, float, float]
+
+    @classmethod
+    def of(cls, robot) -> "WristGeometry":
+        """From a :class:`~dhlearn.robot.Robot`; ValueError without the paper's structure."""
+        d2, a2, d4, off = paper6r_geometry(robot)
+        lo = tuple(float(v) for v in robot.lower.tolist()[:3])
+        hi = tuple(float(v) for v in robot.upper.tolist()[:3])
+        return cls(d2, a2, d4, off[:3], lo, hi)  # type: ignore[arg-type]
+
+    def row_bounds(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+        """(3, 8, 1): offset, lower, upper of each row of :func:`wrist_centre_branches`' block."""
+        rows = [[v[j] for j in _ROW_JOINT] for v in (self.offset, self.lower, self.upper)]
+        return torch.tensor(rows, dtype=dtype, device=device).unsqueeze(-1)
+
+
+def wrist_centre_ik(robot, p: Tensor) -> tuple[Tensor, Tensor]:
+    """theta1..theta3 of the paper's arm for a wrist-centre position, all 4 arm branches.
+
+    Joints 4..6 do not move the wrist centre (spherical wrist), so these three angles alone
+    place it. Branch ``b = 2 * shoulder + elbow`` (as in :func:`analytic_ik`, without the wrist
+    bit). Pure and traceable: the reach policy's observation exports it into its ONNX graph.
+
+    Args:
+        robot: a :class:`~dhlearn.robot.Robot` with the paper's DH structure, or its
+            :class:`WristGeometry` (callers in a loop build that once).
+        p: (B, 3) wrist-centre positions in the base frame (m); sets dtype and device.
+    Returns:
+        ``(q (B, 4, 3) rad, valid (B, 4) bool)``: joint values shifted by multiples of 2 pi
+        into the limits where possible; ``valid`` is reachable and inside the limits of joints
+        1..3. Invalid branches hold finite, meaningless angles (clamped into the limits; never NaN).
+    Raises:
+        ValueError: a robot without the paper's structure.
+    """
+    x, out_of, reach = wrist_centre_branches(robot, p)
+    s_row, e_row = [0, 0, 1, 1], [6, 7, 6, 7]  # theta1 and theta3 rows of branch b = 2 s + e
+    q = torch.stack((x[s_row], x[2:6], x[e_row]), -1)  # (4, B, 3)
+    bad = out_of[s_row] | out_of[2:6] | out_of[e_row]
+    return q.transpose(0, 1), (~bad & reach).transpose(0, 1)
+
+
+def wrist_centre_branches(robot, p: Tensor, bounds: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`wrist_centre_ik` as one branch-major block, for callers that choose a branch
+    without building (B, 4, 3) (every op then runs over contiguous rows of B).
+
+    Args:
+        robot: a :class:`~dhlearn.robot.Robot` with the paper's structure, or its :class:`WristGeometry`.
+        p: (B, 3) wrist-centre positions (m).
+        bounds: :meth:`WristGeometry.row_bounds` in p's dtype (callers in a loop keep it).
+    Returns:
+        ``(x (8, B) rad, out_of (8, B) bool, reachable (B,))``. Rows of x: theta1 of shoulder
+        0, 1; theta2 of (shoulder, elbow) (0, 0), (0, 1), (1, 0), (1, 1); theta3 of elbow 0, 1.
+        Joint values are shifted into the limits where a 2 pi shift fits; ``out_of`` marks
+        those that do not, whose values are clamped to the limits (meaningless, finite).
+        Branch (s, e) is rows ``(s, 2 + 2 s + e, 6 + e)``.
+    """
+    g = robot if isinstance(robot, WristGeometry) else WristGeometry.of(robot)
+    if bounds is None:
+        bounds = g.row_bounds(p.dtype, p.device)
+    th1, th2, th3, reach = _arm_angles(p, g.d2, g.a2, g.d4, branch_major=True)
+    x = torch.cat((th1, th2.reshape(4, -1), th3), 0) - bounds[0]  # (8, B) joint values
+    lo, hi = bounds[1], bounds[2]
+    # the representative in [lo - tol, lo - tol + 2 pi); then clamp all (no torch.where: on CPU a
+    # where over this block costs more than the rest of the kernel)
+    k = torch.floor((x - (lo - _LIMIT_TOL)) * (1.0 / _TWO_PI))
+    x = x - k * _TWO_PI
+    out_of = x > hi + _LIMIT_TOL
+    return torch.minimum(torch.maximum(x, lo), hi), out_of, reach
+
+
+def _arm_angles(p: Tensor, d2: float, a2: float, d4: float, branch_major: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """theta1..theta3 of every (shoulder, elbow) branch that puts the wrist centre at p.
+
+    Elementwise ops, atan2 and sqrt only (no in-place writes, no data-dependent control flow), so
+    it also traces into ONNX inside the reach policy's observation. The second branch of each
+    angle comes from the first by ``atan2(y, -x) = pi - atan2(y, x)`` and
+    ``atan2(-y, x) = -atan2(y, x)`` (mod 2 pi; the callers shift into the limits anyway), so
+    only five atan2 of (B,) are evaluated.
+
+    Args:
+        p: (B, 3) wrist centre in the base frame (m).
+        branch_major: put the branch axes first, ``(2s, B)``, ``(2s, 2e, B)``, ``(2e, B)``: then
+            every broadcast runs over contiguous rows of B (much faster on CPU than size-2 inner axes).
+    Returns:
+        ``(th1 (B, 2s), th2 (B, 2s, 2e), th3 (B, 2e), reachable (B,))`` in rad, equal mod 2 pi
+        to the raw DH angles (not yet shifted into the limits); unreachable rows hold clamped,
+        meaningless angles.
+    """
+    ax = 0 if branch_major else -1
+    px, py, pz = p.unbind(-1)  # (B,)
+
+    # --- shoulder: (px, py) = RotZ(theta1) (r, d2) with r = +-sqrt(px^2 + py^2 - d2^2)
+    rr2 = px * px + py * py - d2 * d2
+    reach_s = rr2 >= -_REACH_SLACK * (d2 * d2 + 1e-300)
+    rr = rr2.clamp_min(0.0).sqrt()
+    phi = torch.atan2(py, px)
+    beta = torch.atan2(torch.full_like(rr, d2), rr)  # r = -rr: atan2(d2, -rr) = pi - beta
+    th1 = torch.stack((phi - beta, phi + beta - math.pi), ax)  # (B, 2)
+
+    # --- elbow: s3 from the wrist-centre distance, two branches c3 = +-sqrt(1 - s3^2)
+    s3 = (a2 * a2 + d4 * d4 - rr2 - pz * pz) / (2.0 * a2 * d4)  # (B,)
+    reach_e = s3.abs() <= 1.0 + _REACH_SLACK
+    s3 = s3.clamp(-1.0, 1.0)
+    c3 = (1.0 - s3 * s3).clamp_min(0.0).sqrt()
+    gam = torch.atan2(s3, c3)  # c3 < 0: pi - gam
+    th3 = torch.stack((gam, math.pi - gam), ax)  # (B, 2)
+
+    # --- theta2 for each (shoulder, elbow): (r, -pz) = RotZ(theta2) (a2 - d4 s3, d4 c3)
+    delta = torch.atan2(-pz, rr)  # r = -rr: pi - delta
+    eps = torch.atan2(d4 * c3, a2 - d4 * s3)  # c3 < 0: -eps
+    if branch_major:
+        th2 = torch.stack((delta, math.pi - delta), 0).unsqueeze(1) + torch.stack((-eps, eps), 0).unsqueeze(0)
+    else:
+        th2 = torch.stack((delta, math.pi - delta), -1).unsqueeze(-1) + torch.stack((-eps, eps), -1).unsqueeze(-2)
+    return th1, th2, th3, reach_s & reach_e
+
+
 def _block(T: Tensor, tool, d2: float, a2: float, d4: float, off, lo, hi, out: Tensor, inside: Tensor, reach: Tensor) -> None:
     """Closed form for poses T (B, 4, 4); writes joint-major angles into out (6, B, 8), the
     in-limit mask into inside (B, 8) and the reachable mask into reach (B,)."""
@@ -150,28 +294,7 @@ def _block(T: Tensor, tool, d2: float, a2: float, d4: float, off, lo, hi, out: T
         p = T[:, :3, 3] - R @ pt
     else:
         R, p = T[:, :3, :3], T[:, :3, 3]
-    px, py, pz = p.unbind(-1)  # (B,)
-
-    # --- shoulder: theta1, two branches r = +-sqrt(px^2 + py^2 - d2^2)
-    rr2 = px * px + py * py - d2 * d2
-    reach_s = rr2 >= -_REACH_SLACK * (d2 * d2 + 1e-300)
-    rr = rr2.clamp_min(0.0).sqrt()
-    r = torch.stack((rr, -rr), -1)  # (B, 2)
-    th1 = torch.atan2(py, px).unsqueeze(-1) - torch.atan2(torch.full_like(r, d2), r)  # (B, 2)
-
-    # --- elbow: s3 from the wrist-centre distance, two branches c3 = +-sqrt(1 - s3^2)
-    s3 = (a2 * a2 + d4 * d4 - rr2 - pz * pz) / (2.0 * a2 * d4)  # (B,)
-    reach_e = s3.abs() <= 1.0 + _REACH_SLACK
-    s3 = s3.clamp(-1.0, 1.0)
-    c3a = (1.0 - s3 * s3).clamp_min(0.0).sqrt()
-    c3 = torch.stack((c3a, -c3a), -1)  # (B, 2)
-    s3e = s3.unsqueeze(-1).expand_as(c3)
-    th3 = torch.atan2(s3e, c3)  # (B, 2)
-
-    # --- theta2 for each (shoulder, elbow): (r, -pz) = RotZ(theta2) (a2 - d4 s3, d4 c3)
-    A = (a2 - d4 * s3).unsqueeze(-1)  # (B, 1)
-    Bc = d4 * c3  # (B, 2) elbow
-    th2 = torch.atan2(-pz.unsqueeze(-1), r).unsqueeze(-1) - torch.atan2(Bc, A).unsqueeze(-2)  # (B, 2s, 2e)
+    th1, th2, th3, reach_arm = _arm_angles(p, d2, a2, d4)
     th3 = th3.unsqueeze(-2)  # (B, 1, 2e)
 
     # --- orientation of frame 3: R_0_3 = [[c1 c23, -c1 s23, -s1], [s1 c23, -s1 s23, c1], [-s23, -c23, 0]].
@@ -205,18 +328,10 @@ def _block(T: Tensor, tool, d2: float, a2: float, d4: float, off, lo, hi, out: T
     # first column of R_5_6 = R_3_5^T M is (c6, 0, -s6)
     th6 = torch.atan2(-(s4 * M00 + c4 * M20), (c4 * M00 - s4 * M20) * M12 + s5 * M10)
 
-    # --- joint limits: the representative of each angle in [lower, lower + 2 pi), tested per level
-    def fit(x: Tensor, j: int) -> tuple[Tensor, Tensor]:
-        """Angle -> (its representative in [lower - tol, lower - tol + 2 pi), outside-limit mask);
-        rounding-level excursions are clamped, out-of-limit branches keep their angle."""
-        if off[j]:
-            x = x - off[j]
-        k = torch.floor(x * (1.0 / _TWO_PI) - (lo[j] - _LIMIT_TOL) / _TWO_PI)
-        xw = torch.addcmul(x, k, torch.full_like(x, -_TWO_PI))
-        out_of = xw > hi[j] + _LIMIT_TOL
-        return torch.where(out_of, xw, xw.clamp(lo[j], hi[j])), out_of
-
     o = out.view(6, -1, 2, 2, 2)
+    def fit(x: Tensor, j: int) -> tuple[Tensor, Tensor]:
+        return _fit_limits(x, off[j], lo[j], hi[j])
+
     x1, b1 = fit(th1, 0)  # (B, 2)
     x2, b2 = fit(th2, 1)  # (B, 2, 2)
     x3, b3 = fit(th3, 2)  # (B, 1, 2)
@@ -234,4 +349,4 @@ def _block(T: Tensor, tool, d2: float, a2: float, d4: float, off, lo, hi, out: T
         o[5, ..., w] = x6
         bad.append(b4 | b5 | b6 | bad_arm)
     inside.copy_(~torch.stack(bad, -1).reshape(-1, N_BRANCHES))
-    reach.copy_(reach_s & reach_e)
+    reach.copy_(reach_arm)

@@ -1,7 +1,14 @@
 """Pure tensor kernels for serial-chain kinematics (no state, no classes with buffers)."""
 
 from dhlearn.convention import DHConvention
-from dhlearn.kinematics.dh import check_joint_shape, dh_transform, fk_chain, fk_and_jacobian, jacobian_chain
+from dhlearn.kinematics.dh import (
+    check_joint_shape,
+    dh_transform,
+    fk_and_jacobian,
+    fk_chain,
+    jacobian_chain,
+    position_jacobian_columns,
+)
 from dhlearn.kinematics.rotations import (
     make_pose,
     matrix_to_rpy,
@@ -12,6 +19,7 @@ from dhlearn.kinematics.rotations import (
 )
 
 __all__ = [
+    "position_jacobian_columns",
     "DHConvention",
     "dh_transform",
     "fk_chain",

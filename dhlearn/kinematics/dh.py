@@ -19,7 +19,8 @@ from torch import Tensor
 
 from dhlearn.convention import DHConvention
 
-__all__ = ["dh_transform", "fk_chain", "jacobian_chain", "fk_and_jacobian", "check_joint_shape"]
+__all__ = ["dh_transform", "fk_chain", "jacobian_chain", "fk_and_jacobian", "position_jacobian_columns",
+           "check_joint_shape"]
 
 
 def check_joint_shape(q: Tensor, n: int) -> None:
@@ -238,18 +239,17 @@ def _walk(
     return (x, y, z, p), frames, axes, origins
 
 
-def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch.Size) -> Tensor:
-    """Columns ``[z_i x (p - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n).
+def _fill_linear(buf: Tensor, axes: list[Tensor], origins: list[Tensor], p: Tensor) -> None:
+    """Write the linear Jacobian columns ``z_i x (p - o_i)`` into rows 0..2 of buf (3 or 6, n, B).
 
-    ``p`` is the tool point as the walk left it. An origin that *is* that tensor (the chain
-    added no offset after joint i: a spherical wrist with the tool at its centre) has a zero
-    lever arm, so its linear column is exactly zero and the cross product is skipped.
-    Each column is written into a contiguous (6, n, B) block, then one transposing copy.
+    (buf is the base tensor, not a view: the ONNX tracer records writes into it, not into views of views.)
+
+    An origin that *is* the tool-point tensor ``p`` (the chain added no offset after joint i:
+    a spherical wrist with the tool at its centre) has a zero lever arm: its column is exactly
+    zero and the cross product is skipped.
     """
-    B = math.prod(batch)
-    n = len(axes)
+    B = buf.shape[-1]
     p_tool = p.expand(3, B)
-    buf = p_tool.new_empty((6, n, B))
     # without autograd, the cross products are written straight into the block; not while
     # tracing (ONNX export), where out= writes into views are not recorded faithfully
     direct = not torch.jit.is_tracing() and (
@@ -264,8 +264,51 @@ def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch
                 torch.addcmul(z[u] * r[v], z[v], r[u], value=-1.0, out=buf[k, i])
         else:
             buf[:3, i] = _cross(z.expand(3, B), p_tool - o)
+
+
+def _jacobian(axes: list[Tensor], origins: list[Tensor], p: Tensor, batch: torch.Size) -> Tensor:
+    """Columns ``[z_i x (p - o_i); z_i]`` from (3, B) axes and origins -> (*batch, 6, n).
+
+    ``p`` is the tool point as the walk left it. Each column is written into a contiguous
+    (6, n, B) block, then one transposing copy.
+    """
+    B = math.prod(batch)
+    n = len(axes)
+    buf = p.new_empty((6, n, B))
+    _fill_linear(buf, axes, origins, p)
+    for i, z in enumerate(axes):
         buf[3:, i] = z
     return _to_batch_major(buf.reshape(6 * n, B)).reshape(batch + (6, n))
+
+
+def position_jacobian_columns(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Tool point and position Jacobian in the kernel's own components-first layout.
+
+    For consumers that work on rows of the batch (the reach env's observation): no 4x4
+    assembly, no angular rows and no transposition to batch-major.
+
+    Args:
+        q: (B, n) joint angles (rad); other arguments as :func:`fk_chain`.
+    Returns:
+        ``p_base_tool`` (3, B) (m) and ``Jp`` (3, n, B) (m/rad): ``Jp[k, i]`` is the k-th
+        component of the tool point's velocity per unit velocity of joint i.
+    """
+    if q.dim() != 2:
+        raise ValueError(f"q must be (B, n), got shape {tuple(q.shape)}")
+    (_, _, _, p), _, axes, origins = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, True,
+                                           want_pose=False)
+    B = q.shape[0]
+    buf = q.new_empty((3, len(axes), B))
+    _fill_linear(buf, axes, origins, p)
+    return p.expand(3, B), buf
 
 
 # Below this many configurations, with constant DH parameters, FK is a product of 4x4 matrices

@@ -45,34 +45,13 @@ from torch import nn
 
 from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for
 
-__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "observation_layout",
-           "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
+__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
 
 OPSET = 17
 INPUTS = ("q", "q_target", "goal")
 OUTPUTS = ("q_target_next", "tool_position", "action")
 EXPORT_CHECK_TOL = 1e-5  # rad: ONNX Runtime vs torch on the exporter's own check states
 VECNORMALIZE_FILE = "vecnormalize.pkl"  # SB3's conventional name for VecNormalize statistics
-
-
-def observation_layout(n: int) -> list[dict[str, Any]]:
-    """The observation's slices (see :mod:`envs.observation`): name, start, size, meaning."""
-    parts = [
-        ("q_norm", n, "joint positions mapped to [-1, 1] over the limits"),
-        ("lag", n, "(q_target - q) / step, clipped to [-1, 1]"),
-        ("goal", 3, "goal position / reach"),
-        ("error", 3, "(goal - p) / reach, p the tool point"),
-        ("error_mm", 3, "clip((goal - p) / 1 cm, -1, 1)"),
-        ("direction", 3, "(goal - p) / (|goal - p| + 0.1 mm)"),
-        ("log_distance", 1, "log10(|goal - p| + 0.1 mm) / 4"),
-        ("dls", n, "damped least-squares joint step to the goal / step, max-abs <= 1"),
-        ("dls_unit", n, "the same scaled so its largest component is +-1"),
-    ]
-    out, start = [], 0
-    for name, size, meaning in parts:
-        out.append({"name": name, "start": start, "size": size, "meaning": meaning})
-        start += size
-    return out
 
 
 def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> "ExportedReachPolicy":
@@ -205,6 +184,11 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
     model = Algo.load(run / "model.zip", device="cpu")
     task_kwargs = cfg.env.task_kwargs()
     task = ReachTask(**task_kwargs)
+    got = model.observation_space.shape
+    if got != (task.obs_dim,):
+        raise ValueError(f"{run}: the model takes observations of shape {got}, but its config builds {task.obs_dim} "
+                         f"values (env.ik_feature {task.ik_feature}): set env.ik_feature in {run / 'config.yaml'} "
+                         "to what the run was trained with")
     ev = None
     if (run / "eval.json").exists():
         ev = json.loads((run / "eval.json").read_text())
@@ -319,7 +303,7 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         ],
         "observation": {
             "dim": int(task.obs_dim),
-            "layout": observation_layout(n),
+            "layout": task.observation.layout,
             "built_in_graph": True,
             "normalization": ({"kind": "vecnormalize", "clip": loaded["obs_norm"]["clip"],
                                "epsilon": loaded["obs_norm"]["epsilon"]} if loaded["obs_norm"] else

@@ -2,6 +2,9 @@
 # 2-core CPU. `dhlearn train configs/train/reach_ppo.yaml` writes runs/reach_ppo/.
 #
 # What makes it work (a plain PPO baseline on joint-target increments reached ~50% at 5 mm):
+#  - the observation carries the closed-form IK answer (env.ik_feature): the joint-target change
+#    toward the wrist-centre IK branch the joints reach soonest. Without it the policy stalled at
+#    98.8%, its failures all goals behind the arm where the greedy step pins joint 1 at its limit;
 #  - the observation (envs/observation.py) amplifies millimetre errors (clipped 100x error, unit
 #    direction, log distance) and carries the damped least-squares joint step toward the goal,
 #    computed from the differentiable Jacobian: the policy still outputs joint targets, but the
@@ -28,11 +31,17 @@ env:
   success_threshold: 0.005
   terminate_on_success: false
   hard_goal_fraction: 0.3
+  ik_feature: true           # the arm has the closed form; false reproduces the 98.8% recipe
   reward: {distance: 10.0, precision: 0.2, precision_eps: 0.001, success: 1.0, action: 0.01}
 policy:
   net_arch: [64, 64]
   activation: tanh
   log_std_init: -1.5
+pretrain:                    # behaviour cloning of the IK-feature controller before PPO (dhlearn/pretrain.py)
+  teacher: ik
+  steps: 200                 # x 256 envs = 51k samples
+  epochs: 10
+  noise: 0.2
 algo_kwargs:
   n_steps: 32
   batch_size: 2048
