@@ -78,11 +78,14 @@ def _training_section() -> list[str]:
     rep = json.loads((run / "eval.json").read_text())
     curve = json.loads((run / "curve.json").read_text())
     fd = rep["final_distance_m"]
+    pre = rep.get("pretrain")
+    warm = (f"a behaviour-cloning warm start from the `{pre['teacher']}` teacher ({pre['samples']:,} samples, "
+            f"{pre['wall_s']:.1f} s), then " if pre else "")
     lines = [
         "",
         "## Training: the shipped recipe `configs/train/reach_ppo.yaml`",
         "",
-        f"PPO, {rep['timesteps']:,} env steps in **{rep['train_wall_s']:.0f} s** of training wall time "
+        f"{warm}PPO, {rep['timesteps']:,} env steps in **{rep['train_wall_s']:.0f} s** of training wall time in all "
         f"(of which {rep.get('curve_eval_wall_s', 0):.0f} s learning-curve evaluations), "
         f"{rep['torch_threads']} torch thread, run under `nice` on the shared machine ({rep['date']}).",
         "",
@@ -97,29 +100,37 @@ def _training_section() -> list[str]:
         f"| final distance median / p90 / p99 / max (mm) | {fd['median'] * 1e3:.2f} / {fd['p90'] * 1e3:.2f} / "
         f"{fd['p99'] * 1e3:.2f} / {fd['max'] * 1e3:.1f} |",
         "",
-        "Success curve (held-out curve goals, 200, deterministic; training episodes: stochastic policy, and from "
-        "2 min on 30% of them replay recently failed goals, so that column falls as the curriculum bites):",
+        "Success curve (held-out curve goals, 200, deterministic; the second 0-step row is after the warm start; "
+        "training episodes: stochastic policy, 30% of them replay recently failed goals):",
         "",
         "| wall (s) | env steps | held-out success | training-episode success |",
         "|---|---|---|---|",
     ]
     for p in curve:
         lines.append(f"| {p['wall_s']:.0f} | {p['timesteps']:,} | {p['eval_success_rate']:.1%} | {p['train_success_rate']:.1%} |")
-    # what the learning adds: the same goals, following the observation's DLS feature greedily
+    # what the learning adds: the same goals, with two fixed controllers read off the observation
     from dhlearn.evaluate import evaluate_policy
+    from dhlearn.pretrain import ik_teacher
     from dhlearn.train import load_train_config
+    from envs.task import ReachTask
 
     cfg = load_train_config(run / "config.yaml")
-    n = 6
-    greedy = evaluate_policy(lambda obs: obs[:, 2 * n + 13 : 3 * n + 13], cfg.env.task_kwargs(), rep["n_goals"])
-    gfd = greedy["final_distance_m"]
-    lines += [
-        "",
-        "Reference without learning, same goals: the action set to the observation's damped least-squares "
-        f"feature (a resolved-rate controller): success {greedy['success_rate']:.1%}, final < 5 mm "
-        f"{greedy['success_final_rate']:.1%}, final distance median {gfd['median'] * 1e3:.3f} mm, "
-        f"p99 {gfd['p99'] * 1e3:.1f} mm. Its failures are goals where the greedy path runs a joint into its limit.",
-    ]
+    task = ReachTask(**cfg.env.task_kwargs())
+    dls = next(p for p in task.observation.layout if p["name"] == "dls")
+    refs = [("the observation's damped least-squares step (a resolved-rate controller)",
+             lambda obs: obs[:, dls["start"] : dls["start"] + dls["size"]])]
+    if task.ik_feature:
+        teacher = ik_teacher(task)
+        refs.append(("the IK-feature controller (the warm start's teacher: targets of joints 1-3 toward the "
+                     "nearest in-limit closed-form branch, wrist held)", lambda obs: teacher(obs).numpy()))
+    lines += ["", "References without learning, same goals:", "",
+              "| controller | success | final < 5 mm | final distance median / p99 (mm) |", "|---|---|---|---|"]
+    for name, act in refs:
+        ref = evaluate_policy(act, cfg.env.task_kwargs(), rep["n_goals"])
+        rfd = ref["final_distance_m"]
+        lines.append(f"| {name} | {ref['success_rate']:.1%} | {ref['success_final_rate']:.1%} | "
+                     f"{rfd['median'] * 1e3:.3f} / {rfd['p99'] * 1e3:.1f} |")
+    lines += ["", "Recipe experiments and what limited earlier recipes: `reach_training.md`."]
     return lines
 
 

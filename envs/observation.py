@@ -216,12 +216,8 @@ class ReachObservation(nn.Module):
         v1, v2, v3 = self._v_ik
         t = torch.cat(((x[0:2] - q[:, 0]).abs() * (1.0 / v1), (x[2:6] - q[:, 1]).abs() * (1.0 / v2),
                        (x[6:8] - q[:, 2]).abs() * (1.0 / v3)), 0)
-        branch = [(s, 2 + 2 * s + e, 6 + e) for s in (0, 1) for e in (0, 1)]
-        t00, t01, t10, t11 = (
-            torch.maximum(torch.maximum(t[i], t[j]), t[k])
-            + (out_of[i] | out_of[j] | out_of[k] | ~reach).to(q.dtype) * _NO_BRANCH
-            for i, j, k in branch
-        )
+        t = torch.addcmul(t, out_of.to(t.dtype), torch.full_like(t[:1, :1], _NO_BRANCH))  # out-of-limit rows
+        t00, t01, t10, t11 = (torch.maximum(torch.maximum(t[s], t[2 + 2 * s + e]), t[6 + e]) for s in (0, 1) for e in (0, 1))
         # argmin over the 4 branches as comparisons on rows of B (a reduction over the leading
         # axis is 20x slower on CPU); ties go to the lower index, as argmin's do
         e0 = t01 < t00  # best elbow for shoulder 0
@@ -234,7 +230,7 @@ class ReachObservation(nn.Module):
             torch.where(s, torch.where(e1, x[5], x[4]), torch.where(e0, x[3], x[2])),
             torch.where(e, x[7], x[6]),
         ), -1)  # (B, 3)
-        ok = torch.minimum(best0, best1) < _NO_BRANCH
+        ok = reach & (torch.minimum(best0, best1) < _NO_BRANCH)
         return q_ik, ok.unsqueeze(-1).to(q.dtype)
 
     def ik_slices(self, q: Tensor, q_target: Tensor, goal: Tensor) -> list[Tensor]:
@@ -289,7 +285,15 @@ class ActionToTargets(nn.Module):
         self.register_buffer("upper", upper.to(torch.float64))
         self.register_buffer("step", step.to(torch.float64))
 
+    @staticmethod
+    def clean(action: Tensor) -> Tensor:
+        """The action as applied: NaN -> 0, then clipped to [-1, 1] (+-inf -> +-1). (B, n) -> (B, n)."""
+        return torch.nan_to_num(action, nan=0.0).clamp(-1.0, 1.0)
+
+    def apply(self, q_target: Tensor, clean_action: Tensor) -> Tensor:
+        """:meth:`forward` for an action already passed through :meth:`clean`."""
+        return clamp_targets(q_target + clean_action * self.step.to(q_target), self.lower.to(q_target),
+                             self.upper.to(q_target))
+
     def forward(self, q_target: Tensor, action: Tensor) -> Tensor:
-        a = action.to(q_target.dtype)
-        a = torch.where(torch.isnan(a), torch.zeros_like(a), a).clamp(-1.0, 1.0)
-        return clamp_targets(q_target + a * self.step.to(q_target), self.lower.to(q_target), self.upper.to(q_target))
+        return self.apply(q_target, self.clean(action.to(q_target.dtype)))

@@ -137,6 +137,8 @@ class ReachTask:
         self.ik_feature = self.observation.ik_feature
         self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
         self.obs_dim = obs_dim(self.n, self.ik_feature)
+        err = next(p for p in self.observation.layout if p["name"] == "error")
+        self._error_slice = slice(err["start"], err["start"] + err["size"])
         # uniform draws per reset: n for the goal configuration (+ n for a random start)
         self.n_draw = self.n * (2 if start == "random" else 1)
 
@@ -182,14 +184,13 @@ class ReachTask:
 
     def step(self, q: Tensor, q_target: Tensor, goal: Tensor, action: Tensor, action_term: bool = True) -> StepResult:
         """One control period for B arms. action: (B, n) in [-1, 1] (clipped; NaN holds)."""
-        action = action.to(self.dtype)
-        q_target = self.action_map(q_target, action)
+        clean = self.action_map.clean(action.to(self.dtype))
+        q_target = self.action_map.apply(q_target, clean)
         q, _ = track_targets(q, q_target, self.v_max, self.dt)
         obs = self.observe(q, q_target, goal)
         # the observation's error slice is (goal - p) / reach: reuse it, no second FK
-        e = obs[:, 2 * self.n + 3 : 2 * self.n + 6] * self.observation.reach
+        e = obs[:, self._error_slice] * self.observation.reach
         distance = e.square().sum(-1).sqrt()
-        clean = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(-1.0, 1.0)
         terms = self.reward_terms(distance, clean if action_term else None)
         reward = sum_terms(terms)
         return StepResult(q, q_target, obs, reward, terms, distance, distance < self.success_threshold)

@@ -139,7 +139,7 @@ class ExportedReachPolicy(nn.Module):
         q_next = self.action_map(q_target, action)
         tool = self.robot.fk(q)[:, :3, 3]
         # the action as the env applies it (ActionToTargets: NaN -> 0, clipped to [-1, 1])
-        applied = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(-1.0, 1.0)
+        applied = self.action_map.clean(action)
         return q_next, tool, applied
 
 
