@@ -79,7 +79,7 @@ def _training_section() -> list[str]:
     curve = json.loads((run / "curve.json").read_text())
     fd = rep["final_distance_m"]
     pre = rep.get("pretrain")
-    warm = (f"a behaviour-cloning warm start from the `{pre['teacher']}` teacher ({pre['samples']:,} samples, "
+    warm = (f"A behaviour-cloning warm start from the `{pre['teacher']}` teacher ({pre['samples']:,} samples, "
             f"{pre['wall_s']:.1f} s), then " if pre else "")
     lines = [
         "",
