@@ -1,10 +1,15 @@
-# The shipped reach policy for the paper's arm: PPO on 256 batched arms, 5-9 minutes on a shared
-# 2-core CPU. `dhlearn train configs/train/reach_ppo.yaml` writes runs/reach_ppo/.
+# The shipped reach policy for the paper's arm: a 1.5 s behaviour-cloning warm start, then PPO on
+# 256 batched arms, 4-5 minutes on a shared 2-core CPU. `dhlearn train configs/train/reach_ppo.yaml`
+# writes runs/reach_ppo/. Measured: 100.0% within 5 mm on the 1,000 held-out goals for seeds 0, 1, 2
+# (benchmarks/results/reach_training.md).
 #
 # What makes it work (a plain PPO baseline on joint-target increments reached ~50% at 5 mm):
 #  - the observation carries the closed-form IK answer (env.ik_feature): the joint-target change
 #    toward the wrist-centre IK branch the joints reach soonest. Without it the policy stalled at
 #    98.8%, its failures all goals behind the arm where the greedy step pins joint 1 at its limit;
+#  - the warm start (pretrain:) clones the controller that feature describes. PPO from scratch
+#    with the feature reached only 98-99% (reach_ppo_no_warmstart.yaml): it learns to park the
+#    upper arm at its limit on goals behind the arm;
 #  - the observation (envs/observation.py) amplifies millimetre errors (clipped 100x error, unit
 #    direction, log distance) and carries the damped least-squares joint step toward the goal,
 #    computed from the differentiable Jacobian: the policy still outputs joint targets, but the
@@ -31,7 +36,7 @@ env:
   success_threshold: 0.005
   terminate_on_success: false
   hard_goal_fraction: 0.3
-  ik_feature: true           # the arm has the closed form; false reproduces the 98.8% recipe
+  ik_feature: true           # the arm has the closed form (the pretrain teacher needs it)
   reward: {distance: 10.0, precision: 0.2, precision_eps: 0.001, success: 1.0, action: 0.01}
 policy:
   net_arch: [64, 64]
