@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: disable, then exit
 
     signal.signal(signal.SIGTERM, _term)
+    # a shell starts background jobs with SIGINT ignored, and Python keeps that; Ctrl-C (or kill
+    # -INT) must still reach the loop, which then disables the arm before exiting
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if args.realtime:
         import os
 
