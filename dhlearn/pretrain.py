@@ -13,8 +13,14 @@ stay. Cloning the teacher first means PPO starts from a policy that goes round.
 
 Rollouts use DART-style noise (the executed action is the teacher's plus Gaussian noise, the
 label is the teacher's clean action), so the student also sees the states its own errors lead
-to. The critic is fitted to the rollouts' discounted returns, so the first PPO advantages are
-not computed against a random value function.
+to. They run on an env of their own (the training env's task, no failed-goal curriculum, env
+seeds after the training env's), so the RL phase's goal streams and curriculum are untouched.
+
+The critic is fitted to the rollouts' discounted returns, so the first PPO advantages are not
+computed against a random value function. Episodes end by the time limit (or the rollout ends)
+while the teacher holds its final state; as SB3 bootstraps a truncation with the value of the
+last state, the target there is the last reward held forever, ``r_T / (1 - gamma)``; a success
+termination ends with 0. The summary reports the fit as the explained variance of the targets.
 """
 
 from __future__ import annotations
@@ -74,8 +80,8 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
 
     Args:
         model: an SB3 PPO/A2C model (its policy is trained in place).
-        venv: the :class:`envs.vec_env.ReachVecEnv` the model trains on (stepped here; the RL
-            phase resets it).
+        venv: the :class:`envs.vec_env.ReachVecEnv` to roll the teacher out in: not the training
+            env, but one like it without the curriculum (see the module docstring).
         cfg: the pretraining settings (``cfg.enabled``).
         gamma: discount of the critic's return targets (the algorithm's).
         seed: seeds the action noise and the minibatch order.
@@ -100,19 +106,26 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
     A = np.empty((cfg.steps, N, venv.task.n), np.float32)
     R = np.empty((cfg.steps, N), np.float32)
     D = np.empty((cfg.steps, N), bool)
+    TR = np.zeros((cfg.steps, N), bool)  # episode ended by the time limit
     ends = []
     for t in range(cfg.steps):
         a = teacher(obs).numpy()
         O[t], A[t] = obs, a
         noisy = np.clip(a + cfg.noise * rng.standard_normal(a.shape).astype(np.float32), -1.0, 1.0)
         obs, R[t], D[t], infos = venv.step(noisy)
-        ends += [bool(info["is_success"]) for info, d in zip(infos, D[t]) if d]
-    # discounted returns, cut at episode ends (the last, unfinished stretch is cut too: a warm start)
+        for i in np.flatnonzero(D[t]):
+            ends.append(bool(infos[i]["is_success"]))
+            TR[t, i] = bool(infos[i]["TimeLimit.truncated"])
+    # discounted returns; truncations (and the rollout's end) bootstrap with the last reward held
     G = np.empty_like(R)
-    acc = np.zeros(N, np.float32)
-    for t in range(cfg.steps - 1, -1, -1):
-        acc = R[t] + gamma * acc * (~D[t])
+    held = 1.0 / (1.0 - gamma)
+    acc = R[-1] * held
+    G[-1] = acc
+    for t in range(cfg.steps - 2, -1, -1):
+        nxt = np.where(D[t], np.where(TR[t], R[t] * gamma * held, 0.0), gamma * acc)
+        acc = (R[t] + nxt).astype(np.float32)
         G[t] = acc
+    venv.close()
     obs_t = torch.as_tensor(O.reshape(-1, O.shape[-1]))
     act_t = torch.as_tensor(A.reshape(-1, A.shape[-1]))
     ret_t = torch.as_tensor(G.reshape(-1))
@@ -143,6 +156,7 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
         "teacher": cfg.teacher, "samples": int(M), "rollout_steps": cfg.steps, "epochs": cfg.epochs,
         "noise": cfg.noise, "teacher_episodes": len(ends),
         "teacher_success_rate": float(np.mean(ends)) if ends else None,
-        "final_action_mse": pi_loss, "final_value_mse": v_loss if cfg.value else None,
+        "final_action_mse": pi_loss,
+        "value_explained_variance": (1.0 - v_loss / float(ret_t.var())) if cfg.value else None,
         "wall_s": time.perf_counter() - t0,
     }

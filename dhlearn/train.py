@@ -155,15 +155,15 @@ def _positive(v: float, src: str, path: str, strict: bool = True) -> None:
         raise ConfigError(src, path, f"must be {'>' if strict else '>='} 0, got {v}")
 
 
-def _check_ik_feature(robot: Any, src: str) -> None:
-    """ConfigError at env.ik_feature when the arm (a RobotConfig) has no closed-form IK feature."""
+def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
+    """ConfigError at ``field_path`` when the arm (a RobotConfig) has no closed-form IK feature
+    (``env.ik_feature: true``, or the ik teacher, which reads it)."""
     from dhlearn.robot import Robot
     from envs.observation import ik_feature_available
 
     why = ik_feature_available(Robot(robot))
     if why is not None:
-        raise ConfigError(src, "env.ik_feature", f"true, but not available for robot {robot.name!r}: {why} "
-                          "(set it to false or leave it out)")
+        raise ConfigError(src, field_path, f"needs the IK feature, which robot {robot.name!r} does not have: {why}")
 
 
 def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
@@ -225,10 +225,6 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     _positive(env.success_threshold, src, "env.success_threshold")
     if env.start not in ("home", "random"):
         raise ConfigError(src, "env.start", f"must be 'home' or 'random', got {env.start!r}")
-    if seed < 0:
-        raise ConfigError(src, "seed", f"must be >= 0, got {seed}")
-    if seed <= EVAL_SEED < seed + env.num_envs or seed <= CURVE_SEED < seed + env.num_envs:
-        raise ConfigError(src, "seed", f"env seeds {seed}..{seed + env.num_envs - 1} would reuse the held-out goal seeds")
 
     p = _section(data, "policy", {"net_arch", "log_std_init", "activation"}, src)
     arch = p.get("net_arch", [64, 64])
@@ -251,15 +247,11 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     _positive(evc.curve_every_s, src, "eval.curve_every_s")
 
     pt = _section(data, "pretrain", set(PretrainConfig.__dataclass_fields__), src)
-    pre = PretrainConfig(
-        teacher=_get(pt, "teacher", str, "none", src, "pretrain"),
-        steps=_get(pt, "steps", int, 200, src, "pretrain"),
-        epochs=_get(pt, "epochs", int, 10, src, "pretrain"),
-        batch_size=_get(pt, "batch_size", int, 2048, src, "pretrain"),
-        learning_rate=_get(pt, "learning_rate", float, 1e-3, src, "pretrain"),
-        noise=_get(pt, "noise", float, 0.2, src, "pretrain"),
-        value=_get(pt, "value", bool, True, src, "pretrain"),
-    )
+    dflt = PretrainConfig()
+    pre = PretrainConfig(**{
+        k: _get(pt, k, type(getattr(dflt, k)), getattr(dflt, k), src, "pretrain")
+        for k in PretrainConfig.__dataclass_fields__
+    })
     if pre.teacher not in TEACHERS:
         raise ConfigError(src, "pretrain.teacher", f"must be one of {', '.join(TEACHERS)}, got {pre.teacher!r}")
     if pre.enabled and algo != "ppo":
@@ -269,6 +261,11 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     for k in ("steps", "epochs", "batch_size", "learning_rate"):
         _positive(getattr(pre, k), src, f"pretrain.{k}")
     _positive(pre.noise, src, "pretrain.noise", strict=False)
+    if seed < 0:
+        raise ConfigError(src, "seed", f"must be >= 0, got {seed}")
+    n_seeds = env.num_envs * (2 if pre.enabled else 1)  # the warm start's env takes the next block
+    if seed <= EVAL_SEED < seed + n_seeds or seed <= CURVE_SEED < seed + n_seeds:
+        raise ConfigError(src, "seed", f"env seeds {seed}..{seed + n_seeds - 1} would reuse the held-out goal seeds")
 
     ak = data.get("algo_kwargs", {}) or {}
     if not isinstance(ak, Mapping):
@@ -302,14 +299,9 @@ def load_train_config(path: str | Path) -> TrainConfig:
     except FileNotFoundError as e:
         raise ConfigError(src, "env.robot", str(e)) from e
     if cfg.env.ik_feature:
-        _check_ik_feature(robot, src)
-    if cfg.pretrain.enabled and cfg.env.ik_feature is None:
-        from dhlearn.robot import Robot
-        from envs.observation import ik_feature_available
-
-        why = ik_feature_available(Robot(robot))
-        if why is not None:
-            raise ConfigError(src, "pretrain.teacher", f"the ik teacher needs the IK feature, which {robot.name} lacks: {why}")
+        _check_ik_feature(robot, src, "env.ik_feature")
+    elif cfg.pretrain.enabled and cfg.env.ik_feature is None:
+        _check_ik_feature(robot, src, "pretrain.teacher")
     return cfg
 
 
@@ -463,7 +455,12 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     if cfg.pretrain.enabled:
         from dhlearn.pretrain import pretrain_policy
 
-        pretrain_report = pretrain_policy(model, venv, cfg.pretrain, gamma=float(model.gamma), seed=cfg.seed)
+        if not venv.task.ik_feature:
+            raise ConfigError(cfg.source, "pretrain.teacher", "the ik teacher needs the observation's IK feature, "
+                              f"which robot {cfg.env.robot!r} does not have")
+        # its own env: the training env's task, no curriculum, the env seeds after the training env's
+        teach_env = ReachVecEnv(cfg.env.num_envs, **task_kwargs, seed=cfg.seed + cfg.env.num_envs)
+        pretrain_report = pretrain_policy(model, teach_env, cfg.pretrain, gamma=float(model.gamma), seed=cfg.seed)
         curve_point(model, 0, log=False)
     model.learn(cfg.total_timesteps, callback=cb, progress_bar=progress, tb_log_name="train")
     train_wall = time.perf_counter() - t_start

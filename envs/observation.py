@@ -70,7 +70,7 @@ DIRECTION_EPS = 1e-4  # m: smooths the unit direction and the log distance at ze
 DLS_DAMPING = 0.01  # m/rad: lambda of the damped least-squares feature (keeps singular poses finite)
 IK_FINE = 0.1  # fraction of the action step at which ik_fine saturates
 IK_JOINTS = 3  # joints placed by the wrist-centre IK (the wrist does not move the tool point)
-_NO_BRANCH = 1e6  # s: travel time given to invalid IK branches (finite: keeps argmin and ONNX simple)
+_NO_BRANCH = 1e6  # s: travel time added to invalid IK branches (finite: no inf arithmetic in the graph)
 
 _LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
     # name, size ("n" or a number), |bound| of the Box (None: unbounded), meaning
@@ -85,8 +85,9 @@ _LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
     ("dls_unit", "n", 1.0, "the same scaled so its largest component is +-1"),
 )
 _IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
-    ("ik_step", "3", 1.0, "clip((q_ik - q_target)[:3] / step, -1, 1), q_ik the nearest in-limit wrist-centre IK branch"),
-    ("ik_fine", "3", 1.0, "clip((q_ik - q_target)[:3] / (0.1 step), -1, 1)"),
+    ("ik_step", str(IK_JOINTS), 1.0, f"clip((q_ik - q_target)[:{IK_JOINTS}] / step, -1, 1), q_ik the in-limit "
+     "wrist-centre IK branch the joints reach soonest"),
+    ("ik_fine", str(IK_JOINTS), 1.0, f"clip((q_ik - q_target)[:{IK_JOINTS}] / ({IK_FINE:g} step), -1, 1)"),
     ("ik_valid", "1", 1.0, "1 if an in-limit IK branch exists, else 0 (then the IK slices are 0)"),
 )
 
@@ -102,21 +103,25 @@ def observation_layout(n: int, ik_feature: bool = False) -> list[dict[str, Any]]
 
 
 def obs_dim(n_joints: int, ik_feature: bool = False) -> int:
-    """Length of the observation vector for an ``n_joints`` arm."""
-    return 4 * n_joints + 13 + (2 * IK_JOINTS + 1 if ik_feature else 0)
+    """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature)."""
+    return sum(part["size"] for part in observation_layout(n_joints, ik_feature))
 
 
 def ik_feature_available(robot: Robot) -> str | None:
     """None if the IK feature works for this arm, else the reason it does not."""
-    from dhlearn.ik.analytic import paper6r_geometry
+    from dhlearn.ik.analytic import WristGeometry
 
     try:
-        paper6r_geometry(robot)
+        WristGeometry.of(robot)
     except ValueError as e:
         return str(e)
-    if any(abs(float(v)) > 0.0 for v in robot.config.tool.xyz):
-        return (f"{robot.config.name} has a tool offset {list(robot.config.tool.xyz)} m: the wrist-centre IK "
+    tool = robot._tool()  # the live (4, 4) buffer FK uses, or None for identity
+    if tool is not None and bool((tool[:3, 3] != 0).any()):
+        return (f"{robot.config.name} has a tool offset {tool[:3, 3].tolist()} m: the wrist-centre IK "
                 "places the wrist, not the tool point")
+    if any(p.requires_grad for p in (robot.alpha, robot.a, robot.d, robot.theta_offset)):
+        return (f"{robot.config.name} has learnable DH parameters: the IK feature reads its geometry once, "
+                "at construction, and would go stale while FK follows the parameters")
     return None
 
 
@@ -207,7 +212,7 @@ class ReachObservation(nn.Module):
             q: (B, n) joint positions (rad); goal: (B, 3) goal position (m).
         Returns:
             ``(q_ik (B, 3) rad, ok (B, 1))``: joints 1..3 of that branch, and 1.0 where one
-            exists (else 0.0, and q_ik is a finite, meaningless angle set). dtype of q.
+            exists (else 0.0, and q_ik is a meaningless angle set, finite for a finite goal). dtype of q.
         """
         from dhlearn.ik.analytic import wrist_centre_branches
 

@@ -54,7 +54,7 @@ class ReachGoalEnv(ReachEnv):
         terminate_on_success: bool = False,
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
-        ik_feature: bool | None = None,
+        ik_feature: bool | None = False,  # its observation keeps only the first 2 n values
     ) -> None:
         super().__init__(
             robot, render_mode, success_threshold=success_threshold, start=start, action_scale=action_scale,

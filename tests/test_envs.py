@@ -27,8 +27,9 @@ DLS_TOL = 1e-9  # float64 feature vs an independent float64 linear solve
 ONNX_TOL = 1e-4  # float32 ONNX Runtime vs torch
 
 
-def _dls_slice(n: int) -> slice:
-    return slice(2 * n + 13, 3 * n + 13)
+def _dls_slice(task: ReachTask) -> slice:
+    part = next(p for p in task.observation.layout if p["name"] == "dls")
+    return slice(part["start"], part["start"] + part["size"])
 
 
 def test_registered_ids_make_envs_with_time_limit():
@@ -177,21 +178,17 @@ def test_dls_feature_matches_an_independent_solve():
     dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
     r = dq / task.observation.step
     expected = r / r.abs().amax(-1, keepdim=True).clamp(min=1.0)
-    torch.testing.assert_close(obs[:, _dls_slice(6)], expected, atol=DLS_TOL, rtol=0)
+    torch.testing.assert_close(obs[:, _dls_slice(task)], expected, atol=DLS_TOL, rtol=0)
 
 
 def test_greedy_use_of_the_dls_feature_reaches_most_goals():
     """The kinematic feature is informative: following it (the policy a = dls) reaches the goal
     from home for most goals (the rest need to go round a joint limit)."""
-    venv = ReachVecEnv(256, seed=11)
-    obs = venv.reset()
-    done_success = []
-    for _ in range(MAX_EPISODE_STEPS):
-        obs, _, dones, infos = venv.step(obs[:, _dls_slice(6)])
-        done_success += [info["is_success"] for info, d in zip(infos, dones) if d]
-        if len(done_success) >= 256:
-            break
-    assert np.mean(done_success) > 0.9
+    from dhlearn.evaluate import evaluate_policy
+
+    s = _dls_slice(ReachTask())
+    rep = evaluate_policy(lambda obs: obs[:, s], {"terminate_on_success": False}, n_goals=1000)
+    assert 0.9 < rep["success_rate"]
 
 
 def _ik_slices(task: ReachTask) -> tuple[slice, slice, slice]:
@@ -231,21 +228,46 @@ def test_ik_feature_points_at_the_soonest_in_limit_solution():
     assert bool((far[:, s_step] == 0).all() and (far[:, s_fine] == 0).all())
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ik_branch_choice_equals_a_brute_force_argmin(dtype):
+    """The comparison network in ik_target picks what argmin over all 4 branches of
+    wrist_centre_ik picks (travel time of the slowest joint; invalid branches never; ties to the
+    lower index), in the env's float32 as in float64."""
+    from dhlearn.ik import wrist_centre_ik
+
+    task = ReachTask(dtype=dtype)
+    robot = task.robot
+    g = torch.Generator().manual_seed(8)
+    q = robot.random_q(4000, generator=g, dtype=dtype)
+    goal = robot.fk(robot.random_q(4000, generator=g, dtype=dtype))[:, :3, 3]
+    q_b, valid = wrist_centre_ik(robot, goal)
+    t = ((q_b - q[:, None, :3]).abs() / robot.velocity_limit[:3].to(dtype)).amax(-1)
+    best = torch.where(valid, t, torch.inf).argmin(-1)
+    expected = q_b[torch.arange(4000), best]
+    q_ik, ok = task.observation.ik_target(q, goal)
+    assert bool((ok[:, 0] == valid.any(-1).to(dtype)).all())
+    assert torch.equal(q_ik, expected)
+
+
 def test_following_the_ik_feature_reaches_every_goal():
-    """What the IK feature is for: the fixed controller a = (ik_step, 0, 0, 0) reaches the goals
-    behind the arm that following the DLS feature misses (benchmark: 1,000 of 1,000)."""
-    venv = ReachVecEnv(256, seed=11)
-    s_step = _ik_slices(venv.task)[0]
-    obs = venv.reset()
-    done_success = []
-    for _ in range(MAX_EPISODE_STEPS):
-        a = np.zeros((256, 6), np.float32)
+    """What the IK feature is for: on the same 1,000 held-out goals, the fixed controller
+    a = (ik_step, 0, 0, 0) reaches the goals behind the arm that following the DLS feature misses
+    (one episode per goal, all 100 steps; benchmark: 1,000 of 1,000 against 986)."""
+    from dhlearn.evaluate import evaluate_policy
+
+    task = ReachTask()
+    s_step, s_dls = _ik_slices(task)[0], _dls_slice(task)
+
+    def ik(obs):
+        a = np.zeros((obs.shape[0], 6), np.float32)
         a[:, :3] = obs[:, s_step]
-        obs, _, dones, infos = venv.step(a)
-        done_success += [info["is_success"] for info, d in zip(infos, dones) if d]
-        if len(done_success) >= 256:
-            break
-    assert len(done_success) >= 256 and np.mean(done_success) >= 0.99
+        return a
+
+    kw = {"terminate_on_success": False}
+    rep_ik = evaluate_policy(ik, kw, n_goals=1000)
+    rep_dls = evaluate_policy(lambda obs: obs[:, s_dls], kw, n_goals=1000)
+    assert rep_ik["success_final_rate"] >= 0.999
+    assert rep_dls["success_rate"] < rep_ik["success_rate"]
 
 
 def test_ik_feature_only_where_the_arm_has_it():
@@ -257,6 +279,7 @@ def test_ik_feature_only_where_the_arm_has_it():
     cfg = load_robot().config
     offset = replace(cfg, tool=replace(cfg.tool, xyz=(0.0, 0.0, 0.1)))
     assert not ReachTask(offset).ik_feature  # the wrist-centre IK would place the wrist, not the tool
+    assert not ReachTask(load_robot(learnable=True)).ik_feature  # its geometry would go stale
     with pytest.raises(ValueError, match="tool offset"):
         ReachTask(offset, ik_feature=True)
     env = ReachEnv(ik_feature=False)
@@ -284,9 +307,10 @@ def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
     rng = np.random.default_rng(5)
     random_actions = rng.uniform(-1, 1, (steps, N, 6)).astype(np.float32)
     greedy = [False, True, False, True]  # greedy envs succeed (terminate); random ones truncate
+    dls = _dls_slice(ReachTask())
 
     def policy(i):
-        return lambda t, obs: obs[_dls_slice(6)].copy() if greedy[i] else random_actions[t, i]
+        return lambda t, obs: obs[dls].copy() if greedy[i] else random_actions[t, i]
 
     singles = [_run_single(seed + i, policy(i), steps) for i in range(N)]
     venv = ReachVecEnv(N, seed=seed)
@@ -297,7 +321,7 @@ def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
         # the single env's action at t was computed from its own obs: so must the vec env's be
         for i in range(N):
             if greedy[i]:
-                np.testing.assert_allclose(obs[i, _dls_slice(6)], a[i], atol=F32_TOL)
+                np.testing.assert_allclose(obs[i, dls], a[i], atol=F32_TOL)
         obs, rewards, dones, infos = venv.step(a)
         for i in range(N):
             _, s_obs, s_r, s_done, s_term_obs, s_trunc = singles[i][t]

@@ -127,8 +127,8 @@ def test_jacobian_matches_autograd(name, convention):
     # the components-first variant the reach env uses: same numbers, rows of B
     p_rows, Jp_rows = robot.position_jacobian_columns(q)
     assert p_rows.shape == (3, 20) and Jp_rows.shape == (3, n, 20)
-    assert torch.allclose(p_rows.t(), T2[:, :3, 3], atol=1e-15)
-    assert torch.allclose(Jp_rows.permute(2, 0, 1), J[:, :3], atol=1e-15)
+    assert torch.equal(p_rows.t(), T2[:, :3, 3])  # the same walk and cross products: bit for bit
+    assert torch.equal(Jp_rows.permute(2, 0, 1), J[:, :3])
 
 
 def test_batch_shapes_all_frames_and_errors(robot):

@@ -143,17 +143,23 @@ def analytic_ik(robot, target: Tensor) -> AnalyticSolutions:
     )
 
 
-def _fit_limits(x: Tensor, offset: float, lo: float, hi: float) -> tuple[Tensor, Tensor]:
+def _fit_limits(x: Tensor, offset: float | Tensor, lo: float | Tensor, hi: float | Tensor,
+                keep_out_of: bool = True) -> tuple[Tensor, Tensor]:
     """Raw DH angle -> (joint value shifted by k 2 pi into [lo - tol, lo - tol + 2 pi), outside mask).
 
-    The joint value is ``theta - offset``; rounding-level excursions past a limit are clamped,
-    out-of-limit branches keep their angle. Elementwise only (exportable). Shapes: x (...) rad.
+    The joint value is ``theta - offset``; rounding-level excursions past a limit are clamped.
+    Out-of-limit branches keep their angle, or with ``keep_out_of=False`` are clamped too (no
+    torch.where: on CPU a where over a large block costs more than the rest of a kernel).
+    Elementwise only (exportable). Shapes: x (...) rad; offset, lo, hi floats or tensors that
+    broadcast against x.
     """
-    if offset:
+    if isinstance(offset, Tensor) or offset:
         x = x - offset
     k = torch.floor(x * (1.0 / _TWO_PI) - (lo - _LIMIT_TOL) / _TWO_PI)
     xw = torch.addcmul(x, k, torch.full_like(x, -_TWO_PI))
     out_of = xw > hi + _LIMIT_TOL
+    if not keep_out_of:
+        return torch.minimum(torch.maximum(xw, lo), hi) if isinstance(lo, Tensor) else xw.clamp(lo, hi), out_of
     return torch.where(out_of, xw, xw.clamp(lo, hi)), out_of
 
 
@@ -176,6 +182,10 @@ class WristGeometry(NamedTuple):
         d2, a2, d4, off = paper6r_geometry(robot)
         lo = tuple(float(v) for v in robot.lower.tolist()[:3])
         hi = tuple(float(v) for v in robot.upper.tolist()[:3])
+        for j, (l, h) in enumerate(zip(lo, hi)):
+            if h - l > _TWO_PI:  # then two representatives of an angle fit, and one is kept
+                raise ValueError(f"joint {j + 1} of {robot.config.name} spans {h - l:.3f} rad > 2 pi: the wrist-centre "
+                                 "IK keeps one 2 pi representative per angle")
         return cls(d2, a2, d4, off[:3], lo, hi)  # type: ignore[arg-type]
 
     def row_bounds(self, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
@@ -198,7 +208,7 @@ def wrist_centre_ik(robot, p: Tensor) -> tuple[Tensor, Tensor]:
     Returns:
         ``(q (B, 4, 3) rad, valid (B, 4) bool)``: joint values shifted by multiples of 2 pi
         into the limits where possible; ``valid`` is reachable and inside the limits of joints
-        1..3. Invalid branches hold finite, meaningless angles (clamped into the limits; never NaN).
+        1..3. Invalid branches hold meaningless angles, clamped into the limits (finite for finite p).
     Raises:
         ValueError: a robot without the paper's structure.
     """
@@ -228,14 +238,9 @@ def wrist_centre_branches(robot, p: Tensor, bounds: Tensor | None = None) -> tup
     if bounds is None:
         bounds = g.row_bounds(p.dtype, p.device)
     th1, th2, th3, reach = _arm_angles(p, g.d2, g.a2, g.d4, branch_major=True)
-    x = torch.cat((th1, th2.reshape(4, -1), th3), 0) - bounds[0]  # (8, B) joint values
-    lo, hi = bounds[1], bounds[2]
-    # the representative in [lo - tol, lo - tol + 2 pi); then clamp all (no torch.where: on CPU a
-    # where over this block costs more than the rest of the kernel)
-    k = torch.floor((x - (lo - _LIMIT_TOL)) * (1.0 / _TWO_PI))
-    x = x - k * _TWO_PI
-    out_of = x > hi + _LIMIT_TOL
-    return torch.minimum(torch.maximum(x, lo), hi), out_of, reach
+    x = torch.cat((th1, th2.reshape(4, -1), th3), 0)  # (8, B) raw angles
+    x, out_of = _fit_limits(x, bounds[0], bounds[1], bounds[2], keep_out_of=False)
+    return x, out_of, reach
 
 
 def _arm_angles(p: Tensor, d2: float, a2: float, d4: float, branch_major: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
