@@ -168,6 +168,8 @@ def main() -> None:
         f"{args.threads} torch thread(s); float32 state",
         f"- command: `nice .venv/bin/python benchmarks/bench_envs.py --threads {args.threads} --out benchmarks/results/envs.md`",
         f"- median of {args.repeats} timings of >= {args.min_s} s each, random actions, auto-reset included",
+        f"- env as registered: paper6r, observation of {ReachVecEnv(1).task.obs_dim} values "
+        f"(IK feature {'on' if ReachVecEnv(1).task.ik_feature else 'off'})",
         "",
         f"Single Gymnasium env (`gym.make('dhlearn/Reach-v0')`, TimeLimit wrapper): **{1 / single:,.0f} steps/s**",
         "",

@@ -346,7 +346,15 @@ def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
     return SAC("MlpPolicy", venv, policy_kwargs=pk, **common, **cfg.algo_kwargs)
 
 
+def curve_title(cfg: TrainConfig, report: Mapping[str, Any]) -> str:
+    """The learning-curve PNG's title: recipe, algorithm, warm start, final held-out success."""
+    warm = f"{cfg.pretrain.teacher} warm start + " if cfg.pretrain.enabled else ""
+    return (f"{cfg.name}: {warm}{cfg.algo.upper()}, {cfg.env.num_envs} envs, final {report['success_rate']:.1%} "
+            f"within {cfg.env.success_threshold * 1e3:.0f} mm on {cfg.eval.goals} held-out goals")
+
+
 def _plot_curve(points: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Learning curve PNG: success rates (left axis) and the held-out median final distance (right)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -362,7 +370,13 @@ def _plot_curve(points: list[dict[str, Any]], path: Path, title: str) -> None:
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax3 = ax.twinx()
+    ax3.semilogy(t, [max(p["eval_median_final_distance_m"], 1e-6) * 1e3 for p in points], "--", color="0.4",
+                 lw=1, label="held-out median final distance (mm, right)")
+    ax3.set_ylabel("median final distance (mm)", fontsize=8)
+    h1, l1 = ax.get_legend_handles_labels()
+    h3, l3 = ax3.get_legend_handles_labels()
+    ax.legend(h1 + h3, l1 + l3, loc="center right", fontsize=7)
     ax2 = ax.twiny()
     ax2.set_xlim(ax.get_xlim())
     ax2.set_xticks(ax.get_xticks()[1:-1])
@@ -476,9 +490,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     )
     (run / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     (run / "curve.json").write_text(json.dumps(points, indent=1) + "\n")
-    _plot_curve(points, run / "learning_curve.png",
-                f"{cfg.name}: {cfg.algo.upper()}, {cfg.env.num_envs} envs, final {report['success_rate']:.1%} "
-                f"within {cfg.env.success_threshold * 1e3:.0f} mm on {cfg.eval.goals} held-out goals")
+    _plot_curve(points, run / "learning_curve.png", curve_title(cfg, report))
     venv.close()
     return run
 

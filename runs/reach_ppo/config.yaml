@@ -6,7 +6,7 @@
 # What makes it work (a plain PPO baseline on joint-target increments reached ~50% at 5 mm):
 #  - the observation carries the closed-form IK answer (env.ik_feature): the joint-target change
 #    toward the wrist-centre IK branch the joints reach soonest. Without it the policy stalled at
-#    98.8%, its failures all goals behind the arm where the greedy step pins joint 1 at its limit;
+#    98.8%, its failures all goals behind the arm (7 of the 12 with joint 1 pinned at its limit);
 #  - the warm start (pretrain:) clones the controller that feature describes. PPO from scratch
 #    with the feature reached only 98-99% (reach_ppo_no_warmstart.yaml): it learns to park the
 #    upper arm at its limit on goals behind the arm;
