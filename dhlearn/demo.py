@@ -37,6 +37,7 @@ DEMO_IK_Q = (0.6, -0.9, -0.6, 0.4, -0.7, 0.3)
 IK_POS_TOL = 1e-6  # m: a solution counts as exact below this (both solvers reach ~1e-12 here)
 IK_ROT_TOL = 1e-6  # rad
 REACH_TOL = 0.005  # m: the deployed reach must end within this of the goal
+HOLD_PERIODS = 10  # control periods (0.5 s at 20 Hz) the tool must stay within REACH_TOL: shows it settle
 SIM_START_TIMEOUT = 20.0  # s: for mcu-sim to print its pty path
 
 
@@ -231,7 +232,8 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
     goal = cfg.context["goal"]
     proc, port = _start_sim(cfg.robot)
     try:
-        res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL)
+        res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL,
+                     hold_periods=HOLD_PERIODS)
     finally:
         proc.terminate()
         try:
