@@ -64,6 +64,27 @@ def test_spaces_and_dtypes():
     assert obs.dtype == np.float32 and isinstance(r, float) and isinstance(term, bool)
 
 
+def test_docstring_observation_table_matches_the_layout():
+    """The Gymnasium table in ReachEnv's docstring and the module docstring's table name the same
+    slices as observation_layout() (the data the Box bounds and the export use): no drift."""
+    import re
+
+    import envs.observation as obs_mod
+
+    n = 6
+    layout = obs_mod.observation_layout(n, ik_feature=True)
+    rows = re.findall(r"^\s*\| ([0-9n+]+(?::[0-9n+]+)?) \| ([0-9n]+) \|", ReachEnv.__doc__, re.M)
+    rows = [r for r in rows if not r[0].startswith("0..")]  # the action table's row
+
+    def ev(expr: str) -> int:
+        return eval(re.sub(r"(\d)n", r"\1*n", expr), {"n": n})  # "2n+3" -> 2*n+3
+
+    got = [(ev(a.split(":")[0]), ev(size)) for a, size in rows]
+    assert got == [(p["start"], p["size"]) for p in layout]
+    for p in layout:  # the module docstring's table lists every slice by name
+        assert f"``{p['name']}``" in obs_mod.__doc__, p["name"]
+
+
 def test_reset_seed_is_reproducible_and_goals_are_reachable():
     env = ReachEnv()
     o1, _ = env.reset(seed=123)
