@@ -580,6 +580,8 @@ def test_client_counts_corruption_and_sequence_gaps():
     counts = {"corrupted": 0, "dropped": 0}
 
     def mangle(data: bytes) -> bytes:
+        if not data:  # the client's empty polls must not consume the generator: the mangling then
+            return data  # depends on the MCU's frames alone, not on how often a loaded host polled
         out = bytearray()
         for frame in data.split(b"\x00")[:-1]:
             r = rng.random()
