@@ -159,6 +159,7 @@ def main() -> None:
         print(f"N={n:5d}: DummyVecEnv {n / dummy:12,.0f} steps/s   ReachVecEnv {n / batched:12,.0f} steps/s   "
               f"ratio {dummy / batched:8.1f}x", flush=True)
     load = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else ["?"]
+    probe = ReachVecEnv(1).task
     lines = [
         "# Env throughput: single env, SB3 DummyVecEnv, batched ReachVecEnv",
         "",
@@ -168,8 +169,8 @@ def main() -> None:
         f"{args.threads} torch thread(s); float32 state",
         f"- command: `nice .venv/bin/python benchmarks/bench_envs.py --threads {args.threads} --out benchmarks/results/envs.md`",
         f"- median of {args.repeats} timings of >= {args.min_s} s each, random actions, auto-reset included",
-        f"- env as registered: paper6r, observation of {ReachVecEnv(1).task.obs_dim} values "
-        f"(IK feature {'on' if ReachVecEnv(1).task.ik_feature else 'off'})",
+        f"- env as registered: paper6r, observation of {probe.obs_dim} values "
+        f"(IK feature {'on' if probe.ik_feature else 'off'})",
         "",
         f"Single Gymnasium env (`gym.make('dhlearn/Reach-v0')`, TimeLimit wrapper): **{1 / single:,.0f} steps/s**",
         "",

@@ -6,7 +6,7 @@ The single env is the batch-1 case of :class:`envs.task.ReachTask`, the same ker
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +15,7 @@ from gymnasium import spaces
 
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
-from envs.task import REWARD_TERMS, ReachTask, RewardWeights, SUCCESS_THRESHOLD
+from envs.task import REWARD_TERMS, ReachTask
 
 __all__ = ["ReachEnv", "observation_bounds"]
 
@@ -84,8 +84,9 @@ class ReachEnv(gym.Env):
     Args:
         robot: robot name, YAML path, :class:`~dhlearn.config.RobotConfig` or :class:`~dhlearn.robot.Robot`.
         render_mode: None or ``"rgb_array"``.
-        success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature: see
-            :class:`envs.task.ReachTask` (``ik_feature=False`` gives the 37-value observation).
+        task_options: keyword arguments of :class:`envs.task.ReachTask` (success_threshold, start,
+            action_scale, terminate_on_success, reward, dtype, ik_feature; ``ik_feature=False``
+            gives the 37-value observation).
 
     ``reset(options={"goal": xyz})`` sets the goal (m) instead of sampling it; ``options={"q": q}``
     sets the start configuration (rad, clipped to the limits).
@@ -97,23 +98,12 @@ class ReachEnv(gym.Env):
         self,
         robot: str | RobotConfig | Robot = "paper6r",
         render_mode: str | None = None,
-        *,
-        success_threshold: float = SUCCESS_THRESHOLD,
-        start: Literal["home", "random"] = "home",
-        action_scale: float = 1.0,
-        terminate_on_success: bool = True,
-        reward: RewardWeights = RewardWeights(),
-        dtype: torch.dtype = torch.float32,
-        ik_feature: bool | None = None,
+        **task_options: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.task = ReachTask(
-            robot, success_threshold=success_threshold, start=start, action_scale=action_scale,
-            terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
-            ik_feature=ik_feature,
-        )
+        self.task = ReachTask(robot, **task_options)
         self.metadata = dict(self.metadata, render_fps=int(round(self.task.config.control.rate_hz)))
         n = self.task.n
         self.action_space = spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -11,7 +11,7 @@ from gymnasium import spaces
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
 from envs.reach import ReachEnv, observation_bounds
-from envs.task import SUCCESS_THRESHOLD, RewardWeights, sum_terms
+from envs.task import sum_terms
 
 __all__ = ["ReachGoalEnv"]
 
@@ -47,20 +47,11 @@ class ReachGoalEnv(ReachEnv):
         self,
         robot: str | RobotConfig | Robot = "paper6r",
         render_mode: str | None = None,
-        *,
-        success_threshold: float = SUCCESS_THRESHOLD,
-        start: Literal["home", "random"] = "home",
-        action_scale: float = 1.0,
-        terminate_on_success: bool = False,
-        reward: RewardWeights = RewardWeights(),
-        dtype: torch.dtype = torch.float32,
-        ik_feature: bool | None = False,  # its observation keeps only the first 2 n values
+        **task_options: Any,
     ) -> None:
-        super().__init__(
-            robot, render_mode, success_threshold=success_threshold, start=start, action_scale=action_scale,
-            terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
-            ik_feature=ik_feature,
-        )
+        # its own defaults: no end on success (see above), and no IK slices (its observation keeps
+        # only the first 2 n values of the task's)
+        super().__init__(robot, render_mode, **{"terminate_on_success": False, "ik_feature": False, **task_options})
 
     def _make_observation_space(self) -> spaces.Space:
         n = self.task.n

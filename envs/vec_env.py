@@ -15,7 +15,7 @@ set on the last step of every episode (SB3 logs it as ``rollout/success_rate``).
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Literal, Sequence
+from typing import Any, Iterable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -27,7 +27,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
 from envs.reach import observation_bounds
-from envs.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask, RewardWeights
+from envs.task import MAX_EPISODE_STEPS, ReachTask
 
 __all__ = ["ReachVecEnv"]
 
@@ -39,8 +39,8 @@ class ReachVecEnv(VecEnv):
 
     Args:
         num_envs: N.
-        robot, success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature: see
-            :class:`envs.task.ReachTask`.
+        robot, task_options: the arm and the keyword arguments of :class:`envs.task.ReachTask`
+            (success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature).
         max_episode_steps: truncation limit (100, as the registered single env).
         seed: seeds env i with ``seed + i`` at the first reset (or call :meth:`seed`).
         render_mode: None or ``"rgb_array"`` (renders env 0).
@@ -59,18 +59,12 @@ class ReachVecEnv(VecEnv):
         num_envs: int,
         robot: str | RobotConfig | Robot = "paper6r",
         *,
-        success_threshold: float = SUCCESS_THRESHOLD,
-        start: Literal["home", "random"] = "home",
-        action_scale: float = 1.0,
-        terminate_on_success: bool = True,
-        reward: RewardWeights = RewardWeights(),
-        dtype: torch.dtype = torch.float32,
-        ik_feature: bool | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         seed: int | None = None,
         render_mode: str | None = None,
         hard_goal_fraction: float = 0.0,
         hard_goal_buffer: int = 4096,
+        **task_options: Any,
     ) -> None:
         if not 0.0 <= hard_goal_fraction < 1.0:
             raise ValueError(f"hard_goal_fraction must be in [0, 1), got {hard_goal_fraction}")
@@ -82,12 +76,8 @@ class ReachVecEnv(VecEnv):
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.task = ReachTask(
-            robot, success_threshold=success_threshold, start=start, action_scale=action_scale,
-            terminate_on_success=terminate_on_success, reward=reward, dtype=dtype,
-            ik_feature=ik_feature,
-        )
-        n = self.task.n
+        self.task = ReachTask(robot, **task_options)
+        n, dtype = self.task.n, self.task.dtype
         low, high = observation_bounds(self.task.observation.layout)
         self.render_mode = render_mode
         super().__init__(
