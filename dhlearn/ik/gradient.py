@@ -18,7 +18,7 @@ from typing import Callable, Optional
 import torch
 from torch import Tensor
 
-from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _errors, check_target
+from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _errors, flatten_target
 from dhlearn.ik.result import IKResult
 
 __all__ = ["solve_gradient", "pose_loss"]
@@ -78,12 +78,9 @@ def solve_gradient(
     Returns:
         :class:`~dhlearn.ik.result.IKResult`: per target the seed with the lowest objective.
     """
-    is_pose = check_target(target)
+    is_pose, batch, goal = flatten_target(target, dtype)
     n = robot.n_joints
-    batch = target.shape[:-2] if is_pose else target.shape[:-1]
-    out_dtype, device = target.dtype, target.device
-    cdt = dtype or out_dtype
-    goal = target.detach().to(cdt).reshape((-1, 4, 4) if is_pose else (-1, 3))
+    out_dtype, device, cdt = target.dtype, target.device, goal.dtype
     G, S = goal.shape[0], int(num_seeds)
     if S < 1 or steps < 1:
         raise ValueError("num_seeds and steps must be >= 1")

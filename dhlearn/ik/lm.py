@@ -32,7 +32,7 @@ from torch import Tensor
 
 from dhlearn.ik.result import IKResult
 
-__all__ = ["solve_lm", "check_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
+__all__ = ["solve_lm", "check_target", "flatten_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
 
 DEFAULT_POS_TOL = 1e-5  # m
 DEFAULT_ROT_TOL = 1e-5  # rad
@@ -77,6 +77,21 @@ def check_target(target: Tensor, pose_only: bool = False) -> bool:
                 f"{int(bad.sum())} are not"
             )
     return is_pose
+
+
+def flatten_target(target: Tensor, dtype: torch.dtype | None = None) -> tuple[bool, torch.Size, Tensor]:
+    """:func:`check_target`, then the targets as one flat, detached batch for a solver.
+
+    Args:
+        target: (..., 4, 4) poses or (..., 3) positions (m).
+        dtype: compute dtype (default: the target's).
+    Returns:
+        ``(is_pose, batch, goal)``: ``batch`` the leading shape, ``goal`` (G, 4, 4) or (G, 3).
+    """
+    is_pose = check_target(target)
+    batch = target.shape[:-2] if is_pose else target.shape[:-1]
+    goal = target.detach().to(dtype or target.dtype).reshape((-1, 4, 4) if is_pose else (-1, 3))
+    return is_pose, batch, goal
 
 
 def _wrap_into(q: Tensor, lo: Tensor) -> Tensor:
@@ -223,12 +238,9 @@ def solve_lm(
         :class:`~dhlearn.ik.result.IKResult` with batch shape ``target.shape[:-2]`` (poses) or
         ``target.shape[:-1]`` (positions).
     """
-    is_pose = check_target(target)
+    is_pose, batch, goal = flatten_target(target, dtype)
     n = robot.n_joints
-    batch = target.shape[:-2] if is_pose else target.shape[:-1]
-    out_dtype, device = target.dtype, target.device
-    cdt = dtype or out_dtype
-    goal = target.detach().to(cdt).reshape((-1, 4, 4) if is_pose else (-1, 3))
+    out_dtype, device, cdt = target.dtype, target.device, goal.dtype
     G = goal.shape[0]
     if max_seeds < 1 or max_iter < 1 or initial_seeds < 1:
         raise ValueError("max_seeds, max_iter and initial_seeds must be >= 1")
