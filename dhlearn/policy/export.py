@@ -136,10 +136,10 @@ class ExportedReachPolicy(nn.Module):
         if self.normalize:
             obs = ((obs - self.obs_mean) * self.obs_inv_std).clamp(-self.obs_clip, self.obs_clip)
         action = self.actor(obs)
-        q_next = self.action_map(q_target, action)
+        # the action as the env applies it (ActionToTargets: NaN -> 0, clipped to [-1, 1]), cleaned once
+        applied = self.action_map.clean(action.to(q_target.dtype))
+        q_next = self.action_map.apply(q_target, applied)
         tool = self.robot.fk(q)[:, :3, 3]
-        # the action as the env applies it (ActionToTargets: NaN -> 0, clipped to [-1, 1])
-        applied = self.action_map.clean(action)
         return q_next, tool, applied
 
 
