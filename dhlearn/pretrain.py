@@ -125,7 +125,6 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
         nxt = np.where(D[t], np.where(TR[t], R[t] * gamma * held, 0.0), gamma * acc)
         acc = (R[t] + nxt).astype(np.float32)
         G[t] = acc
-    venv.close()
     obs_t = torch.as_tensor(O.reshape(-1, O.shape[-1]))
     act_t = torch.as_tensor(A.reshape(-1, A.shape[-1]))
     ret_t = torch.as_tensor(G.reshape(-1))

@@ -475,6 +475,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         # its own env: the training env's task, no curriculum, the env seeds after the training env's
         teach_env = ReachVecEnv(cfg.env.num_envs, **task_kwargs, seed=cfg.seed + cfg.env.num_envs)
         pretrain_report = pretrain_policy(model, teach_env, cfg.pretrain, gamma=float(model.gamma), seed=cfg.seed)
+        teach_env.close()
         curve_point(model, 0, log=False)
     model.learn(cfg.total_timesteps, callback=cb, progress_bar=progress, tb_log_name="train")
     train_wall = time.perf_counter() - t_start
