@@ -362,3 +362,136 @@ def test_decode_message_errors(msg_type, payload, code):
     with pytest.raises(MessageError) as e:
         decode_message(frame)
     assert e.value.code == code
+
+
+# ----------------------------------------------------------------------------- v2 schema, generated files, vectors
+
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from conformance import spec_codec as spec  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
+
+
+def test_generated_files_are_fresh():
+    from dhlearn.protocol.codegen import stale_files
+
+    assert stale_files() == [], "run: python -m dhlearn.protocol.codegen"
+
+
+def test_codegen_check_names_a_stale_file(tmp_path):
+    # a copy of the tree's generated inputs with one table edited: --check must name it
+    from dhlearn.protocol import codegen
+
+    (tmp_path / "docs").mkdir()
+    doc = (ROOT / codegen.OUT_DOC).read_text().replace("| `MAX_FRAME` | 281 |", "| `MAX_FRAME` | 267 |")
+    (tmp_path / codegen.OUT_DOC).write_text(doc)
+    assert codegen.OUT_DOC in codegen.stale_files(tmp_path)
+
+
+@pytest.mark.parametrize("vec", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_match_an_encoder_written_from_the_spec(vec):
+    key = bytes.fromhex(VECTORS["test_key_hex"]) if vec["signed"] else None
+    payload = spec.payload_from_fields(vec["msg_type"], vec["fields"])
+    body = spec.body(vec["msg_type"], vec["seq"], payload, key=key, timestamp=vec.get("timestamp", 0))
+    assert body.hex() == vec["body_hex"]
+    assert spec.wire(body).hex() == vec["wire_hex"]
+    assert wikipedia_cobs_encode(body) == cobs.encode(body) == bytes.fromhex(vec["wire_hex"])[:-1]
+
+
+@pytest.mark.parametrize("vec", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_decode_with_the_generated_classes(vec):
+    from dhlearn.protocol import _generated as g
+
+    b = bytes.fromhex(vec["body_hex"])
+    n_sig = g.SIG_LEN if vec["signed"] else 0
+    payload = b[g.HEADER_LEN : len(b) - g.CRC_LEN - n_sig]
+    msg = g.MESSAGE_CLASSES[vec["msg_type"]].unpack(payload)
+    for k, v in vec["fields"].items():
+        got = getattr(msg, k)
+        assert (list(got) if isinstance(got, tuple) else got) == v, k
+    assert msg.pack() == payload
+
+
+def test_vector_constants_are_the_documented_bounds():
+    c = VECTORS["constants"]
+    assert c["MAX_BODY"] == c["HEADER_LEN"] + c["MAX_PAYLOAD"] + c["SIG_LEN"] + c["CRC_LEN"] == 278
+    assert c["MAX_ENCODED"] == c["MAX_BODY"] + math.ceil(c["MAX_BODY"] / 254) == spec.MAX_ENCODED
+    assert c["MAX_FRAME"] == c["MAX_ENCODED"] + 1
+    assert c["MAX_JOINTS"] == (c["MAX_PAYLOAD"] - 24) // 8 == 28
+    biggest = next(v for v in VECTORS["frames"] if v["name"] == "joint_state_max")
+    assert len(bytes.fromhex(biggest["wire_hex"])) <= c["MAX_FRAME"]
+
+
+def test_limits_hash_is_computed_one_way_on_every_side():
+    from dhlearn.config import load_robot_config
+    from dhlearn.protocol.limits import limits_hash
+
+    cfg = load_robot_config("paper6r")
+    h = limits_hash(cfg.lower, cfg.upper, cfg.velocity)
+    assert h == cfg.limits_hash() == 0x138ED6CB
+    header = (ROOT / "firmware" / "generated" / "dhl_robot.h").read_text()
+    assert f"#define DHL_ROBOT_LIMITS_HASH {h:#010x}u" in header
+    # the spec's definition, written out: SHA-256 over n, then (lower, upper, velocity) per joint
+    import hashlib
+
+    vals = [6.0] + [x for j in cfg.joints for x in (j.lower, j.upper, j.velocity)]
+    assert int.from_bytes(hashlib.sha256(struct.pack("<19d", *vals)).digest()[:4], "little") == h
+
+
+def _c_fill(vec: dict) -> str:
+    """C statements filling a dhl_<msg>_t named m from a vector's fields."""
+    lines = []
+    for k, v in vec["fields"].items():
+        if isinstance(v, list):
+            lines.append(f"m.n = {len(v)};")
+            lines += [f"m.{k}[{i}] = {float(x)!r}f;" for i, x in enumerate(v)]
+        elif isinstance(v, float):
+            lines.append(f"m.{k} = {v!r}f;")
+        else:
+            lines.append(f"m.{k} = {v}u;")
+    return " ".join(lines)
+
+
+def test_c_header_packs_and_unpacks_the_vectors(tmp_path):
+    """Compile (C11, -Wall -Wextra -Wconversion -Werror) a program that packs every vector's fields
+    with firmware/generated/dhl_protocol.h and unpacks them again; its bytes must be the vectors'."""
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    assert gcc, "a C compiler is needed to check the generated header (apt-get install gcc)"
+    from dhlearn.protocol import _generated as g
+
+    blocks = []
+    for vec in VECTORS["frames"]:
+        low = vec["msg_name"].lower()
+        blocks.append(
+            "{ dhl_%s_t m; memset(&m, 0, sizeof m); %s size_t n = dhl_%s_pack(&m, buf); dump(\"%s\", buf, n);"
+            " dhl_%s_t r; uint8_t d; uint8_t e = dhl_%s_unpack(&r, buf, n, &d); if (e) return 10 + e; }"
+            % (low, _c_fill(vec), low, vec["name"], low, low))
+    src = (
+        '#include <stdio.h>\n#include "dhl_protocol.h"\n#include "dhl_robot.h"\n'
+        "static void dump(const char *name, const uint8_t *b, size_t n) { printf(\"%s \", name);"
+        " for (size_t i = 0; i < n; i++) printf(\"%02x\", b[i]); printf(\"\\n\"); }\n"
+        "int main(void) { static uint8_t buf[DHL_MAX_PAYLOAD]; " + "\n".join(blocks) + " return 0; }\n"
+    )
+    c = tmp_path / "t.c"
+    c.write_text(src)
+    exe = tmp_path / "t"
+    subprocess.run([gcc, "-std=c11", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Werror",
+                    "-I", str(ROOT / "firmware" / "generated"), str(c), "-o", str(exe)], check=True, timeout=60)
+    out = subprocess.run([str(exe)], check=True, capture_output=True, text=True, timeout=10).stdout.split("\n")
+    got = dict(line.split(" ") if " " in line else (line, "") for line in out if line)
+    for vec in VECTORS["frames"]:
+        b = bytes.fromhex(vec["body_hex"])
+        n_sig = g.SIG_LEN if vec["signed"] else 0
+        assert got[vec["name"]] == b[g.HEADER_LEN : len(b) - g.CRC_LEN - n_sig].hex(), vec["name"]
+
+
+def test_worked_example_in_the_v2_spec():
+    doc = (ROOT / "docs" / "protocol.md").read_text()
+    b = spec.body(spec.HELLO, 0, spec.p_hello(0x138ED6CB, 6))
+    assert f"body   02 01 00 00 05 | cb d6 8e 13 06 | {b[-4:].hex(' ')}" in doc
+    assert f"wire   {spec.wire(b).hex(' ')}" in doc
