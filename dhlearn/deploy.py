@@ -7,11 +7,13 @@ rebuilds an observation.
 
 Before anything moves:
 
-1. ``policy.json`` is read and the goal checked (3 finite numbers, within the arm's reach);
+1. ``policy.json`` is read and the goal checked (3 finite numbers, within the arm's reach); the
+   limits hash is recomputed from the limits the metadata records (so limits widened by hand
+   with the old hash kept are refused);
 2. HELLO with the policy's limits hash and joint count (the metadata serves as the handshake's
-   config, so no robot YAML is needed): a mismatch raises :class:`DeployError` and the MCU
-   itself refuses ENABLE; the INFO's hash is compared with the metadata once more, and the
-   watchdog must be longer than a control period;
+   config, so no robot YAML is needed) opens a session: a mismatch raises :class:`DeployError`
+   and the MCU opens no session (it refuses ENABLE); the INFO's hash is compared with the
+   metadata once more, and the watchdog must be longer than a control period;
 3. a latched fault or e-stop is not cleared here: the operator clears it (``dhlearn mcu clear``).
 
 Then ENABLE, and one period per control step (``1 / control.rate_hz``, 50 ms for paper6r)::
@@ -59,6 +61,7 @@ from dhlearn.protocol.client import (
     McuNackError,
     McuTimeoutError,
 )
+from dhlearn.protocol.limits import limits_hash
 from dhlearn.protocol.messages import ErrorCode, JointState, McuState, StatusFlags
 
 __all__ = ["deploy", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
@@ -170,6 +173,18 @@ def _check_goal(goal: Any, reach: float) -> np.ndarray:
     return g
 
 
+def _check_limits_hash(meta: Any) -> None:
+    """The recorded hash must be the hash of the recorded limits (docs/protocol.md section 5.1)."""
+    r = meta.raw["robot"]
+    try:
+        h = limits_hash(r["lower"], r["upper"], r["velocity"])
+    except (TypeError, ValueError) as e:
+        raise DeployError(f"{meta.source}: robot limits cannot be hashed: {e}") from None
+    if h != meta.limits_hash():
+        raise DeployError(f"{meta.source}: robot.limits_hash 0x{meta.limits_hash():08x} is not the hash of its "
+                          f"robot.lower/upper/velocity (0x{h:08x}): the limits were edited after export; re-export")
+
+
 def _fault_text(st: JointState, watchdog_ms: int) -> str:
     if st.state == McuState.ESTOP:
         return "the MCU is in e-stop (latched); it holds the arm"
@@ -189,6 +204,7 @@ def deploy(
     settle: bool = True,
     stop_on_success: bool = True,
     echo: Callable[[str], None] | None = None,
+    key: bytes | None = None,
 ) -> DeployResult:
     """Drive the arm to ``goal`` with an exported policy. See the module docstring.
 
@@ -204,6 +220,7 @@ def deploy(
         settle: retake early samples of a still-moving arm (env-exact periods, see above).
         stop_on_success: False runs until ``timeout_s`` (benchmarks).
         echo: progress lines (e.g. ``print``); None: silent.
+        key: the MCU's signing key (when ``port`` is a path), None: unsigned.
 
     Returns:
         :class:`DeployResult`. Raises :class:`DeployError` (nothing enabled) on a bad goal, a
@@ -215,6 +232,7 @@ def deploy(
     except PolicyError as e:
         raise DeployError(str(e)) from e
     meta = rt.meta
+    _check_limits_hash(meta)
     g = _check_goal(goal, meta.reach)
     if not (tol_m > 0 and hold_periods >= 1 and timeout_s > 0 and link_timeout_s > 0):
         raise DeployError("tol_m, timeout_s and link_timeout_s must be > 0 and hold_periods >= 1")
@@ -226,7 +244,7 @@ def deploy(
     own = not isinstance(port, McuClient)
     if own:
         try:
-            client = McuClient(str(port), timeout=link_timeout_s)
+            client = McuClient(str(port), timeout=link_timeout_s, key=key)
         except McuLinkError as e:
             raise DeployError(str(e)) from e
     else:
@@ -237,7 +255,7 @@ def deploy(
                     echo, t_wall, port_name)
     finally:
         if own:
-            client.close()  # sends DISABLE if still enabled here; harmless on a dead link
+            client.close()  # ends the session (the MCU holds, disables); harmless on a dead link
 
 
 def _handshake(rt: PolicyRuntime, client: McuClient, dt: float, link_timeout_s: float) -> Any:

@@ -229,6 +229,30 @@ def test_limits_mismatch_refused_before_enable(resolved_rate, sim, tmp_path, roo
     np.testing.assert_allclose(st.q, load_robot_config().home, atol=1e-6)
 
 
+def test_widened_limits_with_the_old_hash_are_refused(resolved_rate, sim, tmp_path):
+    """policy.json edited by hand: j1's limits widened, robot.limits_hash kept. Deploy recomputes
+    the hash from the limits it is given and refuses before opening the port."""
+    import shutil
+
+    _, onnx_path = resolved_rate
+    d = tmp_path / "edited"
+    d.mkdir()
+    shutil.copy(onnx_path, d / "policy.onnx")
+    meta = json.loads(onnx_path.with_suffix(".json").read_text())
+    meta["robot"]["lower"][0] -= 1.0
+    meta["robot"]["upper"][0] += 1.0
+    (d / "policy.json").write_text(json.dumps(meta))
+    s = sim()
+    with pytest.raises(DeployError, match="not the hash of its robot.lower/upper/velocity"):
+        deploy(d / "policy.onnx", s.port, _goal(3))
+    st = s.state()  # nobody opened a session, nothing moved
+    from dhlearn.config import load_robot_config
+    from dhlearn.protocol.messages import StatusFlags
+
+    assert st.state == McuState.DISABLED and not st.status & StatusFlags.SESSION
+    np.testing.assert_allclose(st.q, load_robot_config().home, atol=1e-6)
+
+
 def test_bad_goal_and_port_refused_before_connecting(resolved_rate, tmp_path):
     _, onnx_path = resolved_rate
     with pytest.raises(DeployError, match="beyond the arm's reach"):

@@ -42,6 +42,7 @@ from dhlearn.protocol.messages import (
     Clear,
     Disable,
     Enable,
+    EndSession,
     ErrorCode,
     Estop,
     FaultFlags,
@@ -78,27 +79,50 @@ def _other_limits_config():
 
 
 class Host:
-    """Drives a Firmware frame by frame with a manual clock and decodes what it sends back."""
+    """Drives a Firmware frame by frame with a manual clock and decodes what it sends back.
+
+    ``send(msg)`` sends a message instance; ``send(Cls, **fields)`` builds a session command
+    with this host's session id and its next counter (and ``flags=0`` where the type has flags)."""
 
     def __init__(self, fw: Firmware, t: float = 0.0) -> None:
         self.fw, self.t, self.seq = fw, t, 0
+        self.session, self.counter = 0, 0
         self.dec = FrameDecoder()
 
-    def send(self, msg, at: float | None = None):  # type: ignore[no-untyped-def]
+    def make(self, cls, **kw):  # type: ignore[no-untyped-def]
+        names = {f.name for f in dataclasses.fields(cls)}
+        if cls.SESSION:
+            self.counter += 1
+            kw = {"session_id": self.session, "counter": self.counter, **kw}
+        if "flags" in names:
+            kw.setdefault("flags", 0)
+        return cls(**kw)
+
+    def send(self, msg, at: float | None = None, **kw):  # type: ignore[no-untyped-def]
+        if isinstance(msg, type):
+            msg = self.make(msg, **kw)
         if at is not None:
             self.t = at
         out = self.fw.step(encode_message(msg, self.seq), self.t)
         self.seq = (self.seq + 1) & 0xFFFF
-        return [decode_message(f) for f in self.dec.feed(out)]
+        replies = [decode_message(f) for f in self.dec.feed(out)]
+        for r in replies:
+            if isinstance(r, Info) and r.hello_ok:
+                self.session, self.counter = r.session_id, 0
+        return replies
+
+    def hello(self, at: float | None = None) -> Info:
+        (info,) = self.send(Hello(limits_hash=CFG.limits_hash(), n_joints=CFG.n_joints), at)
+        assert isinstance(info, Info) and info.hello_ok == 1 and info.session_id != 0
+        return info
 
     def wait_until(self, t: float):  # type: ignore[no-untyped-def]
         self.t = t
         return [decode_message(f) for f in self.dec.feed(self.fw.step(b"", t))]
 
     def enable(self, at: float = 0.0) -> None:
-        (info,) = self.send(Hello(CFG.limits_hash(), CFG.n_joints), at)
-        assert isinstance(info, Info) and info.hello_ok == 1
-        (ack,) = self.send(Enable())
+        self.hello(at)
+        (ack,) = self.send(Enable)
         assert isinstance(ack, Ack) and ack.state == McuState.ENABLED
 
 
@@ -132,26 +156,30 @@ def test_boots_disabled_and_refuses_motion():
     fw = quiet_fw()
     h = Host(fw)
     assert fw.state == McuState.DISABLED and fw.faults == FaultFlags.NONE
-    nack = one(h.send(SetJointTargets(tuple(HOME + 0.1)), 0.01), Nack)
-    assert nack.code == ErrorCode.NOT_ENABLED
+    nack = one(h.send(SetJointTargets, positions=tuple(HOME + 0.1), at=0.01), Nack)
+    assert nack.code == ErrorCode.NO_SESSION  # no HELLO yet: nothing is even looked at
     h.wait_until(2.0)
     assert np.array_equal(fw.q, HOME)
-    assert one(h.send(Enable()), Nack).code == ErrorCode.NOT_HANDSHAKEN  # no HELLO yet
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
+    h.hello()
+    nack = one(h.send(SetJointTargets, positions=tuple(HOME + 0.1)), Nack)
+    assert nack.code == ErrorCode.NOT_ENABLED
 
 
 def test_enable_needs_a_matching_hello():
     fw = quiet_fw()
     h = Host(fw)
-    info = one(h.send(Hello(_other_limits_config().limits_hash(), 6)), Info)
-    assert info.hello_ok == 0 and info.limits_hash == CFG.limits_hash()
-    assert one(h.send(Enable()), Nack).code == ErrorCode.NOT_HANDSHAKEN
-    assert one(h.send(Hello(CFG.limits_hash(), 5)), Info).hello_ok == 0  # joint count differs
-    assert one(h.send(Enable()), Nack).code == ErrorCode.NOT_HANDSHAKEN
-    assert one(h.send(Hello(CFG.limits_hash(), 6)), Info).hello_ok == 1
-    assert one(h.send(Enable()), Ack).state == McuState.ENABLED
-    # a later mismatching HELLO takes the arm away from this host
-    one(h.send(Hello(0, 6)), Info)
-    assert fw.state == McuState.DISABLED and not fw.handshaken
+    info = one(h.send(Hello(limits_hash=_other_limits_config().limits_hash(), n_joints=6)), Info)
+    assert info.hello_ok == 0 and info.limits_hash == CFG.limits_hash() and info.session_id == 0
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
+    assert one(h.send(Hello(limits_hash=CFG.limits_hash(), n_joints=5)), Info).hello_ok == 0  # joint count differs
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
+    assert one(h.send(Hello(limits_hash=CFG.limits_hash(), n_joints=6)), Info).hello_ok == 1
+    assert one(h.send(Enable), Ack).state == McuState.ENABLED
+    # a later mismatching HELLO ends the session and takes the arm away from this host
+    one(h.send(Hello(limits_hash=0, n_joints=6)), Info)
+    assert fw.state == McuState.DISABLED and not fw.session_open
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
 
 
 def test_tracks_targets_like_the_env():
@@ -159,13 +187,13 @@ def test_tracks_targets_like_the_env():
     h = Host(fw)
     h.enable(at=0.0)
     target = np.array([1.0, -1.5, 0.5, -2.0, 1.5, 2.5])
-    state = one(h.send(SetJointTargets(tuple(target)), at=0.0), JointState)  # the reply
-    assert state.last_target_seq == h.seq - 1
+    state = one(h.send(SetJointTargets, positions=tuple(target), at=0.0), JointState)  # the reply
+    assert state.last_target_counter == h.counter
     # the env steps the same model at the control period; the firmware ticks at 1 kHz
     q_env = HOME.copy()
     for k in range(1, 21):
         q_env, _ = dhlearn.actuator.track_targets(q_env, target, VMAX, CFG.control.dt)
-        h.send(Heartbeat(), at=k * CFG.control.dt)
+        h.send(Heartbeat, at=k * CFG.control.dt)
         np.testing.assert_allclose(fw.q, q_env, rtol=0, atol=EXACT)
     np.testing.assert_allclose(fw.q, expected_q(HOME, target, 0.0, 1.0), rtol=0, atol=EXACT)
     assert fw.state == McuState.ENABLED
@@ -176,14 +204,14 @@ def test_reports_velocity_and_moving():
     h = Host(fw)
     h.enable()
     target = HOME + np.array([1.0, -1.0, 0.5, 0.5, -0.5, 1.0])
-    h.send(SetJointTargets(tuple(target)), at=0.0105)
+    h.send(SetJointTargets, positions=tuple(target), at=0.0105)
     st = one(h.send(GetState(), at=0.1005), JointState)
     np.testing.assert_allclose(st.qd, VMAX * np.sign(target - HOME), rtol=F32)
     assert st.status & StatusFlags.MOVING
     np.testing.assert_allclose(st.q, expected_q(HOME, target, 0.0105, 0.1005), atol=F32)
-    h.send(Heartbeat(), at=0.2)
-    h.send(Heartbeat(), at=0.4)
-    h.send(Heartbeat(), at=0.6)
+    h.send(Heartbeat, at=0.2)
+    h.send(Heartbeat, at=0.4)
+    h.send(Heartbeat, at=0.6)
     st = one(h.send(GetState(), at=0.8), JointState)
     assert not st.status & StatusFlags.MOVING
     np.testing.assert_allclose(st.q, target, atol=F32)
@@ -197,12 +225,12 @@ def test_clamps_small_overshoot_into_the_limits():
     tol = fw.settings.range_tolerance
     target = UPPER + 0.5 * tol
     target[1] = LOWER[1] - 0.5 * tol
-    st = one(h.send(SetJointTargets(tuple(target))), JointState)
+    st = one(h.send(SetJointTargets, positions=tuple(target)), JointState)
     assert st.status & StatusFlags.TARGET_CLAMPED
     expect = np.clip(target.astype(np.float32).astype(np.float64), LOWER, UPPER)
     assert np.array_equal(fw.target, expect)
     for k in range(1, 40):
-        h.send(Heartbeat(), at=0.1 * k)
+        h.send(Heartbeat, at=0.1 * k)
     assert np.array_equal(fw.q, expect)
     assert np.all(fw.q <= UPPER) and np.all(fw.q >= LOWER)
 
@@ -223,16 +251,17 @@ def test_bad_targets_are_refused_and_never_move(index, value, code):
     h = Host(fw)
     h.enable()
     good = HOME + 0.05
-    h.send(SetJointTargets(tuple(good)), at=0.0)
-    h.send(Heartbeat(), at=0.1)
+    h.send(SetJointTargets, positions=tuple(good), at=0.0)
+    h.send(Heartbeat, at=0.1)
     bad = good.copy()
     bad[index] = value
-    nack = one(h.send(SetJointTargets(tuple(bad)), at=0.2), Nack)
+    nack = one(h.send(SetJointTargets, positions=tuple(bad), at=0.2), Nack)
     assert (nack.code, nack.detail, nack.seq) == (code, index, h.seq - 1)
+    assert fw.counters.targets_applied == 1
     assert np.array_equal(fw.target, good.astype(np.float32).astype(np.float64))
     # bad commands do not feed the watchdog: it trips 0.25 s after the last good one (t = 0.1)
     for k in range(1, 30):
-        h.send(SetJointTargets(tuple(bad)), at=0.2 + 0.01 * k)
+        h.send(SetJointTargets, positions=tuple(bad), at=0.2 + 0.01 * k)
     assert fw.state == McuState.FAULT and fw.faults & FaultFlags.WATCHDOG
     np.testing.assert_allclose(fw.q, good, atol=F32)  # reached the good target, no further
 
@@ -241,7 +270,7 @@ def test_wrong_joint_count_is_refused():
     fw = quiet_fw()
     h = Host(fw)
     h.enable()
-    nack = one(h.send(SetJointTargets((0.0,) * 5)), Nack)
+    nack = one(h.send(SetJointTargets, positions=(0.0,) * 5), Nack)
     assert (nack.code, nack.detail) == (ErrorCode.WRONG_JOINT_COUNT, 6)
 
 
@@ -251,7 +280,7 @@ def test_watchdog_fires_within_its_period_and_latches():
     h.enable()
     target = HOME + np.array([2.0, -1.0, 1.0, 2.0, 1.0, 2.0])
     t1 = 0.0305
-    h.send(SetJointTargets(tuple(target)), at=t1)
+    h.send(SetJointTargets, positions=tuple(target), at=t1)
     assert fw.next_deadline() == pytest.approx(t1 + WATCHDOG)
     h.wait_until(t1 + WATCHDOG - 0.001)
     assert fw.state == McuState.ENABLED
@@ -262,17 +291,22 @@ def test_watchdog_fires_within_its_period_and_latches():
     np.testing.assert_allclose(fw.q, q_trip, rtol=0, atol=EXACT)
     assert np.array_equal(fw.target, fw.q) and np.all(fw.qd == 0)
     assert fw.counters.watchdog_trips == 1
-    # latched: nothing moves it, nothing but CLEAR unlatches it
-    assert one(h.send(Enable()), Nack).code == ErrorCode.FAULT_LATCHED
-    assert one(h.send(SetJointTargets(tuple(HOME))), Nack).code == ErrorCode.FAULT_LATCHED
-    h.send(Heartbeat(), at=10.0)
-    one(h.send(Disable()), Ack)
+    # the watchdog ended the session: nothing of it is accepted any more
+    assert not fw.session_open
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
+    assert one(h.send(Clear), Nack).code == ErrorCode.NO_SESSION
+    # latched: in a new session nothing moves it, nothing but CLEAR unlatches it
+    h.hello(at=10.0)
+    assert one(h.send(Enable), Nack).code == ErrorCode.FAULT_LATCHED
+    assert one(h.send(SetJointTargets, positions=tuple(HOME)), Nack).code == ErrorCode.FAULT_LATCHED
+    h.send(Heartbeat, at=10.1)
+    one(h.send(Disable), Ack)
     st = one(h.send(GetState()), JointState)
     assert st.state == McuState.FAULT and st.faults == FaultFlags.WATCHDOG
     np.testing.assert_allclose(fw.q, q_trip, rtol=0, atol=EXACT)
-    assert one(h.send(Clear()), Ack).state == McuState.DISABLED
+    assert one(h.send(Clear), Ack).state == McuState.DISABLED
     assert fw.faults == FaultFlags.NONE
-    assert one(h.send(Enable()), Ack).state == McuState.ENABLED
+    assert one(h.send(Enable), Ack).state == McuState.ENABLED
     np.testing.assert_allclose(fw.target, q_trip, rtol=0, atol=EXACT)  # no jump to the old target
 
 
@@ -281,9 +315,9 @@ def test_heartbeat_feeds_the_watchdog():
     h = Host(fw)
     h.enable()
     target = HOME + 0.5
-    h.send(SetJointTargets(tuple(target)), at=0.0)
+    h.send(SetJointTargets, positions=tuple(target), at=0.0)
     for k in range(1, 21):
-        h.send(Heartbeat(), at=k * 0.9 * WATCHDOG)
+        h.send(Heartbeat, at=k * 0.9 * WATCHDOG)
     assert fw.state == McuState.ENABLED
     np.testing.assert_allclose(fw.q, target, atol=F32)
 
@@ -292,22 +326,25 @@ def test_estop_latches_until_clear():
     fw = quiet_fw()
     h = Host(fw)
     h.enable()
-    h.send(SetJointTargets(tuple(HOME + 1.0)), at=0.0)
+    h.send(SetJointTargets, positions=tuple(HOME + 1.0), at=0.0)
     assert one(h.send(Estop(), at=0.1005), Ack).state == McuState.ESTOP
     q_stop = fw.q
     np.testing.assert_allclose(q_stop, expected_q(HOME, HOME + 1.0, 0.0, 0.1005), rtol=0, atol=EXACT)
     assert fw.faults == FaultFlags.ESTOP and np.all(fw.qd == 0)
-    assert one(h.send(SetJointTargets(tuple(HOME))), Nack).code == ErrorCode.ESTOPPED
-    assert one(h.send(Enable()), Nack).code == ErrorCode.ESTOPPED
-    assert one(h.send(SetGripper(0.01)), Nack).code == ErrorCode.ESTOPPED
-    one(h.send(Disable()), Ack)
-    one(h.send(Hello(CFG.limits_hash(), 6)), Info)
+    assert one(h.send(SetJointTargets, positions=tuple(HOME)), Nack).code == ErrorCode.ESTOPPED
+    assert one(h.send(Enable), Nack).code == ErrorCode.ESTOPPED
+    assert one(h.send(SetGripper, opening=0.01), Nack).code == ErrorCode.ESTOPPED
+    one(h.send(Disable), Ack)
+    one(h.send(Hello(limits_hash=CFG.limits_hash(), n_joints=6)), Info)
     h.wait_until(30.0)
     assert fw.state == McuState.ESTOP and np.array_equal(fw.q, q_stop)
-    assert one(h.send(Clear()), Ack).state == McuState.DISABLED
+    assert not fw.session_open  # idle for longer than the watchdog: the session ended, the e-stop stays
+    h.hello()
+    assert fw.state == McuState.ESTOP
+    assert one(h.send(Clear), Ack).state == McuState.DISABLED
     assert fw.faults == FaultFlags.NONE
-    one(h.send(Enable()), Ack)
-    h.send(Heartbeat(), at=30.1)
+    one(h.send(Enable), Ack)
+    h.send(Heartbeat, at=30.1)
     assert np.array_equal(fw.q, q_stop)  # the pre-stop target is gone
 
 
@@ -342,18 +379,18 @@ def test_state_stream_at_a_fixed_rate():
 def test_gripper():
     fw = quiet_fw()
     h = Host(fw)
-    assert one(h.send(Hello(CFG.limits_hash(), 6)), Info).hello_ok
-    assert one(h.send(SetGripper(0.04)), Nack).code == ErrorCode.NOT_ENABLED
-    one(h.send(Enable()), Ack)
-    one(h.send(SetGripper(0.04), at=0.0), Ack)
-    h.send(Heartbeat(), at=0.2)
+    assert one(h.send(Hello(limits_hash=CFG.limits_hash(), n_joints=6)), Info).hello_ok
+    assert one(h.send(SetGripper, opening=0.04), Nack).code == ErrorCode.NOT_ENABLED
+    one(h.send(Enable), Ack)
+    one(h.send(SetGripper, opening=0.04, at=0.0), Ack)
+    h.send(Heartbeat, at=0.2)
     assert fw.gripper == pytest.approx(CFG.gripper.speed * 0.2, abs=1e-12)
-    h.send(Heartbeat(), at=0.4)
-    h.send(Heartbeat(), at=0.6)
+    h.send(Heartbeat, at=0.4)
+    h.send(Heartbeat, at=0.6)
     assert fw.gripper == pytest.approx(0.04, abs=F32)
-    assert (one(h.send(SetGripper(math.nan)), Nack).code) == ErrorCode.NOT_FINITE
-    assert (one(h.send(SetGripper(0.2)), Nack).code) == ErrorCode.OUT_OF_RANGE
-    assert (one(h.send(SetGripper(-0.01)), Nack).code) == ErrorCode.OUT_OF_RANGE
+    assert (one(h.send(SetGripper, opening=math.nan), Nack).code) == ErrorCode.NOT_FINITE
+    assert (one(h.send(SetGripper, opening=0.2), Nack).code) == ErrorCode.OUT_OF_RANGE
+    assert (one(h.send(SetGripper, opening=-0.01), Nack).code) == ErrorCode.OUT_OF_RANGE
     assert fw.gripper_target == pytest.approx(0.04, abs=F32)
 
 
@@ -361,62 +398,116 @@ def test_version_unknown_type_and_bad_length():
     fw = quiet_fw()
     h = Host(fw)
     dec = FrameDecoder()
-    out = fw.step(encode_frame(MsgType.HELLO, 9, Hello(CFG.limits_hash(), 6).pack(), version=2), 0.0)
-    (nack,) = [decode_message(f) for f in dec.feed(out)]
-    assert (nack.code, nack.detail, nack.seq) == (ErrorCode.VERSION_MISMATCH, 1, 9)
-    assert not fw.handshaken
+    for version in (1, 3, 0xFF):
+        out = fw.step(encode_frame(MsgType.HELLO, 9, Hello(limits_hash=CFG.limits_hash(), n_joints=6).pack(), version=version), 0.0)
+        (nack,) = [decode_message(f) for f in dec.feed(out)]
+        assert (nack.code, nack.detail, nack.seq) == (ErrorCode.VERSION_MISMATCH, 2, 9)
+        assert not fw.session_open
     for msg_type, payload, code in [
         (0x7E, b"", ErrorCode.UNKNOWN_TYPE),
         (MsgType.JOINT_STATE, b"", ErrorCode.UNKNOWN_TYPE),  # an MCU->host type sent to the MCU
         (MsgType.HELLO, b"\x01\x02", ErrorCode.BAD_LENGTH),
         (MsgType.SET_JOINT_TARGETS, b"\x00\x06\x00", ErrorCode.BAD_LENGTH),
+        (MsgType.ENABLE, b"\x00" * 7, ErrorCode.BAD_LENGTH),
     ]:
         (nack,) = [decode_message(f) for f in dec.feed(fw.step(encode_frame(msg_type, 3, payload), 0.0))]
         assert (nack.msg_type, nack.code) == (msg_type, code)
-    assert h.fw.counters.rx_rejected == 5
+    assert h.fw.counters.rx_rejected == 8
 
 
 def test_replayed_or_older_targets_are_refused():
     fw = quiet_fw()
     h = Host(fw)
     h.enable()
-    first = encode_message(SetJointTargets(tuple(HOME + 0.1)), 100)
-    second = encode_message(SetJointTargets(tuple(HOME + 0.2)), 101)
+    first = encode_message(h.make(SetJointTargets, positions=tuple(HOME + 0.1)), 100)
+    second = encode_message(h.make(SetJointTargets, positions=tuple(HOME + 0.2)), 101)
     dec = FrameDecoder()
     assert isinstance(decode_message(dec.feed(fw.step(first, 0.0))[0]), JointState)
     assert isinstance(decode_message(dec.feed(fw.step(second, 0.0))[0]), JointState)
     for replay in (first, second):
         (nack,) = [decode_message(f) for f in dec.feed(fw.step(replay, 0.0))]
-        assert nack.code == ErrorCode.STALE_SEQ
+        assert nack.code == ErrorCode.STALE_COUNTER
     assert np.array_equal(fw.target, (HOME + 0.2).astype(np.float32).astype(np.float64))
-    # "newer" is modulo 2**16 with a half-range window, so the counter may wrap
-    for seq in (101 + 0x7FFF, 5):
-        (st,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(SetJointTargets(tuple(HOME)), seq), 0.0))]
-        assert isinstance(st, JointState) and st.last_target_seq == seq
-    (nack,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(SetJointTargets(tuple(HOME)), 5 + 0x8000), 0.0))]
-    assert nack.code == ErrorCode.STALE_SEQ
-    # a new ENABLE starts a new session: its count may start anywhere
-    one(h.send(Disable()), Ack)
-    one(h.send(Enable()), Ack)
-    h.seq = 0
-    assert one(h.send(SetJointTargets(tuple(HOME))), JointState).last_target_seq == 0
-    assert fw.counters.targets_applied == 5
+    # the counter is unsigned 32-bit and never wraps: a jump ahead is fine, anything below is stale
+    big = SetJointTargets(session_id=h.session, counter=0xFFFF_FFF0, flags=0, positions=tuple(HOME))
+    (st,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(big, 5), 0.0))]
+    assert isinstance(st, JointState) and st.last_target_counter == 0xFFFF_FFF0
+    h.counter = 3  # a host that restarted its count inside the session is refused
+    assert one(h.send(SetJointTargets, positions=tuple(HOME)), Nack).code == ErrorCode.STALE_COUNTER
+    # another session's id is refused whatever its counter
+    other = SetJointTargets(session_id=h.session ^ 1, counter=0xFFFF_FFFF, flags=0, positions=tuple(HOME))
+    (nack,) = [decode_message(f) for f in dec.feed(fw.step(encode_message(other, 6), 0.0))]
+    assert nack.code == ErrorCode.BAD_SESSION
+    # a new session: its count starts at 1 again, and the old session's frames are dead
+    h.hello()
+    one(h.send(Enable), Ack)
+    assert one(h.send(SetJointTargets, positions=tuple(HOME)), JointState).last_target_counter == 2
+    for replay in (first, second):
+        (nack,) = [decode_message(f) for f in dec.feed(fw.step(replay, 0.0))]
+        assert nack.code == ErrorCode.BAD_SESSION
+    assert fw.counters.targets_applied == 4
+
+
+def test_session_ids_differ_and_are_never_zero():
+    ids = set()
+    for boot in range(20):
+        fw = quiet_fw()
+        h = Host(fw)
+        for _ in range(5):
+            ids.add(h.hello().session_id)
+    assert len(ids) == 100 and 0 not in ids
+    # even an entropy source that repeats itself never gives 0 nor the previous id twice in a row
+    seq = iter([b"\0\0\0\0", b"\x01\0\0\0", b"\x01\0\0\0", b"\0\0\0\0", b"\x02\0\0\0"])
+    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0), now=0.0, entropy=lambda k: next(seq))
+    h = Host(fw)
+    assert [h.hello().session_id, h.hello().session_id] == [1, 2]
+
+
+def test_session_ends_on_hello_end_session_and_watchdog_and_link_loss():
+    fw = quiet_fw()
+    h = Host(fw)
+    h.enable()
+    one(h.send(EndSession), Ack)
+    assert fw.state == McuState.DISABLED and not fw.session_open
+    assert one(h.send(Enable), Nack).code == ErrorCode.NO_SESSION
+    h.enable(at=1.0)
+    fw.link_lost(1.01)  # the TCP connection closed
+    assert fw.state == McuState.DISABLED and not fw.session_open and fw.faults == FaultFlags.NONE
+    # while DISABLED the watchdog ends an idle session too (no fault: nothing was moving)
+    h.hello(at=2.0)
+    h.wait_until(2.0 + WATCHDOG + 0.01)
+    assert not fw.session_open and fw.faults == FaultFlags.NONE and fw.state == McuState.DISABLED
+    assert fw.counters.sessions_opened == 3 and fw.counters.sessions_ended == 3
+
+
+def test_reserved_bits_and_fields_are_refused():
+    fw = quiet_fw()
+    h = Host(fw)
+    h.enable()
+    for flags in (0x02, 0x80, 0xFF):
+        nack = one(h.send(SetJointTargets, positions=tuple(HOME + 0.1), flags=flags), Nack)
+        assert (nack.code, nack.detail) == (ErrorCode.RESERVED_BITS, 8)
+    payload = bytearray(h.make(SetGripper, opening=0.01).pack())
+    payload[8] = 1  # SET_GRIPPER.flags is reserved
+    (nack,) = [decode_message(f) for f in h.dec.feed(fw.step(encode_frame(MsgType.SET_GRIPPER, 50, bytes(payload)), 0.0))]
+    assert (nack.code, nack.detail) == (ErrorCode.RESERVED_BITS, 8)
+    assert fw.counters.targets_applied == 0 and fw.counters.gripper_applied == 0
 
 
 def test_ack_on_request():
     fw = quiet_fw()
     h = Host(fw)
     h.enable()
-    replies = h.send(SetJointTargets(tuple(HOME), flags=ACK_REQUESTED))
+    replies = h.send(SetJointTargets, positions=tuple(HOME), flags=ACK_REQUESTED)
     assert [type(r) for r in replies] == [JointState, Ack]
 
 
 def _enabled_holding_fw() -> tuple[Firmware, Host, np.ndarray]:
-    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0, watchdog_periods=10**6), now=0.0)
+    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0, watchdog_periods=1000), now=0.0)
     h = Host(fw)
     h.enable()
     target = HOME + 0.3
-    h.send(SetJointTargets(tuple(target)))
+    h.send(SetJointTargets, positions=tuple(target))
     return fw, h, fw.target
 
 
@@ -454,18 +545,23 @@ def test_corrupted_frames_are_never_applied():
     fw, h, target = _enabled_holding_fw()
     rng = random.Random(99)
     applied = 0
-    dangerous = [Clear(), Enable(), Disable(), Hello(0, 6)]
+    dangerous = [Clear, Enable, Disable, EndSession]
     for i in range(1500):
         q = tuple(rng.uniform(lo, hi) for lo, hi in zip(CFG.lower, CFG.upper))
-        msg = SetJointTargets(q) if i % 2 else dangerous[i % len(dangerous)]
-        before = (fw.target, fw.state, fw.counters.rx_frames, fw.handshaken)
+        if i % 2:
+            msg = h.make(SetJointTargets, positions=q)
+        elif i % 10 == 0:
+            msg = Hello(limits_hash=CFG.limits_hash(), n_joints=6)
+        else:
+            msg = h.make(dangerous[i % len(dangerous)])
+        before = (fw.target, fw.state, fw.counters.rx_frames, fw.session_open, fw.counters.applied)
         fw.step(_corrupt(rng, encode_message(msg, h.seq)) + b"\x00", h.t)
-        after = (fw.target, fw.state, fw.counters.rx_frames, fw.handshaken)
+        after = (fw.target, fw.state, fw.counters.rx_frames, fw.session_open, fw.counters.applied)
         if not (np.array_equal(before[0], after[0]) and before[1:] == after[1:]):
             applied += 1
         if i % 100 == 0:  # a valid frame now and then: the link still works after garbage
-            st = one(h.send(SetJointTargets(q)), JointState)
-            assert st.last_target_seq == h.seq - 1
+            st = one(h.send(SetJointTargets, positions=q), JointState)
+            assert st.last_target_counter == h.counter
             target = fw.target
     assert applied == 0
     assert fw.decoder.stats.corrupted >= 1500
@@ -518,11 +614,11 @@ def test_handshake_mismatch_refuses_before_anything_moves():
         with pytest.raises(NotHandshakenError):
             c.set_gripper(0.01)
         sent = c.stats.frames_tx
-        assert fw.state == McuState.DISABLED and not fw.handshaken
-        # and the MCU refuses on its own account: an ENABLE sent anyway is NACKed
+        assert fw.state == McuState.DISABLED and not fw.session_open
+        # and the MCU refuses on its own account: an ENABLE sent anyway (any session id) is NACKed
         with pytest.raises(McuNackError) as e:
-            c._command(Enable(), 0.5)
-        assert e.value.code == ErrorCode.NOT_HANDSHAKEN
+            c._command(Enable(session_id=1, counter=1), 0.5)
+        assert e.value.code == ErrorCode.NO_SESSION
         assert c.stats.frames_tx == sent + 1
         assert fw.counters.targets_applied == 0 and np.array_equal(fw.q, HOME)
         five = dataclasses.replace(CFG, joints=CFG.joints[:5], home=CFG.home[:5])
@@ -534,17 +630,18 @@ def test_handshake_mismatch_refuses_before_anything_moves():
 
 
 class ForeignMcu(FirmwareSerial):
-    """Answers every frame with a NACK VERSION_MISMATCH in protocol version 2."""
+    """Answers every frame with a NACK VERSION_MISMATCH in protocol version 3."""
 
     def write(self, data: bytes) -> int:
         for f in FrameDecoder().feed(bytes(data)):
-            self.rx += encode_frame(MsgType.NACK, 0, Nack(f.seq, f.msg_type, ErrorCode.VERSION_MISMATCH, 2).pack(), version=2)
+            self.rx += encode_frame(MsgType.NACK, 0, Nack(seq=f.seq, msg_type=f.msg_type, code=ErrorCode.VERSION_MISMATCH,
+                                                          detail=3).pack(), version=3)
         return len(data)
 
 
 def test_protocol_version_mismatch_refuses():
     with McuClient("sim://", serial_port=ForeignMcu(quiet_fw()), timeout=0.3) as c:
-        with pytest.raises(ProtocolVersionError, match="version 2"):
+        with pytest.raises(ProtocolVersionError, match="version 3"):
             c.handshake(CFG)
         with pytest.raises(NotHandshakenError):
             c.enable()
@@ -570,8 +667,8 @@ def test_client_refuses_bad_targets_locally():
         assert np.array_equal(fw.target, fw.q)
         st = c.exchange(HOME + 0.01)
         np.testing.assert_allclose(st.q, HOME, atol=0.01)
-        assert c.set_joint_targets(HOME, wait_ack=True) == c.stats.frames_tx - 1
-    assert fw.state == McuState.DISABLED  # leaving the block disabled it
+        assert c.set_joint_targets(HOME, wait_ack=True) == fw._counter
+    assert fw.state == McuState.DISABLED and not fw.session_open  # leaving the block ended the session
 
 
 def test_client_counts_corruption_and_sequence_gaps():
@@ -677,7 +774,7 @@ def test_end_to_end_over_a_pty(pty_sim):
         with pytest.raises(LimitsMismatchError):
             c.handshake(_other_limits_config())
         st = c.get_state()
-        assert st.state == McuState.DISABLED and not st.status & StatusFlags.HANDSHAKEN
+        assert st.state == McuState.DISABLED and not st.status & StatusFlags.SESSION
         c.handshake(CFG)
         c.clear()
         c.enable()
@@ -712,6 +809,13 @@ def test_end_to_end_over_a_pty(pty_sim):
             assert time.monotonic() < deadline, st
         assert st.faults & FaultFlags.WATCHDOG
         assert time.monotonic() - t_last >= c.info.watchdog_ms / 1000 - 0.02
+        assert not st.status & StatusFlags.SESSION  # the watchdog ended the session
+        with pytest.raises(McuNackError) as e:
+            c.enable()
+        assert e.value.code == ErrorCode.NO_SESSION and c.session_id == 0
+        with pytest.raises(NotHandshakenError):
+            c.clear()  # the client knows now: nothing more is sent in a dead session
+        c.handshake(CFG)
         with pytest.raises(McuNackError) as e:
             c.enable()
         assert e.value.code == ErrorCode.FAULT_LATCHED
@@ -737,8 +841,9 @@ def test_cli_against_the_pty_sim(pty_sim, capsys):
     assert main(["mcu", "move", "5", "-30", "-20", "0", "45", "0", "--deg", "--port", pty_sim]) == 0
     out = capsys.readouterr().out
     assert "DISABLED" in out and "+5.00, -30.00, -20.00, +0.00, +45.00, +0.00" in out
-    assert main(["mcu", "move", "0", "0", "0", "0", "9", "0", "--port", pty_sim]) == 1
-    assert "OUT_OF_RANGE" in capsys.readouterr().err
+    assert main(["mcu", "move", "0", "0", "0", "0", "9", "0", "--port", pty_sim]) == 2
+    err = capsys.readouterr().err
+    assert "target 4 (j5)" in err and "nothing was sent" in err
     assert main(["mcu", "estop", "--port", pty_sim]) == 0
     assert main(["mcu", "move", "0", "0", "0", "0", "0", "0", "--port", pty_sim]) == 1
     assert "ESTOPPED" in capsys.readouterr().err
@@ -755,9 +860,9 @@ def test_end_to_end_over_tcp():
             info = c.handshake(CFG)
             assert info.state_rate_hz == 50
             c.enable()
-            st = c.exchange(HOME + 0.01)
-            assert st.state == McuState.ENABLED
-            st = c.read_state()
-            assert st.last_target_seq == c.stats.frames_tx - 1
+            c.exchange(HOME + 0.01)
+            counter = c.set_joint_targets(HOME + 0.02)
+            st = c.wait_state(counter)
+            assert st.state == McuState.ENABLED and st.last_target_counter == counter
     finally:
         _stop_sim(p, signal.SIGINT)

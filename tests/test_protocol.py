@@ -4,10 +4,16 @@ Budget: about 5 s (hypothesis with modest example counts)."""
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import json
 import math
 import random
+import shutil
 import struct
+import subprocess
 import zlib
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -15,6 +21,7 @@ from hypothesis import strategies as st
 
 from dhlearn.protocol import cobs
 from dhlearn.protocol.crc import CRC32_CHECK, crc32, crc32_reference
+from dhlearn.protocol.signing import Signer
 from dhlearn.protocol.framing import (
     MAX_BODY,
     MAX_ENCODED,
@@ -27,11 +34,13 @@ from dhlearn.protocol.framing import (
     encode_frame,
 )
 from dhlearn.protocol.messages import (
+    ACK_REQUESTED,
     MAX_JOINTS,
     Ack,
     Clear,
     Disable,
     Enable,
+    EndSession,
     ErrorCode,
     Estop,
     FaultFlags,
@@ -51,6 +60,11 @@ from dhlearn.protocol.messages import (
     encode_message,
 )
 
+from conformance import spec_codec as spec  # noqa: E402  (tests/ is on sys.path)
+
+ROOT = Path(__file__).resolve().parent.parent
+VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
+KEY = bytes(range(1, 33))  # a test key
 EXAMPLES = 150  # hypothesis examples per property: enough to hit the edges, keeps the file fast
 
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -164,22 +178,38 @@ def test_frame_round_trip_any_chunking(msg_type, seq, payload, data):
         prev = c
     assert len(frames) == 1
     f = frames[0]
-    assert (f.version, f.msg_type, f.seq, f.payload) == (1, msg_type, seq, payload)
+    assert (f.version, f.msg_type, f.seq, f.payload, f.layout_ok, f.signed) == (2, msg_type, seq, payload, True, False)
     assert dec.stats.corrupted == 0
 
 
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(u8, u16, st.binary(max_size=MAX_PAYLOAD), st.integers(0, 2**48 - 1))
+def test_signed_frame_round_trip_and_mac(msg_type, seq, payload, ts):
+    signer = Signer(KEY)
+    wire = encode_frame(msg_type, seq, payload, signer=signer, timestamp=ts)
+    assert len(wire) <= MAX_FRAME
+    (f,) = FrameDecoder().feed(wire)
+    assert (f.msg_type, f.seq, f.payload, f.timestamp, f.signed) == (msg_type, seq, payload, ts, True)
+    assert signer.verify(f.signed_data, f.mac)
+    assert not Signer(bytes(32)).verify(f.signed_data, f.mac)  # another key
+    mac = hmac.new(KEY, f.signed_data, hashlib.sha256).digest()[:8]  # the spec's MAC, written out
+    assert f.mac == mac
+
+
 def test_max_frame_is_the_worst_case():
-    # a full payload whose body has no zero at all: COBS adds its most, the frame is MAX_FRAME
+    # a full signed payload whose body has no zero at all: COBS adds its most, the frame is MAX_FRAME
     payload = b"\xaa" * MAX_PAYLOAD
-    for seq in range(0x0101, 0x2000):
-        body = encode_body(0x10, seq, payload)
+    signer = Signer(KEY)
+    for seq in range(0x0101, 0x4000):
+        body = encode_body(0x10, seq, payload, signer=signer, timestamp=0xAAAAAAAAAAAA)
         if 0 not in body:
             break
     else:  # pragma: no cover
         pytest.fail("no zero-free body found")
-    wire = encode_frame(0x10, seq, payload)
-    assert len(body) == MAX_BODY == 264
-    assert len(wire) == MAX_FRAME == 267 and len(wire) - 1 == MAX_ENCODED
+    wire = encode_frame(0x10, seq, payload, signer=signer, timestamp=0xAAAAAAAAAAAA)
+    assert len(body) == MAX_BODY == 278
+    assert len(wire) == MAX_FRAME == 281 and len(wire) - 1 == MAX_ENCODED
+    assert len(encode_body(0x10, 1, payload)) == MAX_BODY - 14  # unsigned
     dec = FrameDecoder()
     assert [f.payload for f in dec.feed(wire)] == [payload]
 
@@ -204,16 +234,33 @@ def test_decode_body_errors():
     with pytest.raises(FrameError) as e:
         decode_body(body[:5])
     assert e.value.kind == "length"
+    # the CRC covers the whole body and is checked first: a length byte changed in transit is a CRC error
     with pytest.raises(FrameError) as e:
-        decode_body(body[:4] + b"\x09" + body[5:])  # length byte says 9, there are 3
-    assert e.value.kind == "length"
+        decode_body(body[:4] + b"\x09" + body[5:])
+    assert e.value.kind == "crc"
     bad = bytearray(body)
     bad[6] ^= 0x01
     with pytest.raises(FrameError) as e:
         decode_body(bytes(bad))
     assert e.value.kind == "crc"
+    # a CRC-good body whose length field does not fit: passed on, marked, for the e-stop rule
+    odd = spec.body(0x02, 1, b"abc", length=9)
+    f = decode_body(odd)
+    assert (f.msg_type, f.layout_ok) == (0x02, False)
+    with pytest.raises(MessageError) as me:
+        decode_message(f)
+    assert me.value.code == ErrorCode.BAD_LENGTH
+    with pytest.raises(FrameError) as e:  # 6..8 bytes with a good CRC: only an ESTOP is honoured
+        decode_body(spec.crc(b"\x02\x02") and b"\x02\x02" + spec.crc(b"\x02\x02"))
+    assert e.value.kind == "length"
     with pytest.raises(ValueError):
         encode_body(0x02, 0, b"x" * (MAX_PAYLOAD + 1))
+
+
+@pytest.mark.parametrize("vec", [v for v in VECTORS["raw_frames"] if v["expect"] == "estop"], ids=lambda v: v["name"])
+def test_estop_rule_any_version_or_length(vec):
+    (f,) = FrameDecoder().feed(bytes.fromhex(vec["wire_hex"]))
+    assert f.msg_type == MsgType.ESTOP
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
@@ -258,18 +305,19 @@ def test_corrupted_frames_are_never_accepted():
     n = 3000
     for i in range(n):
         q = tuple(rng.uniform(-3, 3) for _ in range(6))
-        wire = encode_message(SetJointTargets(q), i)
+        wire = encode_message(SetJointTargets(session_id=7, counter=i + 1, flags=0, positions=q), i)
         assert dec.feed(_corrupt(rng, wire) + b"\x00") == []
     assert dec.stats.frames_ok == 0
     assert dec.stats.corrupted >= n  # each corrupted frame counted (a split one may count twice)
     # and after all that, a good frame still comes through
-    assert len(dec.feed(encode_message(Heartbeat(), 1))) == 1
+    assert len(dec.feed(encode_message(Heartbeat(session_id=7, counter=9), 1))) == 1
 
 
 def test_garbage_between_frames_costs_nothing_when_delimited():
     rng = random.Random(7)
     dec = FrameDecoder()
-    wires = [encode_message(SetJointTargets((0.1 * i,) * 6), i) for i in range(200)]
+    wires = [encode_message(SetJointTargets(session_id=3, counter=i + 1, flags=0, positions=(0.1 * i,) * 6), i)
+             for i in range(200)]
     stream = bytearray()
     for w in wires:
         stream += bytes(rng.randrange(1, 256) for _ in range(rng.randrange(0, 40))) + b"\x00" + w
@@ -281,24 +329,30 @@ def test_garbage_between_frames_costs_nothing_when_delimited():
 
 # ----------------------------------------------------------------------------- messages
 
+u32 = st.integers(0, 2**32 - 1)
+SESSION_MSGS = [Heartbeat, Enable, Disable, Clear, EndSession]
 MESSAGES = st.one_of(
-    st.builds(Hello, st.integers(0, 2**32 - 1), u8),
-    st.builds(Heartbeat), st.builds(Enable), st.builds(Disable), st.builds(Estop), st.builds(Clear),
-    st.builds(GetState),
-    st.builds(SetJointTargets, st.lists(f32, min_size=1, max_size=MAX_JOINTS).map(tuple), u8),
-    st.builds(SetGripper, f32, u8),
-    st.builds(Info, u8, u8, u8, u8, u8, u8, u16, st.integers(0, 2**32 - 1), u16, u16, u16, u16),
+    st.builds(Hello, limits_hash=u32, n_joints=u8),
+    *[st.builds(c, session_id=u32, counter=u32) for c in SESSION_MSGS],
+    st.builds(Estop), st.builds(GetState),
+    st.builds(SetJointTargets, session_id=u32, counter=u32, flags=st.sampled_from([0, ACK_REQUESTED]),
+              positions=st.lists(f32, min_size=1, max_size=MAX_JOINTS).map(tuple)),
+    st.builds(SetGripper, session_id=u32, counter=u32, opening=f32),
+    st.builds(Info, protocol_version=u8, fw_major=u8, fw_minor=u8, fw_patch=u8, n_joints=u8, hello_ok=u8,
+              max_frame=u16, limits_hash=u32, servo_rate_hz=u16, state_rate_hz=u16, watchdog_ms=u16,
+              flags=st.sampled_from([0, 1]), session_id=u32),
     st.integers(1, MAX_JOINTS).flatmap(
         lambda n: st.builds(
-            JointState, st.integers(0, 2**32 - 1), u16, u16,
-            st.sampled_from([FaultFlags.NONE, FaultFlags.WATCHDOG, FaultFlags.WATCHDOG | FaultFlags.ESTOP]),
-            u16, st.sampled_from(list(McuState)),
-            st.sampled_from([StatusFlags.NONE, StatusFlags.HANDSHAKEN | StatusFlags.MOVING]), f32,
-            st.lists(f32, min_size=n, max_size=n).map(tuple), st.lists(f32, min_size=n, max_size=n).map(tuple),
+            JointState, t_us=u32, last_target_counter=u32, last_rx_seq=u16,
+            faults=st.sampled_from([FaultFlags.NONE, FaultFlags.WATCHDOG, FaultFlags.WATCHDOG | FaultFlags.ESTOP]),
+            rx_dropped=u16, state=st.sampled_from(list(McuState)),
+            status=st.sampled_from([StatusFlags.NONE, StatusFlags.SESSION | StatusFlags.MOVING | StatusFlags.SIGNING]),
+            gripper=f32, positions=st.lists(f32, min_size=n, max_size=n).map(tuple),
+            velocities=st.lists(f32, min_size=n, max_size=n).map(tuple),
         )
     ),
-    st.builds(Ack, u16, u8, u8),
-    st.builds(Nack, u16, u8, u8, u8, u8),
+    st.builds(Ack, seq=u16, msg_type=u8, state=st.sampled_from(list(McuState)), counter=u32),
+    st.builds(Nack, seq=u16, msg_type=u8, code=u8, detail=u8),
 )
 
 
@@ -313,37 +367,33 @@ def test_message_round_trip(msg, seq):
 
 
 def test_nan_and_inf_travel_so_the_mcu_can_refuse_them():
-    msg = SetJointTargets((math.nan, math.inf, -math.inf, 0.0, 1.0, 2.0))
+    msg = SetJointTargets(session_id=1, counter=1, flags=0, positions=(math.nan, math.inf, -math.inf, 0.0, 1.0, 2.0))
     (frame,) = FrameDecoder().feed(encode_message(msg, 3))
     got = decode_message(frame)
     assert math.isnan(got.positions[0]) and got.positions[1:3] == (math.inf, -math.inf)
 
 
 def test_payload_sizes_are_the_documented_ones():
-    assert len(Hello(1, 6).pack()) == 5
-    assert len(SetJointTargets((0.0,) * 6).pack()) == 2 + 24
-    assert len(SetGripper(0.01).pack()) == 5
-    assert len(Info(1, 0, 1, 0, 6, 1, 267, 5, 1000, 100, 250).pack()) == 20
-    js = JointState(0, 0, 0, FaultFlags.NONE, 0, McuState.DISABLED, StatusFlags.NONE, 0.0, (0.0,) * 6, (0.0,) * 6)
-    assert len(js.pack()) == 20 + 8 * 6
-    assert len(Ack(1, 2, 3).pack()) == 4 and len(Nack(1, 2, 3).pack()) == 6
-    assert MAX_JOINTS == 29 and len(JointState(
-        0, 0, 0, FaultFlags.NONE, 0, McuState.DISABLED, StatusFlags.NONE, 0.0, (0.0,) * 29, (0.0,) * 29
-    ).pack()) <= MAX_PAYLOAD
+    assert len(Hello(limits_hash=1, n_joints=6).pack()) == 5
+    assert all(len(c(session_id=1, counter=2).pack()) == 8 for c in SESSION_MSGS)
+    assert len(Estop().pack()) == len(GetState().pack()) == 0
+    assert len(SetJointTargets(session_id=1, counter=2, flags=0, positions=(0.0,) * 6).pack()) == 10 + 24
+    assert len(SetGripper(session_id=1, counter=2, opening=0.01).pack()) == 13
+    assert len(Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0, n_joints=6, hello_ok=1, max_frame=281,
+                    limits_hash=5, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0,
+                    session_id=9).pack()) == 24
 
+    def js(n: int) -> JointState:
+        return JointState(t_us=0, last_target_counter=0, last_rx_seq=0, faults=FaultFlags.NONE, rx_dropped=0,
+                          state=McuState.DISABLED, status=StatusFlags.NONE, gripper=0.0, positions=(0.0,) * n,
+                          velocities=(0.0,) * n)
 
-def test_worked_examples_in_the_spec():
-    # the byte-exact examples printed in docs/protocol.md, section "Worked examples"
-    assert encode_message(Hello(0x138ED6CB, 6), 0).hex(" ") == "03 01 01 01 0b 05 cb d6 8e 13 06 1a 6b 23 b5 00"
-    assert encode_message(SetJointTargets((0.0, -0.5, -0.3, 0.0, -0.9, 0.0)), 1).hex(" ") == (
-        "04 01 10 01 02 1a 02 06 01 01 01 01 01 01 06 bf 9a 99 99 be 01 01 01 05 66 66 66 bf "
-        "01 01 01 05 fc 8f 88 8d 00"
-    )
-    assert encode_message(Ack(1, 3, 1), 7).hex(" ") == "04 01 83 07 03 04 01 07 03 01 aa 1e 77 f8 00"
-    # the same first frame built by hand from the spec's tables: header, payload, CRC, COBS
-    body = struct.pack("<BBHB", 1, MsgType.HELLO, 0, 5) + struct.pack("<IB", 0x138ED6CB, 6)
-    body += struct.pack("<I", zlib.crc32(body))
-    assert wikipedia_cobs_encode(body) + b"\x00" == encode_message(Hello(0x138ED6CB, 6), 0)
+    assert len(js(6).pack()) == 24 + 8 * 6
+    assert len(Ack(seq=1, msg_type=2, state=McuState.ENABLED, counter=3).pack()) == 8
+    assert len(Nack(seq=1, msg_type=2, code=3, detail=0).pack()) == 6
+    assert MAX_JOINTS == 28 and len(js(28).pack()) <= MAX_PAYLOAD < len(js(28).pack()) + 8
+    with pytest.raises(ValueError):
+        js(29).pack()
 
 
 @pytest.mark.parametrize(
@@ -352,9 +402,14 @@ def test_worked_examples_in_the_spec():
         (0x7E, b"", ErrorCode.UNKNOWN_TYPE),
         (MsgType.HELLO, b"\x00" * 4, ErrorCode.BAD_LENGTH),
         (MsgType.ENABLE, b"\x00", ErrorCode.BAD_LENGTH),
-        (MsgType.SET_JOINT_TARGETS, b"\x00\x06" + b"\x00" * 20, ErrorCode.BAD_LENGTH),
+        (MsgType.ENABLE, b"", ErrorCode.BAD_LENGTH),  # a v1-style ENABLE carries no session
+        (MsgType.SET_JOINT_TARGETS, b"\x00" * 8 + b"\x00\x06" + b"\x00" * 20, ErrorCode.BAD_LENGTH),
         (MsgType.SET_JOINT_TARGETS, b"\x00", ErrorCode.BAD_LENGTH),
-        (MsgType.JOINT_STATE, b"\x00" * 19, ErrorCode.BAD_LENGTH),
+        (MsgType.SET_JOINT_TARGETS, b"\x00" * 8 + b"\x02\x01" + b"\x00" * 4, ErrorCode.RESERVED_BITS),
+        (MsgType.SET_GRIPPER, b"\x00" * 8 + b"\x01" + b"\x00" * 4, ErrorCode.RESERVED_BITS),
+        (MsgType.JOINT_STATE, b"\x00" * 23, ErrorCode.BAD_LENGTH),
+        (MsgType.JOINT_STATE, b"\x00" * 14 + b"\x07" + b"\x00" * 9, ErrorCode.BAD_VALUE),  # state 7
+        (MsgType.NACK, b"\x00" * 5 + b"\x01", ErrorCode.RESERVED_BITS),
     ],
 )
 def test_decode_message_errors(msg_type, payload, code):
@@ -366,15 +421,6 @@ def test_decode_message_errors(msg_type, payload, code):
 
 # ----------------------------------------------------------------------------- v2 schema, generated files, vectors
 
-import json  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from conformance import spec_codec as spec  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
 
 
 def test_generated_files_are_fresh():
@@ -495,3 +541,15 @@ def test_worked_example_in_the_v2_spec():
     b = spec.body(spec.HELLO, 0, spec.p_hello(0x138ED6CB, 6))
     assert f"body   02 01 00 00 05 | cb d6 8e 13 06 | {b[-4:].hex(' ')}" in doc
     assert f"wire   {spec.wire(b).hex(' ')}" in doc
+
+
+@pytest.mark.parametrize("vec", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_decode_with_the_package_framing(vec):
+    (f,) = FrameDecoder().feed(bytes.fromhex(vec["wire_hex"]))
+    assert (f.version, f.msg_type, f.seq, f.signed) == (2, vec["msg_type"], vec["seq"], vec["signed"])
+    if vec["signed"]:
+        assert f.timestamp == vec["timestamp"] and f.mac.hex() == vec["mac_hex"]
+        assert Signer(bytes.fromhex(VECTORS["test_key_hex"])).verify(f.signed_data, f.mac)
+    msg = decode_message(f)
+    assert encode_message(msg, vec["seq"], **({"signer": Signer(bytes.fromhex(VECTORS["test_key_hex"])),
+                                               "timestamp": vec["timestamp"]} if vec["signed"] else {})).hex() == vec["wire_hex"]

@@ -32,6 +32,7 @@ from dhlearn.ros.goals import PolicyGoalHandler
 from dhlearn.ros.validate import (
     CartesianGoal,
     RejectedMessage,
+    LIMIT_MARGIN_RAD,
     check_joint_trajectory,
     check_point_goal,
     check_pose_goal,
@@ -69,11 +70,21 @@ def test_require_ros_error_names_the_packages(monkeypatch, tmp_path):
 
 def test_trajectory_reordered_and_clamped():
     order = [5, 0, 1, 2, 3, 4]
-    q = np.array([0.1, -0.2, 0.3, -0.4, 0.5, 9.0])  # j6 far above its limit
+    q = np.array([0.1, -0.2, 0.3, -0.4, 0.5, CFG.upper[5] + 0.9 * LIMIT_MARGIN_RAD])  # j6 just past its limit
     pts = check_joint_trajectory(CFG, [NAMES[i] for i in order], [(q[order], 0.0), (q[order], 1.5)])
     assert len(pts) == 2 and pts[1].time_from_start == 1.5
     np.testing.assert_array_equal(pts[0].q[:5], q[:5])
     assert pts[0].q[5] == CFG.upper[5] and pts[0].clamped
+    assert LIMIT_MARGIN_RAD == Firmware(CFG).settings.range_tolerance == 0.01  # the MCU's margin, one source
+
+
+@pytest.mark.parametrize("index, value", [(0, 1e30), (5, 9.0), (1, CFG.lower[1] - 1.1 * 0.01), (0, -1e30)])
+def test_trajectory_beyond_the_mcu_margin_is_rejected(index, value):
+    q = [0.0] * 6
+    q[index] = value
+    with pytest.raises(RejectedMessage) as e:
+        check_joint_trajectory(CFG, NAMES, [([0.0] * 6, 0.0), (q, 1.0)])
+    assert f"point 1: joint {NAMES[index]} target" in str(e.value) and "margin" in str(e.value)
 
 
 @pytest.mark.parametrize("names, points, why", [
@@ -229,8 +240,22 @@ def test_core_forwards_checked_targets_and_refuses_bad_ones(sim_core):
     np.testing.assert_array_equal(fw.target, target_before)
     assert fw.state == McuState.ENABLED  # the loop kept feeding the watchdog
 
-    # a good trajectory, with a value beyond the limit: clamped by the bridge, then tracked
-    q_goal = np.array([0.2, -0.6, -0.2, 0.1, -0.8, 7.0])
+    # an absurd target (j1 = 1e30): rejected with the reason, nothing sent, the arm holds
+    n_rej = len(rejected)
+    with pytest.raises(RejectedMessage):
+        core.submit_trajectory(NAMES, [([1e30, -0.6, -0.2, 0.1, -0.8, 0.0], 0.0)])
+    advance(0.2)
+    assert len(rejected) == n_rej + 1 and "joint j1 target 1e+30 rad is beyond its limits" in rejected[-1]
+    np.testing.assert_array_equal(fw.target, target_before)
+    # a policy output beyond the margin: dropped with the reason, never clamped into a full-range move
+    core.goal_handler.policy = lambda q, g: np.array([0.0, 0.0, 0.0, 0.0, 0.0, 7.0])
+    core.submit_goal(check_point_goal(CFG, (0.3, 0.0, -0.1)))
+    advance(0.2)
+    assert "joint j6 target 7 rad is beyond its limits" in rejected[-1] and "goal dropped" in rejected[-1]
+    np.testing.assert_array_equal(fw.target, target_before)
+
+    # a good trajectory, with a value just past the limit (within the margin): clamped as the MCU would
+    q_goal = np.array([0.2, -0.6, -0.2, 0.1, -0.8, CFG.upper[5] + 0.005])
     core.submit_trajectory(NAMES, [(q_goal, 0.0)])
     advance(3.0)
     want = np.minimum(q_goal, CFG.upper)
@@ -260,6 +285,14 @@ def test_core_reports_watchdog_fault(sim_core):
     d = core.diagnostics()
     assert fw.state == McuState.FAULT and d.level == LEVEL_ERROR and "watchdog" in d.message
     assert diags[-1].level == LEVEL_ERROR  # published at once, not only at 1 Hz
+    # the watchdog ended the session: the loop stops sending in it (no NACK storm)
+    assert core.client.session_id == 0 and not fw.session_open
+    rx = fw.counters.rx_frames
+    advance(0.5)
+    assert fw.counters.rx_frames == rx
+    # clear opens a new session first (an explicit request), then enable works again
+    assert _request(core, advance, "clear")[0] and fw.state == McuState.DISABLED
+    assert _request(core, advance, "enable")[0] and fw.state == McuState.ENABLED and fw.session_open
 
 
 # ----------------------------------------------------------------------------- part 2: real ROS
@@ -422,12 +455,14 @@ def test_ros_bridge_end_to_end(ros_stack):
     _wait(lambda: traj_pub.get_num_connections() and goal_pub.get_num_connections(), 10.0, "bridge subscriptions")
     traj_pub.publish(JointTrajectory(joint_names=NAMES, points=[JointTrajectoryPoint(positions=[0.0, math.nan, 0, 0, 0, 0])]))
     traj_pub.publish(JointTrajectory(joint_names=NAMES[:5], points=[JointTrajectoryPoint(positions=[0.0] * 5)]))
+    traj_pub.publish(JointTrajectory(joint_names=NAMES, points=[JointTrajectoryPoint(positions=[1e30, 0, 0, 0, 0, 0])]))
     far = PointStamped()
     far.header.frame_id = "base_link"
     far.point.x, far.point.y, far.point.z = 2.0, 0.0, 0.0
     goal_pub.publish(far)
-    _wait(lambda: len(rejected) >= 3, 10.0, "three rejections on ~rejected")
+    _wait(lambda: len(rejected) >= 4, 10.0, "four rejections on ~rejected")
     assert any("non-finite" in x for x in rejected) and any("has 5 names" in x for x in rejected)
+    assert any("joint j1 target 1e+30 rad is beyond its limits" in x for x in rejected), rejected
     assert any("outside the workspace" in x for x in rejected), rejected
     time.sleep(0.3)
     moved = float(np.abs(np.array(states[-1].position) - q_home).max())

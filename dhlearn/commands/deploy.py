@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")
     p.add_argument("--realtime", action="store_true",
                    help="run the loop under SCHED_FIFO priority 20 (needs root or CAP_SYS_NICE): steadier periods on a busy host")
+    p.add_argument("--key", metavar="FILE", help="signing key file, if the MCU requires signed frames")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -62,8 +63,16 @@ def run(args: argparse.Namespace) -> int:
             print(f"dhlearn deploy: cannot switch to SCHED_FIFO ({e}); run as root or drop --realtime", file=sys.stderr)
             return EXIT_CODES["refused"]
     try:
+        key = None
+        if args.key is not None:
+            from dhlearn.protocol.signing import KeyError_, load_key
+
+            try:
+                key = load_key(args.key)
+            except KeyError_ as e:
+                raise DeployError(str(e)) from None
         res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
-                     hold_periods=args.hold, link_timeout_s=args.link_timeout,
+                     hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
                      echo=None if args.quiet else print)
     except DeployError as e:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)

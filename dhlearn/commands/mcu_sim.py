@@ -9,13 +9,18 @@ import sys
 NAME = "mcu-sim"
 HELP = "run the simulated microcontroller on a pty (path printed on line 1) or a TCP port"
 DESCRIPTION = """\
-Run the simulated MCU firmware (docs/protocol.md) on a new pty, or on a TCP port, until
-SIGINT or SIGTERM. Line 1 of stdout is the port to give the client: the pty path
-(/dev/pts/N) or socket://HOST:PORT. It boots DISABLED at the config's home pose.
+Run the simulated MCU firmware (docs/protocol.md, version 2) on a new pty, or on a TCP port,
+until SIGINT or SIGTERM. Line 1 of stdout is the port to give the client: the pty path
+(/dev/pts/N) or socket://HOST:PORT. It boots DISABLED at the config's home pose, with no session.
+
+TCP binds to 127.0.0.1 by default; binding to any other address needs --key (a shared signing
+key: then every frame but ESTOP must be signed with it). One session at a time: a second TCP
+client is refused while a session is open.
 
 examples:
   dhlearn mcu-sim                       # pty; then: dhlearn mcu status --port /dev/pts/N
   dhlearn mcu-sim --tcp 5760            # then: dhlearn mcu status --port socket://127.0.0.1:5760
+  dhlearn mcu-sim --tcp 5760 --host 0.0.0.0 --key ~/.config/dhlearn/mcu.key
 """
 
 
@@ -24,30 +29,59 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--pty", action="store_true", help="serve on a new pty (the default)")
     g.add_argument("--tcp", type=int, metavar="PORT", help="serve on TCP PORT (0: any free port)")
-    p.add_argument("--host", default="127.0.0.1", help="TCP address to bind (default: 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1", help="TCP address to bind (default: 127.0.0.1; others need --key)")
+    p.add_argument("--key", metavar="FILE", help="signing key file (hex digits; keep it out of the repository)")
     p.add_argument("--rate", type=int, default=100, metavar="HZ", help="JOINT_STATE stream rate (default 100; 0 = off)")
     p.add_argument("--servo-rate", type=int, default=1000, metavar="HZ", help="joint servo tick (default 1000)")
     p.add_argument("--watchdog-periods", type=int, default=5, metavar="N",
-                   help="watchdog: N control periods without a valid command (default 5)")
+                   help="session watchdog: N control periods without a valid command (default 5)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr at exit")
 
 
-def run(args: argparse.Namespace) -> int:
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and 'localhost'."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ignore[no-untyped-def]
+    """The firmware the simulator runs (one place to extend: other settings, another true robot)."""
     import time
 
-    from dhlearn.config import load_robot_config
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
-    from dhlearn.mcu.transport import serve_pty, serve_tcp
 
-    cfg = load_robot_config(args.robot)
+    settings = FirmwareSettings(
+        servo_rate_hz=args.servo_rate, state_rate_hz=args.rate, watchdog_periods=args.watchdog_periods,
+    )
+    return Firmware(cfg, settings, now=time.monotonic(), key=key)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dhlearn.config import ConfigError, load_robot_config
+    from dhlearn.mcu.transport import serve_pty, serve_tcp
+    from dhlearn.protocol.signing import KeyError_, load_key
+
+    def fail(msg: str, code: int = 2) -> int:
+        print(f"dhlearn mcu-sim: {msg}", file=sys.stderr)
+        return code
+
+    if args.tcp is not None and not 0 <= args.tcp <= 65535:
+        return fail(f"--tcp PORT must be 0..65535, got {args.tcp}")
+    if args.tcp is not None and not is_loopback(args.host) and args.key is None:
+        return fail(f"--host {args.host} is not a loopback address: others could reach the arm; "
+                    "give --key FILE (a shared signing key) or bind to 127.0.0.1")
     try:
-        settings = FirmwareSettings(
-            servo_rate_hz=args.servo_rate, state_rate_hz=args.rate, watchdog_periods=args.watchdog_periods,
-        )
-    except ValueError as e:
-        print(f"dhlearn mcu-sim: {e}", file=sys.stderr)
-        return 2
-    fw = Firmware(cfg, settings, now=time.monotonic())
+        key = load_key(args.key) if args.key is not None else None
+        cfg = load_robot_config(args.robot)
+        fw = make_firmware(args, cfg, key)
+    except (KeyError_, ConfigError, OSError, ValueError) as e:
+        return fail(str(e))
     stop = {"flag": False}
 
     def _stop(signum, frame):  # type: ignore[no-untyped-def]
@@ -60,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
         print(url, flush=True)
         if not args.quiet:
             print(f"mcu-sim: {cfg.name}, {cfg.n_joints} joints, limits hash 0x{fw.limits_hash:08x}, "
-                  f"state stream {settings.state_rate_hz} Hz, watchdog {fw.watchdog_timeout * 1000:.0f} ms",
-                  file=sys.stderr, flush=True)
+                  f"state stream {fw.settings.state_rate_hz} Hz, watchdog {fw.watchdog_timeout * 1000:.0f} ms, "
+                  f"signing {'on' if key else 'off'}", file=sys.stderr, flush=True)
 
     try:
         if args.tcp is not None:
@@ -69,8 +103,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             counters = serve_pty(fw, on_ready=ready, should_stop=lambda: stop["flag"])
     except OSError as e:
-        print(f"dhlearn mcu-sim: {e}", file=sys.stderr)
-        return 1
+        return fail(str(e), 1)
     if not args.quiet:
         print(f"mcu-sim: stopped; firmware {fw.counters.as_dict()}; decoder {fw.decoder.stats.as_dict()}; "
               f"transport {counters}", file=sys.stderr)

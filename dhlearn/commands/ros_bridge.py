@@ -34,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, metavar="HZ", help="control ticks per second (default: the config's control rate)")
     p.add_argument("--baudrate", type=int, default=1_000_000, help="UART baud rate (ignored by USB CDC, ptys, sockets)")
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for MCU answers (default 1.0)")
+    p.add_argument("--key", metavar="FILE", help="signing key file, if the MCU requires signed frames")
     p.add_argument("--node-name", default="dhlearn_bridge", help="ROS node name (default dhlearn_bridge)")
     p.add_argument("ros_args", nargs="*", metavar="NAME:=VALUE", help="ROS remapping arguments (roslaunch adds __name:=, __log:=)")
 
@@ -63,6 +64,19 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_robot_config(args.robot)
     except (ConfigError, OSError) as e:
         return fail(str(e), 2)
+    import math
+
+    for name, v, lo in (("--rate", args.rate, 0.0), ("--timeout", args.timeout, 0.0), ("--connect-timeout", args.connect_timeout, -1e-9)):
+        if v is not None and not (math.isfinite(v) and v > lo and v <= 3600):
+            return fail(f"{name} must be a finite number of {'Hz' if name == '--rate' else 's'} in range, got {v!r}", 2)
+    key = None
+    if args.key is not None:
+        from dhlearn.protocol.signing import KeyError_, load_key
+
+        try:
+            key = load_key(args.key)
+        except KeyError_ as e:
+            return fail(str(e), 2)
     bad = [a for a in args.ros_args if ":=" not in a]
     if bad:
         return fail(f"unexpected arguments {bad} (only ROS remappings NAME:=VALUE may follow the options)", 2)
@@ -95,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + max(args.connect_timeout, 0.0)
     while True:
         try:
-            client = McuClient(args.port, timeout=args.timeout, baudrate=args.baudrate)
+            client = McuClient(args.port, timeout=args.timeout, baudrate=args.baudrate, key=key)
             break
         except McuLinkError as e:
             if time.monotonic() >= deadline:
@@ -112,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
                 if time.monotonic() >= deadline:
                     raise
         rospy.init_node(args.node_name, argv=[sys.argv[0], *args.ros_args])
+        # keep the session alive while ROS starts (the MCU ends an idle session after its watchdog)
+        client.heartbeat()
         rospy.loginfo(f"MCU on {args.port}: firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}, "
                       f"{info.n_joints} joints, state stream {info.state_rate_hz} Hz, watchdog {info.watchdog_ms} ms")
         bridge = RosBridge(client, cfg, handler, rate_hz=args.rate)

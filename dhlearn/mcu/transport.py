@@ -33,6 +33,7 @@ class TransportCounters:
     bytes_out: int = 0
     frames_dropped_tx: int = 0  # replies dropped because the peer was not reading
     connections: int = 0
+    refused: int = 0  # TCP connections refused because a session was open
 
 
 def open_pty() -> tuple[int, int, str]:
@@ -107,9 +108,13 @@ def serve_tcp(
     max_backlog: int = _BACKLOG,
 ) -> TransportCounters:
     """Run ``fw`` behind a TCP server on ``host:port`` (0: any free port) until
-    ``should_stop()``; ``on_ready("socket://host:port")`` gives the URL for the client. One
-    client at a time: a new connection replaces the old one. While no client is connected the
-    firmware keeps running and its output is discarded."""
+    ``should_stop()``; ``on_ready("socket://host:port")`` gives the URL for the client.
+
+    One session at a time: while the firmware has a session open, a new connection is accepted
+    and closed at once (counted in ``refused``); with no session open it replaces the old
+    connection. When the connected peer goes away the firmware is told (``fw.link_lost``), which
+    ends its session and holds the arm. While no client is connected the firmware keeps running
+    and its output is discarded."""
     srv = socket.create_server((host, port))
     srv.setblocking(False)
     counters = TransportCounters()
@@ -127,6 +132,10 @@ def serve_tcp(
                     c, _ = srv.accept()
                 except (BlockingIOError, InterruptedError):
                     c = None
+                if c is not None and fw.session_open and conn is not None:
+                    c.close()  # one session at a time: the live session's host keeps the link
+                    counters.refused += 1
+                    c = None
                 if c is not None:
                     if conn is not None:
                         conn.close()
@@ -141,11 +150,13 @@ def serve_tcp(
                     if not data:
                         conn.close()
                         conn = None
+                        fw.link_lost(clock())
                 except (BlockingIOError, InterruptedError):
                     data = b""
                 except OSError:
                     conn.close()
                     conn, data = None, b""
+                    fw.link_lost(clock())
                 counters.bytes_in += len(data)
             reply = fw.step(data, clock())
             if conn is None:
@@ -155,6 +166,7 @@ def serve_tcp(
             except OSError:  # the peer went away (reset, broken pipe): wait for the next one
                 conn.close()
                 conn = None
+                fw.link_lost(clock())
     finally:
         if conn is not None:
             conn.close()

@@ -1,8 +1,9 @@
-"""The host <-> microcontroller wire protocol (docs/protocol.md): COBS + CRC-32 frames,
-fixed little-endian messages, and the pyserial host client. Torch-free.
+"""The host <-> microcontroller wire protocol, version 2 (docs/protocol.md): COBS + CRC-32
+frames, sessions with counters, optional HMAC signing, fixed little-endian messages generated
+from ``schema.yaml``, and the pyserial host client. Torch-free.
 
 The client (:mod:`dhlearn.protocol.client`, needs pyserial) is not imported here, so the pure
-framing and messages load with the standard library and NumPy only.
+framing and messages load with the standard library only.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dhlearn.protocol.framing import (
     FrameDecoder,
     encode_frame,
 )
+from dhlearn.protocol.limits import limits_hash
 from dhlearn.protocol.messages import (
     ErrorCode,
     FaultFlags,
@@ -37,6 +39,7 @@ __all__ = [
     "Frame",
     "FrameDecoder",
     "encode_frame",
+    "limits_hash",
     "ErrorCode",
     "FaultFlags",
     "McuState",

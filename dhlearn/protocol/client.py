@@ -4,12 +4,15 @@
 Typical use::
 
     cfg = load_robot_config("paper6r")
-    with McuClient("/dev/ttyACM0", timeout=0.5) as mcu:
-        mcu.handshake(cfg)          # raises HandshakeError before anything can move
+    with McuClient("/dev/ttyACM0", timeout=0.5) as mcu:   # key=load_key(path) to sign
+        mcu.handshake(cfg)          # opens a session; raises HandshakeError before anything can move
         mcu.enable()
         state = mcu.exchange(q)     # send targets, wait for the state that echoes them
         ...
-    # leaving the block sends DISABLE if this client enabled the arm
+    # leaving the block sends END_SESSION (the MCU holds and disables the arm)
+
+Every state-changing command carries the session id of the last successful handshake and a
+counter that the client increments (protocol v2, docs/protocol.md section 5).
 
 The client is synchronous and single-threaded: every call reads what has arrived, so there is
 no background thread to race with. It counts what went wrong on the way in (``stats``).
@@ -35,6 +38,7 @@ from dhlearn.protocol.messages import (
     Clear,
     Disable,
     Enable,
+    EndSession,
     ErrorCode,
     Estop,
     GetState,
@@ -50,6 +54,7 @@ from dhlearn.protocol.messages import (
     decode_message,
     encode_message,
 )
+from dhlearn.protocol.signing import Signer, TimestampClock
 
 __all__ = [
     "McuClient",
@@ -106,7 +111,11 @@ class LimitsMismatchError(HandshakeError):
 
 
 class NotHandshakenError(McuError):
-    """A motion command before a successful :meth:`McuClient.handshake`."""
+    """A session command before a successful :meth:`McuClient.handshake` (or after the session
+    ended: watchdog, another host's HELLO, END_SESSION)."""
+
+
+_SESSION_LOST = (ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION)
 
 
 @dataclass
@@ -152,18 +161,25 @@ class McuClient:
             too).
         baudrate: for a real UART; ignored by USB CDC, ptys and sockets. 500 Hz of 6-joint
             states needs about 400 kbit/s of payload, so use >= 1 Mbaud on a UART.
-        disable_on_close: send DISABLE on :meth:`close` if this client enabled the MCU.
+        disable_on_close: on :meth:`close`, end the session (END_SESSION: the MCU holds and
+            disables the arm, and the next host may connect at once).
         serial_port: an already open pyserial-like object to use instead of opening
             ``port_url`` (tests).
+        key: the shared signing key (``dhlearn.protocol.signing.load_key``); every frame is
+            then signed. None: unsigned (an MCU with a key refuses everything but ESTOP).
     """
 
     def __init__(
         self, port_url: str, *, timeout: float = 0.5, baudrate: int = 1_000_000,
-        disable_on_close: bool = True, serial_port: object | None = None,
+        disable_on_close: bool = True, serial_port: object | None = None, key: bytes | None = None,
     ) -> None:
+        if not (math.isfinite(timeout) and timeout > 0):
+            raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
         self.port_url = port_url
         self.timeout = float(timeout)
         self.disable_on_close = disable_on_close
+        self._signer = Signer(key) if key is not None else None
+        self._clock = TimestampClock()
         if serial_port is None:
             import serial  # pyserial; imported here so the pure protocol needs none
 
@@ -195,6 +211,9 @@ class McuClient:
         self.info: Info | None = None
         self.config = None  # the RobotConfig of the last successful handshake
         self._n: int | None = None
+        self._session = 0  # the session id of the last handshake (0: none)
+        self._counter = 0  # the last session counter sent
+        self._target_seqs: dict[int, int] = {}  # counter -> frame seq of recent targets
         self._enabled_here = False
         self._closed = False
         # a lone delimiter ends whatever partial frame the MCU may have buffered
@@ -208,12 +227,13 @@ class McuClient:
         self.close()
 
     def close(self) -> None:
-        """Send DISABLE (if this client enabled the MCU and ``disable_on_close``), close the port."""
+        """End the session (END_SESSION, if one is open and ``disable_on_close``), close the port."""
         if self._closed:
             return
         try:
-            if self.disable_on_close and self._enabled_here:
-                self._send(Disable())
+            if self.disable_on_close and self._session:
+                self._send(EndSession(**self._tag()))
+                self._session = 0
                 try:
                     self._ser.flush()  # type: ignore[attr-defined]
                 except Exception:
@@ -235,6 +255,29 @@ class McuClient:
     def n_joints(self) -> int | None:
         """Joint count agreed in the handshake (None before)."""
         return self._n
+
+    @property
+    def session_id(self) -> int:
+        """The open session's id as this client believes it (0: none). A NACK NO_SESSION or
+        BAD_SESSION (the watchdog, or another host's HELLO ended it) sets it to 0."""
+        return self._session
+
+    @property
+    def signing(self) -> bool:
+        return self._signer is not None
+
+    def forget_session(self) -> None:
+        """Drop the session (e.g. a JOINT_STATE showed none open); a new handshake opens one."""
+        self._session = 0
+        self._enabled_here = False
+
+    def _tag(self) -> dict[str, int]:
+        """session_id and the next counter for a session command."""
+        if not self._session:
+            raise NotHandshakenError("no session: call handshake(config) first (the previous session ended)"
+                                     if self._n is not None else "call handshake(config) first: no motion before a checked handshake")
+        self._counter += 1
+        return {"session_id": self._session, "counter": self._counter}
 
     @property
     def stats(self) -> ClientStats:
@@ -259,10 +302,12 @@ class McuClient:
     # ------------------------------------------------------------------ session
     def hello(self, limits_hash: int = 0, n_joints: int = 0, timeout: float | None = None) -> Info:
         """Send HELLO and return the MCU's INFO, without judging it (see :meth:`handshake`).
-        Raises :class:`ProtocolVersionError` if the MCU speaks another protocol version."""
+        HELLO ends whatever session the MCU had open (the arm stops). Raises
+        :class:`ProtocolVersionError` if the MCU speaks another protocol version."""
         self._foreign_version = None
         self._infos.clear()
-        self._send(Hello(limits_hash & 0xFFFFFFFF, n_joints))
+        self._session, self._counter, self._enabled_here = 0, 0, False  # HELLO ends any session
+        self._send(Hello(limits_hash=limits_hash & 0xFFFFFFFF, n_joints=n_joints))
 
         def got() -> Info | None:
             if self._foreign_version is not None:
@@ -271,7 +316,10 @@ class McuClient:
                 )
             return self._infos.popleft() if self._infos else None
 
-        return self._wait(got, timeout, "INFO (answer to HELLO); is a dhlearn MCU on this port?")
+        info = self._wait(got, timeout, "INFO (answer to HELLO); is a dhlearn MCU on this port?")
+        if info.hello_ok and info.session_id:
+            self._session = info.session_id  # ended by close() (END_SESSION); motion needs handshake()
+        return info
 
     def handshake(self, config, timeout: float | None = None) -> Info:  # type: ignore[no-untyped-def]
         """Check that the MCU runs this protocol version and the same robot limits.
@@ -302,27 +350,35 @@ class McuClient:
                 f"MCU limits hash 0x{info.limits_hash:08x} != 0x{want_hash:08x} of {what}: "
                 "the firmware was built for other joint limits or velocities"
             )
-        if not info.hello_ok:
-            raise HandshakeError("MCU refused the HELLO (hello_ok = 0)")
+        if not info.hello_ok or not info.session_id:
+            raise HandshakeError("MCU refused the HELLO (hello_ok = 0, no session)")
         self.info, self.config, self._n = info, config, config.n_joints
+        self._session, self._counter = info.session_id, 0
         return info
 
     def _require_handshake(self) -> int:
-        if self._n is None:
-            raise NotHandshakenError("call handshake(config) first: no motion before a checked handshake")
+        if self._n is None or not self._session:
+            self._tag()  # raises NotHandshakenError with the reason
+        assert self._n is not None
         return self._n
 
     # ------------------------------------------------------------------ commands
     def enable(self, timeout: float | None = None) -> Ack:
         """ENABLE (the MCU starts holding its current position as the target)."""
         self._require_handshake()
-        ack = self._command(Enable(), timeout)
+        ack = self._command(Enable(**self._tag()), timeout)
         self._enabled_here = True
         return ack
 
     def disable(self, timeout: float | None = None) -> Ack:
-        ack = self._command(Disable(), timeout)
+        ack = self._command(Disable(**self._tag()), timeout)
         self._enabled_here = False
+        return ack
+
+    def end_session(self, timeout: float | None = None) -> Ack:
+        """END_SESSION: the MCU holds and disables the arm; the next host may HELLO."""
+        ack = self._command(EndSession(**self._tag()), timeout)
+        self._session, self._enabled_here = 0, False
         return ack
 
     def estop(self, timeout: float | None = None) -> Ack:
@@ -332,12 +388,13 @@ class McuClient:
         return ack
 
     def clear(self, timeout: float | None = None) -> Ack:
-        """Clear latched faults (watchdog, e-stop); the MCU goes to DISABLED."""
-        return self._command(Clear(), timeout)
+        """Clear latched faults (watchdog, e-stop); the MCU goes to DISABLED. Needs a session
+        (after a watchdog fault: a new handshake)."""
+        return self._command(Clear(**self._tag()), timeout)
 
     def heartbeat(self) -> int:
-        """Feed the MCU's watchdog without a new target; returns the frame's seq."""
-        return self._send(Heartbeat())
+        """Feed the MCU's session watchdog without a new target; returns the frame's seq."""
+        return self._send(Heartbeat(**self._tag()))
 
     def set_gripper(self, opening: float, timeout: float | None = None) -> Ack:
         """Gripper opening target (m, 0 .. config.gripper.max_opening); waits for the ACK."""
@@ -345,18 +402,19 @@ class McuClient:
         g = float(opening)
         if not math.isfinite(g):
             raise ValueError(f"gripper opening must be finite, got {opening!r}")
-        return self._command(SetGripper(g), timeout)
+        return self._command(SetGripper(**self._tag(), opening=g), timeout)
 
     def set_joint_targets(self, q: Sequence[float] | np.ndarray, *, wait_ack: bool = False,
                           timeout: float | None = None) -> int:
-        """Send all joint position targets in one frame; returns its seq.
+        """Send all joint position targets in one frame; returns its session counter (what
+        the MCU echoes in JOINT_STATE ``last_target_counter``).
 
         Args:
             q: (n,) targets (rad), sent as float32. Non-finite values or a wrong length raise
                 ``ValueError`` here, before anything is sent.
             wait_ack: request an ACK and wait for it (raises :class:`McuNackError` on NACK).
                 Without it the call does not block; a NACK is recorded in :attr:`nacks`, and the
-                JOINT_STATE that answers an accepted target echoes the seq (see :meth:`exchange`).
+                JOINT_STATE that answers an accepted target echoes the counter (see :meth:`exchange`).
         """
         n = self._require_handshake()
         arr = np.asarray(q, dtype=np.float64)
@@ -368,35 +426,40 @@ class McuClient:
                 raise ValueError(f"joint targets must be finite, got {values}")
             if abs(v) > 3.0e38:
                 raise ValueError(f"joint targets do not fit float32: {values}")
-        msg = SetJointTargets(tuple(values), ACK_REQUESTED if wait_ack else 0)
+        tag = self._tag()
+        msg = SetJointTargets(**tag, flags=ACK_REQUESTED if wait_ack else 0, positions=tuple(values))
         seq = self._send(msg)
+        counter = tag["counter"]
+        self._target_seqs[counter] = seq
+        if len(self._target_seqs) > 64:
+            del self._target_seqs[next(iter(self._target_seqs))]
         if wait_ack:
             self._wait_reply(seq, "SET_JOINT_TARGETS", timeout)
-        return seq
+        return counter
 
     def exchange(self, q: Sequence[float] | np.ndarray, timeout: float | None = None) -> JointState:
         """Send targets and return the first JOINT_STATE that echoes them (the MCU's reply).
         Raises :class:`McuNackError` if the MCU refused them."""
-        seq = self.set_joint_targets(q)
-        return self.wait_state(seq, timeout)
+        counter = self.set_joint_targets(q)
+        return self.wait_state(counter, timeout)
 
-    def wait_state(self, target_seq: int, timeout: float | None = None) -> JointState:
-        """Wait for a JOINT_STATE with ``last_target_seq == target_seq``; a NACK of that seq
-        raises :class:`McuNackError`."""
-        target_seq &= 0xFFFF
+    def wait_state(self, counter: int, timeout: float | None = None) -> JointState:
+        """Wait for a JOINT_STATE with ``last_target_counter == counter`` (what
+        :meth:`set_joint_targets` returned); a NACK of that frame raises :class:`McuNackError`."""
+        seq = self._target_seqs.get(counter)
 
         def got() -> JointState | None:
             for r in self._replies:
-                if isinstance(r, Nack) and r.seq == target_seq:
+                if isinstance(r, Nack) and r.seq == seq and r.msg_type == int(SetJointTargets.TYPE):
                     self._replies.remove(r)
                     raise McuNackError(r, "SET_JOINT_TARGETS")
             st = self._latest_state
-            if st is not None and st.last_target_seq == target_seq and self._state_count > self._state_returned:
+            if st is not None and st.last_target_counter == counter and self._state_count > self._state_returned:
                 self._state_returned = self._state_count
                 return st
             return None
 
-        return self._wait(got, timeout, f"JOINT_STATE echoing seq {target_seq}")
+        return self._wait(got, timeout, f"JOINT_STATE echoing target counter {counter}")
 
     def read_state(self, timeout: float | None = None) -> JointState:
         """The newest JOINT_STATE not returned before: what has arrived is read first, and if
@@ -445,7 +508,10 @@ class McuClient:
 
     def _send(self, msg: Message) -> int:
         seq = self._tx_seq
-        self._write(encode_message(msg, seq))
+        if self._signer is not None:
+            self._write(encode_message(msg, seq, signer=self._signer, timestamp=self._clock.next()))
+        else:
+            self._write(encode_message(msg, seq))
         self._tx_seq = (seq + 1) & 0xFFFF
         self._stats.frames_tx += 1
         return seq
@@ -553,6 +619,8 @@ class McuClient:
             if isinstance(msg, Nack):
                 s.nacks += 1
                 self.nacks.append(msg)
+                if msg.code in _SESSION_LOST:
+                    self.forget_session()  # the MCU has no session of ours: stop sending in it
             self._replies.append(msg)
         elif isinstance(msg, Info):
             self._infos.append(msg)

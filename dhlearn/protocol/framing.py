@@ -1,18 +1,21 @@
-"""Frames: header + payload + CRC-32, COBS-stuffed, 0x00-terminated. Pure bytes in, bytes out.
+"""Frames: header + payload [+ signature] + CRC-32, COBS-stuffed, 0x00-terminated. Pure bytes.
 
-Body (before stuffing), all little-endian::
+Body (before stuffing), all little-endian (docs/protocol.md, section 2)::
 
-    off  size  field
-    0    1     version      protocol version of the sender (PROTOCOL_VERSION)
-    1    1     msg_type     see dhlearn.protocol.messages.MsgType
-    2    2     seq          u16, per-sender counter, +1 per frame sent, wraps
-    4    1     length       payload length L, 0..MAX_PAYLOAD
-    5    L     payload
-    5+L  4     crc          CRC-32/ISO-HDLC over bytes 0 .. 4+L
+    off      size  field
+    0        1     version      protocol version of the sender (PROTOCOL_VERSION = 2)
+    1        1     msg_type     see MsgType
+    2        2     seq          u16, per-sender frame counter (loss counting only)
+    4        1     length       payload length L
+    5        L     payload
+    5+L      14    signature    only on signed frames: u48 timestamp, 8-byte MAC
+    n-4      4     crc          CRC-32/ISO-HDLC over every byte before it
 
-On the wire: ``cobs(body) + b"\\x00"``. The layout of these five header bytes and the CRC's
-place are the same in every protocol version, so a receiver can always read the sender's version.
-See docs/protocol.md.
+The 5 header bytes and the CRC's place (the last 4 bytes) are the same in every version.
+Decoding checks the CRC over the whole block *before* the length field, so that a frame whose
+type byte is ESTOP and whose CRC is good is honoured whatever its version or length
+(:attr:`Frame.layout_ok` is False for those; the firmware stops on them and answers nothing
+else to them).
 """
 
 from __future__ import annotations
@@ -21,12 +24,30 @@ import struct
 from dataclasses import dataclass, field, fields
 
 from dhlearn.protocol import cobs
+from dhlearn.protocol._generated import (
+    CRC_LEN,
+    HEADER_LEN,
+    MAC_LEN,
+    MAX_BODY,
+    MAX_ENCODED,
+    MAX_FRAME,
+    MAX_PAYLOAD,
+    MIN_BODY,
+    MIN_ESTOP_BODY,
+    PROTOCOL_VERSION,
+    SIG_LEN,
+    SIG_TIMESTAMP_LEN,
+    MsgType,
+)
 from dhlearn.protocol.crc import crc32
+from dhlearn.protocol.signing import TIMESTAMP_MAX, Signer
 
 __all__ = [
     "PROTOCOL_VERSION",
     "HEADER_LEN",
     "CRC_LEN",
+    "SIG_LEN",
+    "MAC_LEN",
     "MAX_PAYLOAD",
     "MAX_BODY",
     "MAX_ENCODED",
@@ -40,64 +61,90 @@ __all__ = [
     "decode_body",
 ]
 
-PROTOCOL_VERSION = 1
-HEADER_LEN = 5
-CRC_LEN = 4
-MAX_PAYLOAD = 255
-MAX_BODY = HEADER_LEN + MAX_PAYLOAD + CRC_LEN  # 264
-MAX_ENCODED = cobs.max_encoded_len(MAX_BODY)  # 266: the most non-zero bytes a frame may have
-MAX_FRAME = MAX_ENCODED + 1  # 267: with the 0x00 delimiter
-
 _HEADER = struct.Struct("<BBHB")
 _CRC = struct.Struct("<I")
+_ESTOP = int(MsgType.ESTOP)
 
 
 @dataclass(frozen=True)
 class Frame:
-    """One received (or to-be-sent) frame: header fields and the raw payload."""
+    """One received (or to-be-sent) frame.
+
+    ``layout_ok`` is False for a CRC-good block whose length field does not fit its size (only
+    an ESTOP or a foreign version may look like that). ``timestamp``/``mac`` are set on signed
+    frames, and ``signed_data`` is what the MAC covers (header | payload | timestamp)."""
 
     version: int
     msg_type: int
     seq: int
     payload: bytes
+    timestamp: int | None = None
+    mac: bytes | None = None
+    signed_data: bytes = b""
+    layout_ok: bool = True
+
+    @property
+    def signed(self) -> bool:
+        return self.mac is not None
 
 
 class FrameError(ValueError):
-    """A block between two delimiters is not a valid frame. ``kind`` is one of
-    ``"cobs"``, ``"length"``, ``"crc"``."""
+    """A block between two delimiters is not a frame. ``kind``: ``"cobs"``, ``"length"``, ``"crc"``."""
 
     def __init__(self, kind: str, message: str) -> None:
         self.kind = kind
         super().__init__(message)
 
 
-def encode_body(msg_type: int, seq: int, payload: bytes, version: int = PROTOCOL_VERSION) -> bytes:
-    """Header + payload + CRC (not stuffed). Raises ValueError on out-of-range fields."""
+def encode_body(msg_type: int, seq: int, payload: bytes, version: int = PROTOCOL_VERSION, *,
+                signer: Signer | None = None, timestamp: int | None = None) -> bytes:
+    """Header + payload [+ signature] + CRC (not stuffed). With ``signer``, ``timestamp`` (u48,
+    10 us units) is required. Raises ValueError on out-of-range fields."""
     if not 0 <= msg_type <= 0xFF or not 0 <= version <= 0xFF:
         raise ValueError(f"msg_type and version are u8, got {msg_type}, {version}")
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"payload of {len(payload)} bytes exceeds MAX_PAYLOAD={MAX_PAYLOAD}")
     head = _HEADER.pack(version, msg_type, seq & 0xFFFF, len(payload)) + bytes(payload)
+    if signer is not None:
+        if timestamp is None or not 0 <= timestamp <= TIMESTAMP_MAX:
+            raise ValueError(f"a signed frame needs a u48 timestamp, got {timestamp!r}")
+        head += timestamp.to_bytes(SIG_TIMESTAMP_LEN, "little")
+        head += signer.mac(head)
     return head + _CRC.pack(crc32(head))
 
 
-def encode_frame(msg_type: int, seq: int, payload: bytes, version: int = PROTOCOL_VERSION) -> bytes:
+def encode_frame(msg_type: int, seq: int, payload: bytes, version: int = PROTOCOL_VERSION, *,
+                 signer: Signer | None = None, timestamp: int | None = None) -> bytes:
     """The bytes to write: ``cobs(body) + b"\\x00"``; at most MAX_FRAME bytes."""
-    return cobs.encode(encode_body(msg_type, seq, payload, version)) + b"\x00"
+    return cobs.encode(encode_body(msg_type, seq, payload, version, signer=signer, timestamp=timestamp)) + b"\x00"
 
 
 def decode_body(body: bytes) -> Frame:
-    """Check length and CRC of an unstuffed body. Raises :class:`FrameError`."""
+    """Check an unstuffed body: size, CRC over everything before the last 4 bytes, then the
+    layout. Raises :class:`FrameError`. See the module docstring for the e-stop rule."""
     n = len(body)
-    if n < HEADER_LEN + CRC_LEN:
-        raise FrameError("length", f"body of {n} bytes is shorter than {HEADER_LEN + CRC_LEN}")
-    version, msg_type, seq, length = _HEADER.unpack_from(body)
-    if n != HEADER_LEN + length + CRC_LEN:
-        raise FrameError("length", f"header says {length} payload bytes, body has {n - HEADER_LEN - CRC_LEN}")
+    if n < MIN_ESTOP_BODY:
+        raise FrameError("length", f"body of {n} bytes is shorter than {MIN_ESTOP_BODY}")
     (crc,) = _CRC.unpack_from(body, n - CRC_LEN)
     if crc != crc32(memoryview(body)[: n - CRC_LEN]):
         raise FrameError("crc", "CRC mismatch")
-    return Frame(version, msg_type, seq, bytes(body[HEADER_LEN : n - CRC_LEN]))
+    version, msg_type = body[0], body[1]
+    if n < MIN_BODY:
+        if msg_type == _ESTOP:
+            return Frame(version, msg_type, 0, b"", layout_ok=False)
+        raise FrameError("length", f"body of {n} bytes is shorter than {MIN_BODY}")
+    _, _, seq, length = _HEADER.unpack_from(body)
+    extra = n - MIN_BODY - length
+    if extra == 0:
+        return Frame(version, msg_type, seq, bytes(body[HEADER_LEN : HEADER_LEN + length]))
+    if extra == SIG_LEN and version == PROTOCOL_VERSION:
+        end = HEADER_LEN + length
+        ts = int.from_bytes(body[end : end + SIG_TIMESTAMP_LEN], "little")
+        mac = bytes(body[end + SIG_TIMESTAMP_LEN : end + SIG_TIMESTAMP_LEN + MAC_LEN])
+        return Frame(version, msg_type, seq, bytes(body[HEADER_LEN:end]), ts, mac,
+                     bytes(body[: end + SIG_TIMESTAMP_LEN]))
+    # CRC good but the size does not fit: an ESTOP (honoured anyway) or another version's layout
+    return Frame(version, msg_type, seq, b"", layout_ok=False)
 
 
 @dataclass
@@ -123,7 +170,7 @@ class DecoderStats:
 
 @dataclass
 class FrameDecoder:
-    """Streaming decoder: feed any chunks of bytes, get the valid frames out, in order.
+    """Streaming decoder: feed any chunks of bytes, get the CRC-good frames out, in order.
 
     Resynchronises on every 0x00: garbage costs at most the frame it touches. Empty blocks
     (consecutive delimiters) are ignored, so a sender may send 0x00 at any time to flush a

@@ -10,7 +10,9 @@ the checked result to the loop through a queue; services wait for the loop's ans
 
 Each control tick (``rate_hz``, the config's control rate by default) the loop sends the
 current joint target while the MCU is ENABLED (which also feeds its watchdog), else a
-HEARTBEAT. Every JOINT_STATE the MCU streams is handed to ``on_state``. Faults (watchdog,
+HEARTBEAT, in the protocol session the client opened. When that session ends (the MCU's
+watchdog, another host's HELLO) the loop stops sending; ``enable`` and ``clear`` open a new one
+first (a new handshake), so only an explicit request ever restarts motion. Every JOINT_STATE the MCU streams is handed to ``on_state``. Faults (watchdog,
 e-stop), NACKs, rejected messages and link errors go to ``on_diagnostics`` at once and at
 ``diag_rate_hz``. A fault or e-stop drops the active goal and trajectory, so that CLEAR +
 ENABLE never resumes an old motion.
@@ -26,15 +28,15 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from dhlearn.actuator import clamp_targets
 from dhlearn.config import RobotConfig
 from dhlearn.protocol.client import McuClient, McuError, McuLinkError
-from dhlearn.protocol.messages import ErrorCode, FaultFlags, JointState, McuState
+from dhlearn.protocol.messages import ErrorCode, FaultFlags, JointState, McuState, StatusFlags
 from dhlearn.ros.goals import GoalHandler
 from dhlearn.ros.validate import (
     CartesianGoal,
     RejectedMessage,
     TrajectoryPoint,
+    check_joint_target,
     check_joint_trajectory,
 )
 
@@ -222,6 +224,9 @@ class BridgeCore:
         self._fault_key = key
         if st.state != McuState.ENABLED and self._target is not None:
             self._drop_motion()  # fault, e-stop or disable: never resume an old motion
+        if not st.status & StatusFlags.SESSION and self.client.session_id:
+            self.client.forget_session()  # ended on the MCU (watchdog, another host): stop sending
+            changed = True
         return changed
 
     def _drop_motion(self) -> None:
@@ -250,10 +255,16 @@ class BridgeCore:
                         self.goal_handler.cancel()
                         self.reject(f"goal handler {self.goal_handler.name!r} produced an invalid target {t.tolist()}; goal dropped")
                     else:
-                        self._target = clamp_targets(t, self.lower, self.upper)
-            self.client.set_joint_targets(self._target)
-            self.targets_sent += 1
-        else:
+                        try:
+                            self._target = check_joint_target(self.config, t)
+                        except RejectedMessage as e:
+                            self._goal_active = False
+                            self.goal_handler.cancel()
+                            self.reject(f"goal handler {self.goal_handler.name!r}: {e}; goal dropped")
+            if self.client.session_id:
+                self.client.set_joint_targets(self._target)
+                self.targets_sent += 1
+        elif self.client.session_id:
             self.client.heartbeat()
 
     def _handle(self, r: _Request, now: float) -> bool:
@@ -274,6 +285,8 @@ class BridgeCore:
             self._goal_active = True
             return False
         try:
+            if r.kind in ("enable", "clear") and not self.client.session_id:
+                self.client.handshake(self.config)  # the old session ended: an explicit request opens a new one
             if r.kind == "enable":
                 self.client.enable()
                 st = self.client.get_state()
@@ -282,11 +295,12 @@ class BridgeCore:
                 self._schedule.clear()
                 r.message = "enabled; holding the current position"
             elif r.kind == "disable":
-                self.client.disable()
+                if self.client.session_id:
+                    self.client.disable()
                 self._drop_motion()
                 r.message = "disabled"
             elif r.kind == "estop":
-                self.client.estop()
+                self.client.estop()  # needs no session: it always reaches the MCU
                 self._drop_motion()
                 r.message = "e-stop latched; call clear, then enable"
             elif r.kind == "clear":
@@ -318,6 +332,8 @@ class BridgeCore:
         stats = self.client.stats
         values = {
             "port": self.client.port_url,
+            "session": "open" if self.client.session_id else "none",
+            "signing": "on" if self.client.signing else "off",
             "rejected_messages": str(self.rejected),
             "last_rejection": self.last_rejection,
             "nacks": str(stats.nacks),
@@ -340,6 +356,8 @@ class BridgeCore:
             return Diagnostics(LEVEL_ERROR, "e-stop latched (call clear, then enable)", values)
         if st.state == McuState.FAULT or faults & FaultFlags.WATCHDOG:
             return Diagnostics(LEVEL_ERROR, "watchdog fault latched: the MCU got no command in time (call clear)", values)
+        if not self.client.session_id:
+            return Diagnostics(LEVEL_WARN, f"{McuState(st.state).name}; no protocol session (it ended): call enable", values)
         if age > 10 * self.period:
             return Diagnostics(LEVEL_WARN, f"joint state stream stale ({age:.2f} s old)", values)
         if self.last_nack:

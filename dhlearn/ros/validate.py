@@ -16,12 +16,15 @@ import numpy as np
 
 from dhlearn.actuator import clamp_targets
 from dhlearn.config import RobotConfig
+from dhlearn.protocol._generated import RANGE_TOLERANCE_RAD
 
 __all__ = [
     "RejectedMessage",
     "TrajectoryPoint",
     "CartesianGoal",
     "check_joint_trajectory",
+    "check_joint_target",
+    "LIMIT_MARGIN_RAD",
     "check_point_goal",
     "check_pose_goal",
     "reach_bound",
@@ -33,6 +36,10 @@ __all__ = [
 QUATERNION_NORM_TOL = 1e-3  # |q| may differ from 1 by this much (float32 publishers); renormalised
 MAX_TRAJECTORY_POINTS = 10_000  # more is a runaway publisher, not a trajectory
 MAX_TIME_FROM_START = 3600.0  # s
+# the MCU's own rule (docs/protocol.md 6.3): a target up to this far past a limit is clamped into
+# it, further is refused; the bridge applies the same rule so it never turns an absurd target
+# into a full-range move
+LIMIT_MARGIN_RAD = RANGE_TOLERANCE_RAD
 
 
 class RejectedMessage(ValueError):
@@ -61,7 +68,9 @@ class CartesianGoal:
 def check_joint_trajectory(
     config: RobotConfig, joint_names: Sequence[str], points: Sequence[tuple[Sequence[float], float]],
 ) -> list[TrajectoryPoint]:
-    """Check a JointTrajectory and return its points in the config's joint order, clamped.
+    """Check a JointTrajectory and return its points in the config's joint order, clamped as the
+    MCU clamps: values within :data:`LIMIT_MARGIN_RAD` past a limit are clipped to it, anything
+    further rejects the whole trajectory.
 
     Args:
         joint_names: the message's ``joint_names``: each config joint exactly once, any order.
@@ -71,7 +80,7 @@ def check_joint_trajectory(
         ``[lower, upper]`` with :func:`dhlearn.actuator.clamp_targets`.
     Raises:
         RejectedMessage: wrong/duplicate/missing names, wrong count, no points, NaN/inf,
-            negative or decreasing times.
+            a value beyond a limit by more than the margin, negative or decreasing times.
     """
     want = list(config.joint_names)
     names = [str(x) for x in joint_names]
@@ -87,8 +96,6 @@ def check_joint_trajectory(
     if len(points) > MAX_TRAJECTORY_POINTS:
         raise RejectedMessage(f"trajectory has {len(points)} points (at most {MAX_TRAJECTORY_POINTS})")
     order = [names.index(w) for w in want]  # message index of each config joint
-    lo = np.asarray(config.lower, dtype=np.float64)
-    hi = np.asarray(config.upper, dtype=np.float64)
     out: list[TrajectoryPoint] = []
     t_prev = -math.inf
     for k, (positions, t) in enumerate(points):
@@ -108,9 +115,23 @@ def check_joint_trajectory(
             raise RejectedMessage(f"point {k}: time_from_start {t} s is before the previous point's {t_prev} s")
         t_prev = t
         q = p[order]
-        qc = clamp_targets(q, lo, hi)
+        qc = check_joint_target(config, q, f"point {k}: ")
         out.append(TrajectoryPoint(t, qc, bool(np.any(qc != q))))
     return out
+
+
+def check_joint_target(config: RobotConfig, q: np.ndarray, where: str = "") -> np.ndarray:
+    """(n,) rad in the config's order -> clamped (n,), as the MCU does it; a value beyond a limit by
+    more than :data:`LIMIT_MARGIN_RAD` raises :class:`RejectedMessage` naming the joint."""
+    lo = np.asarray(config.lower, dtype=np.float64)
+    hi = np.asarray(config.upper, dtype=np.float64)
+    bad = np.flatnonzero((q < lo - LIMIT_MARGIN_RAD) | (q > hi + LIMIT_MARGIN_RAD))
+    if bad.size:
+        i = int(bad[0])
+        raise RejectedMessage(
+            f"{where}joint {config.joint_names[i]} target {float(q[i]):.6g} rad is beyond its limits "
+            f"[{lo[i]:.4f}, {hi[i]:.4f}] rad by more than the MCU's margin ({LIMIT_MARGIN_RAD} rad)")
+    return clamp_targets(q, lo, hi)
 
 
 def reach_bound(config: RobotConfig) -> float:
