@@ -1,0 +1,61 @@
+"""The conformance fixture: one adversarial suite, every MCU implementation.
+
+``mcu_impl`` is parametrized over every implementation registered in :mod:`harness`
+(``sim-pty`` and ``sim-tcp`` today: ``dhlearn mcu-sim`` on a pty and on TCP). To plug in another
+(e.g. the C firmware under QEMU): add ``tests/conformance/impl_<name>.py`` defining a subclass of
+``harness.McuImpl`` (``transport``, ``start() -> port``, ``stop()``; optional ``restart()``,
+``watchdog_s``, ``servo_period_s``) decorated with ``@harness.register("<name>")``; it is
+imported automatically. ``DHLEARN_MCU_IMPLS=sim-pty,qemu`` restricts a run to some of them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, spec_codec, impl_*, fuzz
+
+import harness  # noqa: E402
+
+IMPLEMENTATIONS = harness.load_implementations()
+
+
+def _selected() -> list[str]:
+    want = os.environ.get("DHLEARN_MCU_IMPLS")
+    names = list(IMPLEMENTATIONS)
+    if want:
+        names = [n for n in want.split(",") if n]
+        unknown = [n for n in names if n not in IMPLEMENTATIONS]
+        if unknown:
+            raise pytest.UsageError(f"DHLEARN_MCU_IMPLS names unknown implementations {unknown}; known: {list(IMPLEMENTATIONS)}")
+    return names
+
+
+@pytest.fixture(params=_selected())
+def mcu_impl(request, tmp_path):  # type: ignore[no-untyped-def]
+    """The implementation class and a factory: ``make(key_file=None)`` -> a started McuImpl,
+    stopped at the end of the test whatever happens."""
+    started: list[harness.McuImpl] = []
+
+    def make(key_file: Path | None = None) -> harness.McuImpl:
+        impl = IMPLEMENTATIONS[request.param](tmp_path, key_file)
+        started.append(impl)
+        impl.start()
+        return impl
+
+    try:
+        yield make
+    finally:
+        for impl in started:
+            impl.stop()
+
+
+@pytest.fixture
+def mcu(mcu_impl):  # type: ignore[no-untyped-def]
+    """A started MCU (unsigned)."""
+    return mcu_impl()
+
+
