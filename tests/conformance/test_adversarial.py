@@ -18,7 +18,6 @@ import sys
 import threading
 import time
 import tty
-from pathlib import Path
 
 import pytest
 
