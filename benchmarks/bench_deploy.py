@@ -5,7 +5,9 @@
    - torch, the exported module (:class:`dhlearn.policy.export.ExportedReachPolicy`);
    - ONNX Runtime ``session.run`` on the exported graph;
    - :meth:`PolicyRuntime.step` (ONNX Runtime plus the input and NaN checks deploy uses).
-2. The closed loop: ``dhlearn mcu-sim`` in its own process on a pty, :func:`dhlearn.deploy.deploy`
+2. The closed loop (protocol v2: a session; then again with HMAC signing on both sides, side by
+   side with the last v1 run recorded in the results file): ``dhlearn mcu-sim`` in its own process
+   on a pty, :func:`dhlearn.deploy.deploy`
    here at 100 Hz for ``--seconds``: per step latency (JOINT_STATE received -> observation ->
    ONNX -> SET_JOINT_TARGETS written), the whole host cycle (GET_STATE sent -> ... -> frame
    written), the period actually kept, overruns.
@@ -19,6 +21,7 @@ Run:  .venv/bin/python benchmarks/bench_deploy.py [--run runs/reach_ppo] [--md b
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import subprocess
 import sys
@@ -96,8 +99,8 @@ def bench_step(run: Path, onnx_path: Path, n: int) -> list[tuple[str, float, flo
 
 
 class Sim:
-    def __init__(self, realtime: bool) -> None:
-        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet"]
+    def __init__(self, realtime: bool, key_file: str | None = None) -> None:
+        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet"] + (["--key", key_file] if key_file else [])
         if realtime:
             cmd = ["chrt", "-f", "20", *cmd]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
@@ -108,15 +111,39 @@ class Sim:
         self.proc.wait(timeout=10)
 
 
-def loop(onnx_path: Path, goal: np.ndarray, rate: float, seconds: float, realtime: bool):
+def loop(onnx_path: Path, goal: np.ndarray, rate: float, seconds: float, realtime: bool, signed: bool = False):
+    """deploy() against mcu-sim on a pty, in a protocol v2 session; ``signed``: both sides share a
+    fresh key (every frame HMAC-signed and verified)."""
     from dhlearn.deploy import deploy
 
-    sim = Sim(realtime)
-    try:
-        return deploy(onnx_path, sim.port, goal, rate_hz=rate, timeout_s=seconds, settle=False,
-                      stop_on_success=False)
-    finally:
-        sim.stop()
+    key = os.urandom(32) if signed else None
+    with tempfile.TemporaryDirectory() as tmp:
+        key_file = None
+        if key is not None:
+            key_file = os.path.join(tmp, "mcu.key")
+            Path(key_file).write_text(key.hex())
+        sim = Sim(realtime, key_file)
+        try:
+            return deploy(onnx_path, sim.port, goal, rate_hz=rate, timeout_s=seconds, settle=False,
+                          stop_on_success=False, key=key)
+        finally:
+            sim.stop()
+
+
+def v1_loop_figures(path: str | None) -> dict | None:
+    """The last closed-loop run recorded in the results file before this one (protocol v1)."""
+    import re
+
+    if not path or not Path(path).exists():
+        return None
+    text = Path(path).read_text()
+    rows = re.findall(r"\| step: JOINT_STATE in -> observation -> ONNX -> SET_JOINT_TARGETS out \| ([\d.]+) ms \| ([\d.]+) ms", text)
+    cyc = re.findall(r"\| host cycle: GET_STATE out -> state in -> step -> frame out \| ([\d.]+) ms \| ([\d.]+) ms", text)
+    heads = re.findall(r"## Deploy loop, ([^\n]+)", text)
+    if not rows:
+        return None
+    return {"step": tuple(map(float, rows[-1])), "cycle": tuple(map(float, cyc[-1])) if cyc else None,
+            "when": heads[-1] if heads else "?"}
 
 
 def main() -> int:
@@ -129,6 +156,7 @@ def main() -> int:
     ap.add_argument("--realtime", action="store_true", help="SCHED_FIFO for the loop and the simulator")
     ap.add_argument("--md", default=None, help="append a results section to this markdown file")
     args = ap.parse_args()
+    v1 = v1_loop_figures(args.md)
 
     from dhlearn.policy.export import export_policy
 
@@ -147,7 +175,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path, _ = export_policy(run, tmp, check_states=100)
         date = time.strftime("%Y-%m-%d %H:%M %Z")
-        out(f"## Deploy loop, {date}{' (SCHED_FIFO)' if args.realtime else ''}")
+        out(f"## Deploy loop, {date}{' (SCHED_FIFO)' if args.realtime else ''}, protocol v2 (sessions; and signing)")
         out("")
         out(f"Machine: {machine_summary()}, a shared VM (load average {_load()} at start; above 1, other jobs held a core). "
             f"Policy: {run}.")
@@ -184,6 +212,24 @@ def main() -> int:
             f"link: {res.link.get('frames_lost', 0)} frames lost, {res.link.get('corrupted', 0)} corrupted, "
             f"{res.link.get('timeouts', 0)} timeouts. Step p99 target < 2 ms: "
             f"{'met' if np.quantile(lat, 0.99) < 2e-3 else 'NOT met'}.")
+        out("")
+        rs = loop(onnx_path, goal, 100.0, args.seconds, args.realtime, signed=True)
+        out(f"### 100 Hz for {args.seconds:g} s: v1, v2 with sessions, v2 with sessions and signing (side by side)")
+        out("")
+        out("| run | step p50 | step p99 | host cycle p50 | host cycle p99 | period p99 | outcome |")
+        out("|---|---|---|---|---|---|---|")
+        if v1 is not None:
+            c = v1["cycle"] or (math.nan, math.nan)
+            out(f"| protocol v1 (the last run above: {v1['when']}) | {v1['step'][0]:.3f} ms | {v1['step'][1]:.3f} ms | "
+                f"{c[0]:.3f} ms | {c[1]:.3f} ms | - | - |")
+        for name, r in (("v2, sessions", res), ("v2, sessions + HMAC signing", rs)):
+            per_r = np.diff(r.t)
+            out(f"| {name} | {np.median(r.latency_s) * 1e3:.3f} ms | {np.quantile(r.latency_s, 0.99) * 1e3:.3f} ms | "
+                f"{np.median(r.cycle_s) * 1e3:.3f} ms | {np.quantile(r.cycle_s, 0.99) * 1e3:.3f} ms | "
+                f"{np.quantile(per_r, 0.99) * 1e3:.3f} ms | {r.outcome}, {r.steps} steps, {r.rate_hz:.1f} Hz |")
+        out("")
+        out(f"Step p99 < 2 ms with sessions: {'met' if np.quantile(res.latency_s, 0.99) < 2e-3 else 'NOT met'}; "
+            f"with signing: {'met' if np.quantile(rs.latency_s, 0.99) < 2e-3 else 'NOT met'}.")
         out("")
         out(f"### Higher rates, {args.seconds_rate:g} s each")
         out("")
