@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from dhlearn.machine import machine_summary
-from envs.vec_env import ReachVecEnv
+from dhlearn.reach.vec_env import ReachVecEnv
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -112,7 +112,7 @@ def _training_section() -> list[str]:
     from dhlearn.evaluate import evaluate_policy
     from dhlearn.pretrain import ik_teacher
     from dhlearn.train import load_train_config
-    from envs.task import ReachTask
+    from dhlearn.reach.task import ReachTask
 
     cfg = load_train_config(run / "config.yaml")
     task = ReachTask(**cfg.env.task_kwargs())

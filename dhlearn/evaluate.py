@@ -37,7 +37,7 @@ def evaluate_policy(
 
     Args:
         act: maps observations (B, obs_dim) float32 to actions (B, n) in [-1, 1].
-        task_kwargs: keyword arguments of :class:`envs.task.ReachTask` (robot, start, ...).
+        task_kwargs: keyword arguments of :class:`dhlearn.reach.task.ReachTask` (robot, start, ...).
         n_goals: number of goals (one episode each).
         seed: goal seed (default :data:`EVAL_SEED`).
         max_steps: episode length (default 100).
@@ -47,7 +47,7 @@ def evaluate_policy(
     """
     import torch
 
-    from envs.task import MAX_EPISODE_STEPS, ReachTask
+    from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
 
     if n_goals < 1:
         raise ValueError(f"n_goals must be >= 1, got {n_goals}")

@@ -1,7 +1,7 @@
 """Behaviour-cloning warm start of a reach policy from a kinematic teacher, before RL.
 
 The teacher is the controller that the observation's closed-form IK feature describes
-(:mod:`envs.observation`): ``action = (ik_step, 0, ..., 0)``, i.e. move the targets of joints
+(:mod:`dhlearn.reach.observation`): ``action = (ik_step, 0, ..., 0)``, i.e. move the targets of joints
 1..3 toward the in-limit wrist-centre IK branch the joints reach soonest, as fast as the
 action allows, and hold the wrist. It reaches every held-out goal, but it is a fixed rule; the
 RL fine-tuning after it optimises the actual reward (precision, smoothness, holding the goal).
@@ -80,7 +80,7 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
 
     Args:
         model: an SB3 PPO/A2C model (its policy is trained in place).
-        venv: the :class:`envs.vec_env.ReachVecEnv` to roll the teacher out in: not the training
+        venv: the :class:`dhlearn.reach.vec_env.ReachVecEnv` to roll the teacher out in: not the training
             env, but one like it without the curriculum (see the module docstring).
         cfg: the pretraining settings (``cfg.enabled``).
         gamma: discount of the critic's return targets (the algorithm's).

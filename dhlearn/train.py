@@ -3,7 +3,7 @@
 A training recipe is a YAML file (``configs/train/*.yaml``) validated into a frozen
 :class:`TrainConfig`; errors name the file and the field (:class:`dhlearn.config.ConfigError`).
 :func:`train` seeds every random source (Python, NumPy, torch, the env streams, the action
-space), trains PPO or SAC on the batched :class:`envs.vec_env.ReachVecEnv`, and writes:
+space), trains PPO or SAC on the batched :class:`dhlearn.reach.vec_env.ReachVecEnv`, and writes:
 
 =========================  ==============================================================
 ``config.yaml``            the recipe, verbatim
@@ -51,7 +51,7 @@ _REWARD_KEYS = ("distance", "precision", "precision_eps", "success", "action")
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """The training env: :class:`envs.vec_env.ReachVecEnv` arguments."""
+    """The training env: :class:`dhlearn.reach.vec_env.ReachVecEnv` arguments."""
 
     robot: str = "paper6r"
     num_envs: int = 256
@@ -64,8 +64,8 @@ class EnvConfig:
     ik_feature: bool | None = None  # closed-form IK slices in the observation; None: where the arm has them
 
     def task_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of :class:`envs.task.ReachTask` (reward as a RewardWeights)."""
-        from envs.task import RewardWeights
+        """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (reward as a RewardWeights)."""
+        from dhlearn.reach.task import RewardWeights
 
         return {
             "robot": self.robot, "start": self.start, "action_scale": self.action_scale,
@@ -159,7 +159,7 @@ def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
     """ConfigError at ``field_path`` when the arm (a RobotConfig) has no closed-form IK feature
     (``env.ik_feature: true``, or the ik teacher, which reads it)."""
     from dhlearn.robot import Robot
-    from envs.observation import ik_feature_available
+    from dhlearn.reach.observation import ik_feature_available
 
     why = ik_feature_available(Robot(robot))
     if why is not None:
@@ -405,7 +405,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     from stable_baselines3.common.vec_env import VecMonitor
 
     from dhlearn.evaluate import evaluate_model
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.vec_env import ReachVecEnv
 
     run = Path(out_dir) / cfg.name
     if (run / "model.zip").exists() and not force:

@@ -2,14 +2,18 @@
 
 ``import envs`` registers (needs gymnasium only; torch is loaded when an env is made):
 
-- ``dhlearn/Reach-v0``: :class:`envs.reach.ReachEnv` (Box observation),
+- ``dhlearn/Reach-v1``: :class:`envs.reach.ReachEnv` (Box observation; the closed-form IK slices
+  wherever the arm has them, 44 values on the paper's arm),
+- ``dhlearn/Reach-v0``: the same env with its first observation (no IK slices, 37 values on a 6-joint
+  arm), kept so that code and runs written against it keep their observation,
 - ``dhlearn/ReachGoal-v0``: :class:`envs.reach_goal.ReachGoalEnv` (Dict observation, for HER),
 
-both with ``max_episode_steps=100``. Keyword arguments of ``gym.make`` go to the env, e.g.
-``gym.make("dhlearn/Reach-v0", robot="configs/robots/my_arm.yaml", start="random")``.
-Without importing this package first, ``gym.make("envs:dhlearn/Reach-v0")`` imports it.
+all with ``max_episode_steps=100``. The version history is in :class:`envs.reach.ReachEnv`'s docstring. Keyword arguments of ``gym.make`` go to the env, e.g.
+``gym.make("dhlearn/Reach-v1", robot="configs/robots/my_arm.yaml", start="random")``.
+Without importing this package first, ``gym.make("envs:dhlearn/Reach-v1")`` imports it.
 
-``dhlearn`` itself stays free of gymnasium and torch at import; the env code is here.
+This package is the Gymnasium adapter over :mod:`dhlearn.reach` (the task kernels, the batched
+``VecEnv``); it imports dhlearn, and dhlearn never imports it.
 """
 
 from __future__ import annotations
@@ -21,32 +25,38 @@ from dhlearn._lazy import lazy_getattr
 import gymnasium as gym
 
 __all__ = ["ReachEnv", "ReachGoalEnv", "ReachVecEnv", "ReachTask", "RewardWeights", "ReachObservation",
-           "ActionToTargets", "REACH_ID", "REACH_GOAL_ID", "MAX_EPISODE_STEPS"]
+           "ActionToTargets", "REACH_ID", "REACH_V0_ID", "REACH_GOAL_ID", "MAX_EPISODE_STEPS"]
 
-REACH_ID = "dhlearn/Reach-v0"
+REACH_ID = "dhlearn/Reach-v1"  # the current Reach version
+REACH_V0_ID = "dhlearn/Reach-v0"
 REACH_GOAL_ID = "dhlearn/ReachGoal-v0"
-MAX_EPISODE_STEPS = 100  # = envs.task.MAX_EPISODE_STEPS (kept here so registration needs no torch)
+MAX_EPISODE_STEPS = 100  # = dhlearn.reach.task.MAX_EPISODE_STEPS (kept here so registration needs no torch)
 
-for _id, _entry in ((REACH_ID, "envs.reach:ReachEnv"), (REACH_GOAL_ID, "envs.reach_goal:ReachGoalEnv")):
+_REGISTRY: tuple[tuple[str, str, dict[str, object]], ...] = (
+    (REACH_V0_ID, "envs.reach:ReachEnv", {"ik_feature": False}),
+    (REACH_ID, "envs.reach:ReachEnv", {}),
+    (REACH_GOAL_ID, "envs.reach_goal:ReachGoalEnv", {}),
+)
+for _id, _entry, _kwargs in _REGISTRY:
     if _id not in gym.registry:
-        gym.register(id=_id, entry_point=_entry, max_episode_steps=MAX_EPISODE_STEPS)
+        gym.register(id=_id, entry_point=_entry, max_episode_steps=MAX_EPISODE_STEPS, kwargs=_kwargs)
 
 _LAZY = {
     "ReachEnv": "envs.reach",
     "ReachGoalEnv": "envs.reach_goal",
-    "ReachVecEnv": "envs.vec_env",
-    "ReachTask": "envs.task",
-    "RewardWeights": "envs.task",
-    "ReachObservation": "envs.observation",
-    "ActionToTargets": "envs.observation",
+    "ReachVecEnv": "dhlearn.reach.vec_env",
+    "ReachTask": "dhlearn.reach.task",
+    "RewardWeights": "dhlearn.reach.task",
+    "ReachObservation": "dhlearn.reach.observation",
+    "ActionToTargets": "dhlearn.reach.observation",
 }
 
 if TYPE_CHECKING:  # pragma: no cover
-    from envs.observation import ActionToTargets, ReachObservation
+    from dhlearn.reach.observation import ActionToTargets, ReachObservation
     from envs.reach import ReachEnv
     from envs.reach_goal import ReachGoalEnv
-    from envs.task import ReachTask, RewardWeights
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.task import ReachTask, RewardWeights
+    from dhlearn.reach.vec_env import ReachVecEnv
 
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

@@ -1,7 +1,7 @@
-"""``dhlearn/Reach-v0``: move the tool point of a DH arm to a goal position.
+"""``dhlearn/Reach-v1`` (and ``-v0``): move the tool point of a DH arm to a goal position.
 
-The single env is the batch-1 case of :class:`envs.task.ReachTask`, the same kernels that
-:class:`envs.vec_env.ReachVecEnv` runs for N arms.
+The single env is the batch-1 case of :class:`dhlearn.reach.task.ReachTask`, the same kernels that
+:class:`dhlearn.reach.vec_env.ReachVecEnv` runs for N arms.
 """
 
 from __future__ import annotations
@@ -15,15 +15,10 @@ from gymnasium import spaces
 
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
-from envs.task import REWARD_TERMS, ReachTask
+from dhlearn.reach.observation import observation_bounds
+from dhlearn.reach.task import REWARD_TERMS, ReachTask
 
-__all__ = ["ReachEnv", "observation_bounds"]
-
-
-def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
-    """Box bounds of an :func:`envs.observation.observation_layout`: (obs_dim,) low and high, float32."""
-    high = np.concatenate([np.full(part["size"], np.inf if part["bound"] is None else part["bound"]) for part in layout]).astype(np.float32)
-    return -high, high
+__all__ = ["ReachEnv"]
 
 
 class ReachEnv(gym.Env):
@@ -49,7 +44,7 @@ class ReachEnv(gym.Env):
 
     ``Box((4 n + 13,), float32)``, or ``(4 n + 20,)`` with the IK feature (on by default where
     the arm has it: the paper's arm, 44 values), built by
-    :class:`envs.observation.ReachObservation` from ``(q, q_target, goal)`` (FK inside;
+    :class:`dhlearn.reach.observation.ReachObservation` from ``(q, q_target, goal)`` (FK inside;
     exportable with the policy). Without it, for n = 6: 37 values.
 
     | slice | size | observation | unit |
@@ -74,7 +69,7 @@ class ReachEnv(gym.Env):
 
     ## Rewards
 
-    See :mod:`envs.task`: ``-10 d - 0.2 log(1 + d / 1 mm) + 1 [d < 5 mm] - 0.01 mean(a^2)``.
+    See :mod:`dhlearn.reach.task`: ``-10 d - 0.2 log(1 + d / 1 mm) + 1 [d < 5 mm] - 0.01 mean(a^2)``.
 
     ## Episode end
 
@@ -84,7 +79,7 @@ class ReachEnv(gym.Env):
     Args:
         robot: robot name, YAML path, :class:`~dhlearn.config.RobotConfig` or :class:`~dhlearn.robot.Robot`.
         render_mode: None or ``"rgb_array"``.
-        task_options: keyword arguments of :class:`envs.task.ReachTask` (success_threshold, start,
+        task_options: keyword arguments of :class:`dhlearn.reach.task.ReachTask` (success_threshold, start,
             action_scale, terminate_on_success, reward, dtype, ik_feature; ``ik_feature=False``
             gives the 37-value observation).
 
@@ -168,7 +163,7 @@ class ReachEnv(gym.Env):
     def render(self) -> np.ndarray | None:  # type: ignore[override]
         if self.render_mode != "rgb_array":
             return None
-        from envs.render import render_arm
+        from dhlearn.reach.render import render_arm
 
         return render_arm(self.task.robot, self._q[0], self._goal[0])  # type: ignore[index]
 

@@ -11,7 +11,7 @@ from gymnasium import spaces
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
 from envs.reach import ReachEnv, observation_bounds
-from envs.task import sum_terms
+from dhlearn.reach.task import sum_terms
 
 __all__ = ["ReachGoalEnv"]
 

@@ -33,7 +33,7 @@ def make_trained_run(run: Path, algo: str = "ppo", steps: int = 256) -> Path:
     """A few hundred SB3 training steps on the batched env; writes config.yaml and model.zip."""
     from stable_baselines3 import PPO, SAC
 
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.vec_env import ReachVecEnv
 
     _config(run, algo, [64, 64])
     venv = ReachVecEnv(4, seed=0)
@@ -56,7 +56,7 @@ def make_resolved_rate_run(run: Path, gain: float = 1.0) -> Path:
     """
     from stable_baselines3 import PPO
 
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.vec_env import ReachVecEnv
 
     venv = ReachVecEnv(1, seed=0)
     n = venv.task.n

@@ -95,7 +95,7 @@ def shipped(tmp_path_factory):
 
 def _goal(seed: int) -> np.ndarray:
     """A reachable goal: the tool point of a random in-limit configuration (as the env draws)."""
-    from envs.task import ReachTask
+    from dhlearn.reach.task import ReachTask
 
     u = torch.from_numpy(np.random.default_rng(seed).random((1, 6)))
     return ReachTask().goals_from_uniform(u)[0].double().numpy()

@@ -6,20 +6,22 @@ Budget: about 15 s on 2 shared cores (the HER smoke run is the longest part).
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
+import dhlearn
 import envs
 from dhlearn import load_robot
 from dhlearn.actuator import track_targets
-from envs.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim, reach_of
+from dhlearn.reach.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim, reach_of
+from dhlearn.reach.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
+from dhlearn.reach.vec_env import ReachVecEnv
 from envs.reach import ReachEnv
 from envs.reach_goal import ReachGoalEnv
-from envs.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
-from envs.vec_env import ReachVecEnv
 
 F32_TOL = 1e-5  # float32 state: agreement between two evaluations of the same kernels
 REWARD_TOL = 1e-4  # float32 reward sums
@@ -39,6 +41,26 @@ def test_registered_ids_make_envs_with_time_limit():
     goal_env = gym.make(envs.REACH_GOAL_ID, start="random")
     assert isinstance(goal_env.unwrapped, ReachGoalEnv)
     assert goal_env.unwrapped.task.start == "random"
+
+
+def test_reach_versions_keep_their_observation():
+    """v0 is the first 37-value observation; v1 adds the 7 IK values on the paper's arm (not on UR5)."""
+    assert gym.make(envs.REACH_V0_ID).observation_space.shape == (37,)
+    assert gym.make(envs.REACH_ID).observation_space.shape == (44,)
+    assert gym.make(envs.REACH_ID, robot="ur5").observation_space.shape == (37,)
+
+
+def test_dhlearn_never_imports_envs():
+    """The dependency runs one way: envs (the Gymnasium adapter) imports dhlearn, never the reverse."""
+    import ast
+
+    offenders = []
+    for path in sorted((Path(dhlearn.__file__).parent).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            offenders += [f"{path.name}:{node.lineno} {n}" for n in names if n == "envs" or n.startswith("envs.")]
+    assert offenders == []
 
 
 @pytest.mark.parametrize("cls", [ReachEnv, ReachGoalEnv])
@@ -69,7 +91,7 @@ def test_docstring_observation_table_matches_the_layout():
     slices as observation_layout() (the data the Box bounds and the export use): no drift."""
     import re
 
-    import envs.observation as obs_mod
+    import dhlearn.reach.observation as obs_mod
 
     n = 6
     layout = obs_mod.observation_layout(n, ik_feature=True)

@@ -1,7 +1,7 @@
 """Policy export (ONNX + metadata) and the torch-free runtime.
 
 References are independent of the exporter's own module: the env's observation
-(:meth:`envs.task.ReachTask.observe`), SB3's ``model.predict(..., deterministic=True)`` and the
+(:meth:`dhlearn.reach.task.ReachTask.observe`), SB3's ``model.predict(..., deterministic=True)`` and the
 env's action map, and dhlearn's float64 FK. Budget: about 20 s (two tiny training runs).
 """
 
@@ -46,7 +46,7 @@ def _load_model(run, algo):
 
 def _reference(run, algo, q, qt, goal):
     """Env observation -> SB3 predict -> env action map: the torch path the env runs."""
-    from envs.task import ReachTask
+    from dhlearn.reach.task import ReachTask
 
     task = ReachTask()
     model = _load_model(run, algo)
@@ -60,7 +60,7 @@ def _reference(run, algo, q, qt, goal):
 def test_onnx_runtime_equals_torch_policy(exported):
     run, onnx_path, meta_path = exported
     algo = json.loads(meta_path.read_text())["run"]["algo"]
-    from envs.task import ReachTask
+    from dhlearn.reach.task import ReachTask
 
     q, qt, goal = random_states(ReachTask(), N_STATES, seed=123)
     _, action, q_next = _reference(run, algo, q, qt, goal)
@@ -121,8 +121,8 @@ def test_metadata_contents(exported):
 def test_vecnormalize_statistics_inside_graph(tmp_path):
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from envs.task import ReachTask
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.task import ReachTask
+    from dhlearn.reach.vec_env import ReachVecEnv
 
     run = make_trained_run(tmp_path / "tiny_vn", "ppo", steps=64)
     vn = VecNormalize(ReachVecEnv(4, seed=1), norm_reward=False, clip_obs=5.0)

@@ -122,7 +122,7 @@ def test_behaviour_cloning_copies_the_ik_teacher(tmp_path):
     from stable_baselines3 import PPO
 
     from dhlearn.pretrain import PretrainConfig, ik_teacher, pretrain_policy
-    from envs.vec_env import ReachVecEnv
+    from dhlearn.reach.vec_env import ReachVecEnv
 
     torch.manual_seed(0)
     venv = ReachVecEnv(64, seed=3)

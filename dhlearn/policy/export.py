@@ -8,8 +8,8 @@ The exported graph is the host's entire control law for one period::
         --SB3's post-processing: clip to the action space, or tanh-unscale for squashed policies--> action
         --ActionToTargets: clip to [-1, 1], NaN -> 0, * step, + q_target, clip to the joint limits--> q_target_next
 
-The observation and action modules are the env's own (:mod:`envs.observation`, the instances
-:class:`envs.task.ReachTask` uses), traced, so no observation code exists twice. SB3's export
+The observation and action modules are the env's own (:mod:`dhlearn.reach.observation`, the instances
+:class:`dhlearn.reach.task.ReachTask` uses), traced, so no observation code exists twice. SB3's export
 guide leaves clipping and unscaling outside the graph; here they are inside, so ONNX Runtime's
 ``q_target_next`` is exactly what the env would apply. The graph also returns the tool point of
 the *input* ``q`` (FK), which the torch-free deploy loop uses for its stop test and the final
@@ -59,7 +59,7 @@ def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = N
 
     Args:
         policy: an SB3 ``ActorCriticPolicy`` (PPO/A2C) or ``SACPolicy``.
-        task: the :class:`envs.task.ReachTask` the policy was trained on.
+        task: the :class:`dhlearn.reach.task.ReachTask` the policy was trained on.
         obs_norm: ``{"mean": (obs_dim,), "var": (obs_dim,), "epsilon": float, "clip": float}``
             from VecNormalize, or None.
     """
@@ -168,7 +168,7 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
     Raises ``FileNotFoundError`` with a clear message when the run or its model is missing.
     """
     from dhlearn.train import load_train_config
-    from envs.task import ReachTask
+    from dhlearn.reach.task import ReachTask
 
     run = Path(run_dir)
     if not run.is_dir():

@@ -1,14 +1,14 @@
 """The reach task as batched torch kernels: sampling, one control step, reward.
 
 Shared by the single Gymnasium env (:mod:`envs.reach`, batch 1) and the batched
-:class:`envs.vec_env.ReachVecEnv` (batch N), so the two cannot drift: both call
+:class:`dhlearn.reach.vec_env.ReachVecEnv` (batch N), so the two cannot drift: both call
 :meth:`ReachTask.reset_from_uniform` with uniform draws from their ``np_random`` streams and
 :meth:`ReachTask.step` with the actions.
 
 One control step (period ``config.control.dt``):
 
 1. ``q_target <- clip(q_target + clip(a, -1, 1) * step, lower, upper)``
-   (:class:`envs.observation.ActionToTargets`; ``step = action_scale * v_max * dt``);
+   (:class:`dhlearn.reach.observation.ActionToTargets`; ``step = action_scale * v_max * dt``);
 2. joints follow with :func:`dhlearn.actuator.track_targets` (the simulated microcontroller's
    actuator model: velocity-limited tracking);
 3. distance ``d = |goal - p(q)|`` (m), reward terms, success ``d < success_threshold``.
@@ -35,7 +35,7 @@ from torch import Tensor
 from dhlearn.actuator import track_targets
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.robot import Robot
-from envs.observation import ActionToTargets, ReachObservation, obs_dim
+from dhlearn.reach.observation import ActionToTargets, ReachObservation, obs_dim
 
 __all__ = ["sum_terms", "RewardWeights", "ReachTask", "StepResult", "REWARD_TERMS", "MAX_EPISODE_STEPS", "SUCCESS_THRESHOLD"]
 
@@ -97,7 +97,7 @@ class ReachTask:
         dtype: torch dtype of the state and the observation kernels (float32 is 2x faster than
             float64 and far finer than the 5 mm success radius).
         ik_feature: add the closed-form IK slices to the observation
-            (:mod:`envs.observation`); None (default): wherever the arm has them (the paper's arm).
+            (:mod:`dhlearn.reach.observation`); None (default): wherever the arm has them (the paper's arm).
     """
 
     def __init__(

@@ -19,7 +19,7 @@ def render_arm(robot: Robot, q: torch.Tensor, goal: torch.Tensor | None = None, 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from envs.observation import reach_of
+    from dhlearn.reach.observation import reach_of
 
     with torch.no_grad():
         T, frames = robot.fk(q.reshape(1, -1), all_frames=True)  # type: ignore[misc]

@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -63,7 +64,7 @@ from dhlearn.actuator import clamp_targets
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
-           "resolve_ik_feature", "reach_of", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
+           "resolve_ik_feature", "reach_of", "observation_bounds", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
 
 ERROR_SCALE = 0.01  # m: errors are amplified by 1/ERROR_SCALE (100x) before clipping
 DIRECTION_EPS = 1e-4  # m: smooths the unit direction and the log distance at zero error
@@ -100,6 +101,13 @@ def observation_layout(n: int, ik_feature: bool = False) -> list[dict[str, Any]]
         out.append({"name": name, "start": start, "size": k, "bound": bound, "meaning": meaning})
         start += k
     return out
+
+
+
+def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Box bounds of an :func:`observation_layout`: (obs_dim,) low and high, float32."""
+    high = np.concatenate([np.full(part["size"], np.inf if part["bound"] is None else part["bound"]) for part in layout]).astype(np.float32)
+    return -high, high
 
 
 def obs_dim(n_joints: int, ik_feature: bool = False) -> int:
