@@ -569,6 +569,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="latency runs, alternating peers (default 3)")
     ap.add_argument("--rates", type=float, nargs="+", default=[250, 500, 1000, 2000, 4000])
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per rate run (default 5)")
+    ap.add_argument("--fuzz-nice", type=int, default=5, help="nice value for the fuzz sections (default 5)")
     ap.add_argument("--v1", default=os.path.join(ROOT, "benchmarks", "results", "protocol_v1.md"), help="the v1 results file")
     ap.add_argument("--results", help="write the Markdown report here")
     args = ap.parse_args()
@@ -592,6 +593,10 @@ def main() -> int:
 
     out("## 1. Structure-aware fuzz: mutations of valid session traffic into the firmware")
     out()
+    # the CPU-bound fuzz runs niced (a shared machine); the latency sections below run at the
+    # default priority (restoring it needs root; without it they stay niced, and the notes say so)
+    prio0 = os.getpriority(os.PRIO_PROCESS, 0)
+    os.setpriority(os.PRIO_PROCESS, 0, max(prio0, args.fuzz_nice))
     fz = {}
     for label, n, signed, seed in (("unsigned", args.fuzz_frames, False, 101), ("signed", args.fuzz_signed, True, 202)):
         if n > 0:
@@ -615,6 +620,11 @@ def main() -> int:
     out()
 
     f = noise_fuzz(args.fuzz)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, prio0)
+        restored = True
+    except PermissionError:
+        restored = False
     out("## 2. Line-noise fuzz: corrupted frames of session traffic (as in v1)")
     out()
     out(f"{f['n']:,} corrupted frames ({', '.join(f'{k} {v:,}' for k, v in f['per_kind'].items())}), {f['seconds']:.1f} s.")
@@ -766,6 +776,8 @@ def main() -> int:
     out("- Both processes (client and `mcu-sim`) are plain CPython, default scheduling, not under `nice`: on this "
         "shared 2-core machine other jobs preempt them now and then, which is what the multi-ms p99.9 and max are; "
         "the bare pty echo shows the same tail. Medians over runs are reported, and each run's p99 is listed.")
+    out(f"- Sections 1-2 ran at nice {args.fuzz_nice}; sections 3-6 at the default priority"
+        + ("." if restored else " could not be restored (not root): they ran niced too."))
     out("- The fuzz runs in one process against the pure state machine; the conformance suite "
         "(tests/conformance) runs the same attacks over a real pty and TCP link against `dhlearn mcu-sim`.")
     if args.results:

@@ -866,3 +866,84 @@ def test_end_to_end_over_tcp():
             assert st.state == McuState.ENABLED and st.last_target_counter == counter
     finally:
         _stop_sim(p, signal.SIGINT)
+
+
+@pytest.mark.parametrize("argv, what", [
+    (["move", "0", "0", "0", "0", "0", "0", "--tol", "-1", "--max-time", "nan"], "--tol"),
+    (["move", "0", "0", "0", "0", "0", "0", "--max-time", "nan"], "--max-time"),
+    (["move", "0", "0", "0", "0", "0", "0", "--rate", "-1"], "--rate"),
+    (["move", "0", "0", "0", "0", "0", "0", "--rate", "0"], "--rate"),
+    (["move", "0", "0", "0", "0", "0", "0", "--rate", "inf"], "--rate"),
+    (["move", "nan", "0", "0", "0", "0", "0"], "target 0 (j1) is not finite"),
+    (["move", "1e30", "0", "0", "0", "0", "0"], "target 0 (j1)"),
+    (["move", "0", "0", "0", "0", "0"], "has 6 joints, got 5"),
+    (["move", "0", "0", "0", "0", "0", "0", "--timeout", "0"], "--timeout"),
+    (["enable", "--hold", "-2"], "--hold"),
+    (["enable", "--hold", "nan"], "--hold"),
+    (["gripper", "0.5"], "gripper opening"),
+    (["gripper", "nan", "--mm"], "gripper opening"),
+    (["status", "--baud", "0"], "--baud"),
+])
+def test_cli_checks_every_number_before_the_port_opens(argv, what, capsys):
+    """Issue 11, item 5: no bad number reaches the MCU; the port is not even opened (it does not exist)."""
+    from dhlearn.cli import main
+
+    assert main(["mcu", *argv, "--port", "/nonexistent/tty"]) == 2
+    err = capsys.readouterr().err
+    assert what in err and "nothing was sent" in err and "cannot open" not in err
+
+
+def test_cli_rate_slower_than_the_watchdog_is_refused_before_enable(pty_sim, capsys):
+    from dhlearn.cli import main
+
+    assert main(["mcu", "move", *map(str, HOME), "--rate", "2", "--port", pty_sim]) == 2
+    assert "slower than the MCU's watchdog" in capsys.readouterr().err
+    with McuClient(pty_sim, timeout=1.0) as c:
+        assert c.get_state().state == McuState.DISABLED
+
+
+def test_status_does_not_end_another_hosts_session(pty_sim, capsys):
+    from dhlearn.cli import main
+
+    with McuClient(pty_sim, timeout=1.0) as c:
+        c.handshake(CFG)
+        c.enable()
+        assert main(["mcu", "status", "--port", pty_sim]) == 0
+        assert "session   open (another host)" in capsys.readouterr().out
+        assert c.exchange(HOME).state == McuState.ENABLED  # still ours
+
+
+def test_sim_binds_loopback_unless_given_a_key(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--tcp", "0", "--host", "0.0.0.0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a loopback address" in r.stderr and "--key" in r.stderr
+    bad = tmp_path / "short.key"
+    bad.write_text("abcd")
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--tcp", "0", "--key", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and str(bad) in r.stderr and "2 bytes" in r.stderr
+
+
+def test_signed_session_end_to_end_over_tcp(tmp_path):
+    """A non-loopback bind with a key: the client signs; without the key nothing but ESTOP is accepted."""
+    from dhlearn.protocol.signing import load_key
+
+    key_file = tmp_path / "mcu.key"
+    key_file.write_text(bytes(range(40, 72)).hex() + "\n")
+    p, url = _start_sim("--tcp", "0", "--host", "0.0.0.0", "--key", str(key_file))
+    try:
+        url = url.replace("0.0.0.0", "127.0.0.1")
+        with McuClient(url, timeout=1.0) as c:  # no key: everything but ESTOP is refused
+            with pytest.raises(McuNackError) as e:
+                c.handshake(CFG)
+            assert e.value.code == ErrorCode.UNSIGNED and "UNSIGNED" in str(e.value)
+            assert c.estop().state == McuState.ESTOP
+        with McuClient(url, timeout=1.0, key=load_key(key_file)) as c:
+            info = c.handshake(CFG)
+            assert info.flags & 1
+            c.clear()
+            c.enable()
+            st = c.exchange(HOME + 0.01)
+            assert st.state == McuState.ENABLED and st.status & StatusFlags.SIGNING
+    finally:
+        _stop_sim(p, signal.SIGINT)

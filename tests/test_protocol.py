@@ -553,3 +553,23 @@ def test_vectors_decode_with_the_package_framing(vec):
     msg = decode_message(f)
     assert encode_message(msg, vec["seq"], **({"signer": Signer(bytes.fromhex(VECTORS["test_key_hex"])),
                                                "timestamp": vec["timestamp"]} if vec["signed"] else {})).hex() == vec["wire_hex"]
+
+
+def test_key_files_are_checked_and_errors_name_the_file(tmp_path):
+    from dhlearn.protocol.signing import KeyError_, TimestampClock, load_key
+
+    good = tmp_path / "k"
+    good.write_text(" ".join(bytes(range(32)).hex()[i : i + 8] for i in range(0, 64, 8)) + "\n")
+    assert load_key(good) == bytes(range(32))
+    for name, content, why in [("short", "abcd", "2 bytes"), ("text", "not a key", "hex digits only"),
+                               ("long", "00" * 65, "65 bytes")]:
+        p = tmp_path / name
+        p.write_text(content)
+        with pytest.raises(KeyError_) as e:
+            load_key(p)
+        assert str(p) in str(e.value) and why in str(e.value)
+    with pytest.raises(KeyError_, match="cannot read"):
+        load_key(tmp_path / "missing")
+    clock = TimestampClock(clock=lambda: 1_700_000_000.0)  # a clock that stands still
+    ts = [clock.next() for _ in range(5)]
+    assert ts == sorted(set(ts)) and ts[0] == (1_700_000_000 - 1_420_070_400) * 100_000

@@ -276,6 +276,8 @@ class McuClient:
         if not self._session:
             raise NotHandshakenError("no session: call handshake(config) first (the previous session ended)"
                                      if self._n is not None else "call handshake(config) first: no motion before a checked handshake")
+        if self._counter >= 0xFFFFFFFF:  # spec 5.2: the counter never wraps; a new HELLO is needed
+            raise NotHandshakenError("the session's counter is used up (2**32 - 1 commands): handshake again")
         self._counter += 1
         return {"session_id": self._session, "counter": self._counter}
 
@@ -307,9 +309,15 @@ class McuClient:
         self._foreign_version = None
         self._infos.clear()
         self._session, self._counter, self._enabled_here = 0, 0, False  # HELLO ends any session
-        self._send(Hello(limits_hash=limits_hash & 0xFFFFFFFF, n_joints=n_joints))
+        seq = self._send(Hello(limits_hash=limits_hash & 0xFFFFFFFF, n_joints=n_joints))
 
         def got() -> Info | None:
+            for r in self._replies:
+                if isinstance(r, Nack) and r.seq == seq and r.msg_type == int(Hello.TYPE):
+                    self._replies.remove(r)
+                    if r.code == ErrorCode.VERSION_MISMATCH:
+                        raise ProtocolVersionError(f"MCU speaks protocol version {r.detail}, this host speaks {PROTOCOL_VERSION}")
+                    raise McuNackError(r, "HELLO")  # e.g. UNSIGNED: the MCU requires a signing key
             if self._foreign_version is not None:
                 raise ProtocolVersionError(
                     f"MCU speaks protocol version {self._foreign_version}, this host speaks {PROTOCOL_VERSION}"

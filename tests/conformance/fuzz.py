@@ -148,8 +148,9 @@ class _Host:
 
     def next_frame(self, state: int | None) -> bytes:
         o = self.oracle
-        if not o.session:
+        if not o.session or max(self.counter, o.counter) >= 0xFFFFFFFF:  # none, or its counter is used up
             self.enabled = False
+            self.counter = 0
             return self.body(spec.HELLO, spec.p_hello(o.limits_hash, o.n))
         self.counter = max(self.counter, o.counter) + 1
         tag = spec.p_session(o.session, self.counter)
