@@ -358,11 +358,11 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                            else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
                 finish(True)
                 break
-            seq = client.set_joint_targets(out.q_target_next)
+            counter = client.set_joint_targets(out.q_target_next)
             t_out = time.perf_counter()
             lat.append(t_out - t_in)
             cyc.append(t_out - t_req)
-            reply = client.wait_state(seq, timeout=link_timeout_s)
+            reply = client.wait_state(counter, timeout=link_timeout_s)
             t_accept_us = reply.t_us
             q_target = out.q_target_next
             sent.append(q_target)

@@ -176,7 +176,7 @@ messages:
     reply: JOINT_STATE (+ ACK if requested) / NACK
     doc: "All joint position targets in one frame."
     fields:
-      - {name: flags,     type: u8, flags: TargetFlags, doc: "TargetFlags; other bits zero"}
+      - {name: flags,     type: u8, flags: TargetFlags, doc: "bit 0 ACK_REQUESTED"}
       - {name: n,         type: u8, count_of: positions, doc: "number of targets; must equal the MCU's joint count"}
       - {name: positions, type: "f32[n]", unit: rad, scale: 1, doc: "target position of each joint"}
   - name: SET_GRIPPER
