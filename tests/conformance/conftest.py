@@ -53,9 +53,57 @@ def mcu_impl(request, tmp_path):  # type: ignore[no-untyped-def]
             impl.stop()
 
 
+@pytest.fixture(scope="module", params=_selected())
+def _shared_mcu(request, tmp_path_factory):  # type: ignore[no-untyped-def]
+    impl = IMPLEMENTATIONS[request.param](tmp_path_factory.mktemp(request.param), None)
+    try:
+        impl.start()
+        yield impl
+    finally:
+        impl.stop()
+
+
+def _reset(impl: harness.McuImpl) -> None:
+    """Back to boot-like state: no session, no latched fault, DISABLED (the position stays)."""
+    h = harness.SpecHost(impl.connect())
+    try:
+        h.hello()
+        r = h.command(harness.spec.CLEAR)
+        assert r is not None and r.msg_type == harness.spec.ACK, r
+        r = h.command(harness.spec.END_SESSION)
+        assert r is not None and r.msg_type == harness.spec.ACK, r
+    finally:
+        h.link.close()
+
+
 @pytest.fixture
-def mcu(mcu_impl):  # type: ignore[no-untyped-def]
-    """A started MCU (unsigned)."""
-    return mcu_impl()
+def mcu(_shared_mcu):  # type: ignore[no-untyped-def]
+    """A started MCU (unsigned), shared by a module's tests and reset before each (no session,
+    no fault, DISABLED); every link a test opens with ``mcu.connect()`` is closed after it, so
+    that a TCP implementation takes the next test's connection."""
+    impl = _shared_mcu
+    try:
+        _reset(impl)
+    except Exception:  # noqa: BLE001 - a wedged implementation: boot it again
+        impl.restart()
+        _reset(impl)
+    links: list[harness.Link] = []
+    connect = impl.connect
+
+    def tracked() -> harness.Link:
+        link = connect()
+        links.append(link)
+        return link
+
+    impl.connect = tracked  # type: ignore[method-assign]
+    try:
+        yield impl
+    finally:
+        impl.connect = connect  # type: ignore[method-assign]
+        for link in links:
+            try:
+                link.close()
+            except OSError:
+                pass
 
 

@@ -97,7 +97,9 @@ class PtyLink(Link):
             raise EOFError(str(e)) from None
 
     def close(self) -> None:
-        os.close(self.fd)
+        if self.fd >= 0:  # idempotent: a second close must not hit a reused fd number
+            os.close(self.fd)
+            self.fd = -1
 
     def fileno(self) -> int:
         return self.fd

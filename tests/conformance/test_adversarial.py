@@ -28,6 +28,7 @@ LOWER, UPPER, VMAX = paper6r_limits()
 HOME = [0.0, -0.5, -0.3, 0.0, -0.9, 0.0]  # configs/robots/paper6r.yaml
 F32 = 1e-6  # rad: float32 on the wire
 SETTLE = 0.4  # s: longer than any reply path, and than the 250 ms watchdog
+SCHED_SLACK = 0.1  # s: how late a loaded host may hear of the trip (100 Hz stream + scheduling)
 VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
 
 
@@ -174,8 +175,14 @@ def test_watchdog_ends_the_session_within_its_period(mcu):
     fault = h.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["state"] == spec.FAULT, 2.0)
     assert fault is not None, "the watchdog did not trip"
     dt = (fault.fields["t_us"] - t_cmd) * 1e-6
-    stream_period = 0.011  # the first streamed state after the trip (100 Hz)
-    assert mcu.watchdog_s - mcu.servo_period_s <= dt <= mcu.watchdog_s + stream_period + mcu.servo_period_s, dt
+    assert dt >= mcu.watchdog_s - mcu.servo_period_s, dt  # never early
+    assert dt <= mcu.watchdog_s + SCHED_SLACK, dt  # first streamed FAULT state; the loop may run late
+    # where it holds tells when it tripped, however late we hear of it: the joints (still moving
+    # at v_max toward a target 1 rad away) stopped after watchdog_s +- one servo period
+    q_cmd = r.fields["positions"]  # type: ignore[union-attr]
+    for i, (q0, q1, v) in enumerate(zip(q_cmd, fault.fields["positions"], VMAX)):
+        moved = abs(q1 - q0)
+        assert v * (mcu.watchdog_s - mcu.servo_period_s) - F32 <= moved <= v * (mcu.watchdog_s + mcu.servo_period_s) + F32, (i, moved)
     assert fault.fields["faults"] & spec.FAULT_WATCHDOG and not fault.fields["status"] & spec.ST_SESSION
     assert nack_code(h.command(spec.ENABLE)) == spec.NO_SESSION  # enabling again needs a new HELLO
     h.hello()
