@@ -289,7 +289,15 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         raise DeployError(f"{_fault_text(st, info.watchdog_ms)}; check the arm, then clear it "
                           f"(dhlearn mcu clear --port {port_name}) and deploy again")
     try:
-        client.enable(timeout=link_timeout_s)
+        try:
+            client.enable(timeout=link_timeout_s)
+        except McuNackError as e:
+            if e.code not in (ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION):
+                raise
+            # the session ended before ENABLE (this host stalled past the MCU's watchdog, or
+            # another host's HELLO): open a new one, once, and check it as the first
+            info = _handshake(rt, client, dt, link_timeout_s)
+            client.enable(timeout=link_timeout_s)
     except McuError as e:
         raise DeployError(f"the MCU refused ENABLE: {e}") from e
 

@@ -291,3 +291,45 @@ def test_demo_steps_fail_clearly_without_their_inputs(tmp_path):
     assert "FAIL  deploy" in text and "no reach goal" in text
     assert "FAIL  reach-png" in text and "no deployed reach" in text
     assert not (tmp_path / "demo" / "reach_path.png").exists()
+
+
+def test_session_lost_before_enable_is_reopened_once(resolved_rate):
+    """The host stalls between HELLO and ENABLE past the MCU's watchdog: the session is gone;
+    deploy opens a new one (checked like the first) and goes on, nothing moved meanwhile."""
+    from dhlearn.config import load_robot_config
+    from dhlearn.mcu.firmware import Firmware, FirmwareSettings
+    from dhlearn.protocol.framing import FrameDecoder
+    from dhlearn.protocol.messages import MsgType
+
+    _, onnx_path = resolved_rate
+    fw = Firmware(load_robot_config("paper6r"), FirmwareSettings(state_rate_hz=0), now=0.0)
+
+    class StallingSerial:
+        """In-process port; the first ENABLE arrives 1 s late (the session watchdog is 250 ms)."""
+
+        def __init__(self) -> None:
+            self.t0, self.offset, self.rx, self.stalled = time.monotonic(), 0.0, bytearray(), False
+
+        def now(self) -> float:
+            return time.monotonic() - self.t0 + self.offset
+
+        def write(self, data: bytes) -> int:
+            if not self.stalled and any(f.msg_type == MsgType.ENABLE for f in FrameDecoder().feed(bytes(data))):
+                self.stalled, self.offset = True, self.offset + 1.0
+            self.rx += fw.step(bytes(data), self.now())
+            return len(data)
+
+        def read(self, n: int) -> bytes:
+            self.rx += fw.step(b"", self.now())
+            out = bytes(self.rx[:n])
+            del self.rx[:n]
+            return out
+
+        def close(self) -> None:
+            pass
+
+    port = StallingSerial()
+    with McuClient("inproc", serial_port=port, timeout=0.5) as c:
+        res = deploy(onnx_path, c, _goal(5), timeout_s=1.0, settle=False)
+    assert port.stalled and fw.counters.sessions_opened == 2
+    assert res.outcome in ("success", "timeout") and res.steps > 0
