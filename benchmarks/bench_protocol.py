@@ -392,8 +392,11 @@ while True:
 """
 
 
+REALTIME: list[str] = []  # ["chrt", "-f", "20"] with --realtime: the simulator and the echo under SCHED_FIFO
+
+
 def start(cmd: list[str]) -> tuple[subprocess.Popen, str]:
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    p = subprocess.Popen(REALTIME + cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     r, _, _ = select.select([p.stdout], [], [], 30)
     if not r:
         p.kill()
@@ -569,11 +572,15 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="latency runs, alternating peers (default 3)")
     ap.add_argument("--rates", type=float, nargs="+", default=[250, 500, 1000, 2000, 4000])
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per rate run (default 5)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="sections 3-6 (timing) under SCHED_FIFO priority 20, this process and the simulator (needs root)")
     ap.add_argument("--fuzz-nice", type=int, default=5, help="nice value for the fuzz sections (default 5)")
     ap.add_argument("--v1", default=os.path.join(ROOT, "benchmarks", "results", "protocol_v1.md"), help="the v1 results file")
     ap.add_argument("--results", help="write the Markdown report here")
     args = ap.parse_args()
     v1 = v1_figures(args.v1)
+    if args.realtime and os.geteuid() != 0:
+        ap.error("--realtime needs root (SCHED_FIFO)")
 
     lines: list[str] = []
 
@@ -625,6 +632,9 @@ def main() -> int:
         restored = True
     except PermissionError:
         restored = False
+    if args.realtime:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        REALTIME[:] = ["chrt", "-f", "20"]
     out("## 2. Line-noise fuzz: corrupted frames of session traffic (as in v1)")
     out()
     out(f"{f['n']:,} corrupted frames ({', '.join(f'{k} {v:,}' for k, v in f['per_kind'].items())}), {f['seconds']:.1f} s.")
@@ -776,8 +786,12 @@ def main() -> int:
     out("- Both processes (client and `mcu-sim`) are plain CPython, default scheduling, not under `nice`: on this "
         "shared 2-core machine other jobs preempt them now and then, which is what the multi-ms p99.9 and max are; "
         "the bare pty echo shows the same tail. Medians over runs are reported, and each run's p99 is listed.")
-    out(f"- Sections 1-2 ran at nice {args.fuzz_nice}; sections 3-6 at the default priority"
-        + ("." if restored else " could not be restored (not root): they ran niced too."))
+    if args.realtime:
+        out(f"- Sections 1-2 ran at nice {args.fuzz_nice}; sections 3-6 under SCHED_FIFO priority 20 (the client, "
+            "the simulator and the echo peer alike): the other jobs on this shared machine cannot preempt them.")
+    else:
+        out(f"- Sections 1-2 ran at nice {args.fuzz_nice}; sections 3-6 at the default priority"
+            + ("." if restored else " could not be restored (not root): they ran niced too."))
     out("- The fuzz runs in one process against the pure state machine; the conformance suite "
         "(tests/conformance) runs the same attacks over a real pty and TCP link against `dhlearn mcu-sim`.")
     if args.results:

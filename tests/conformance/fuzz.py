@@ -38,6 +38,7 @@ HOST_TYPES = (spec.HELLO, spec.HEARTBEAT, spec.ENABLE, spec.DISABLE, spec.ESTOP,
 PAYLOAD_LEN = {spec.HELLO: 5, spec.HEARTBEAT: 8, spec.ENABLE: 8, spec.DISABLE: 8, spec.CLEAR: 8, spec.GET_STATE: 0,
                spec.END_SESSION: 8, spec.SET_GRIPPER: 13}
 KINDS = ("replay", "field", "splice", "random_payload", "noise")
+HELLO_SHARE = 0.02  # of the mutations that start from a HELLO
 
 
 @dataclass
@@ -173,7 +174,9 @@ class _Host:
 
 def _mutate(rng: random.Random, history: list[bytes], old_sessions: list[int], key: bytes | None,
             ts_hint: int) -> tuple[str, bytes, bool]:
-    """-> (kind, body or raw wire block, crc_fixed). ``history`` holds bodies of valid frames."""
+    """-> (kind, body or raw wire block, crc_fixed). ``history`` holds bodies of valid frames
+    (HELLOs a small share of them: each well-formed HELLO ends the session, and a fuzz that ends
+    it every few frames would rarely see an enabled arm)."""
     src = rng.choice(history)
     r = rng.random()
     if r < 0.25:
@@ -262,7 +265,8 @@ def fuzz(step: Callable[[bytes, float], bytes], probe: Callable[[], object], *, 
     oracle = Oracle(limits_hash, len(lower), key)
     host = _Host(rng, oracle, lower, upper, key)
     stats = FuzzStats()
-    history: list[bytes] = []
+    history: list[bytes] = []  # the host's valid frames but HELLO
+    hellos: list[bytes] = []  # its first HELLOs
     old_sessions: list[int] = []
     stream = spec.Stream()
     t = 0.0
@@ -302,13 +306,15 @@ def fuzz(step: Callable[[bytes, float], bytes], probe: Callable[[], object], *, 
             if probe() != before:
                 stats.legit_applied += 1
             note_replies(replies)
-            history.append(body)
+            if body[1] != spec.HELLO or len(hellos) < 4:
+                (history if body[1] != spec.HELLO else hellos).append(body)
             if len(history) > 400:
                 del history[: len(history) - 400]
             k += 1
             continue
         k += 1
-        kind, block, crc_fixed = _mutate(rng, history, old_sessions, key, host.ts)
+        pool = hellos if (rng.random() < HELLO_SHARE or not history) and hellos else history
+        kind, block, crc_fixed = _mutate(rng, pool, old_sessions, key, host.ts)
         verdict, _ = oracle.classify(block) if crc_fixed else ("invalid", 0)
         if not crc_fixed and len(block) >= 6 and zlib.crc32(block[:-4]) & 0xFFFFFFFF == struct.unpack_from("<I", block, len(block) - 4)[0]:
             verdict, _ = oracle.classify(block)  # noise that happens to keep a good CRC: judge it anyway
