@@ -137,6 +137,9 @@ def v1_loop_figures(path: str | None) -> dict | None:
     if not path or not Path(path).exists():
         return None
     text = Path(path).read_text()
+    cut = text.find(", protocol v2")  # v2 sections appended later are not v1 figures
+    if cut >= 0:
+        text = text[: text.rfind("## Deploy loop", 0, cut)]
     rows = re.findall(r"\| step: JOINT_STATE in -> observation -> ONNX -> SET_JOINT_TARGETS out \| ([\d.]+) ms \| ([\d.]+) ms", text)
     cyc = re.findall(r"\| host cycle: GET_STATE out -> state in -> step -> frame out \| ([\d.]+) ms \| ([\d.]+) ms", text)
     heads = re.findall(r"## Deploy loop, ([^\n]+)", text)

@@ -924,7 +924,7 @@ def test_sim_binds_loopback_unless_given_a_key(tmp_path):
     assert r.returncode == 2 and str(bad) in r.stderr and "2 bytes" in r.stderr
 
 
-def test_signed_session_end_to_end_over_tcp(tmp_path):
+def test_signed_session_end_to_end_over_tcp(tmp_path, capsys):
     """A non-loopback bind with a key: the client signs; without the key nothing but ESTOP is accepted."""
     from dhlearn.protocol.signing import load_key
 
@@ -938,6 +938,10 @@ def test_signed_session_end_to_end_over_tcp(tmp_path):
                 c.handshake(CFG)
             assert e.value.code == ErrorCode.UNSIGNED and "UNSIGNED" in str(e.value)
             assert c.estop().state == McuState.ESTOP
+        from dhlearn.cli import main
+
+        assert main(["mcu", "status", "--hello", "--port", url]) == 1  # no --key: refused, and told why
+        assert "UNSIGNED" in (err := capsys.readouterr().err) and "give --key FILE" in err
         with McuClient(url, timeout=1.0, key=load_key(key_file)) as c:
             info = c.handshake(CFG)
             assert info.flags & 1

@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dhlearn.config import ConfigError, load_robot_config
     from dhlearn.protocol.client import HandshakeError, McuClient, McuError
-    from dhlearn.protocol.messages import StatusFlags
+    from dhlearn.protocol.messages import ErrorCode, StatusFlags
     from dhlearn.protocol.signing import KeyError_, load_key
 
     try:
@@ -223,6 +223,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"dhlearn mcu: {e}", file=sys.stderr)
         return 2
     except McuError as e:
-        print(f"dhlearn mcu: {e}", file=sys.stderr)
+        hint = ""
+        if getattr(e, "code", None) in (ErrorCode.UNSIGNED, ErrorCode.BAD_SIGNATURE):
+            hint = "; the MCU requires frames signed with its key: give --key FILE (the same key)"
+        elif getattr(e, "code", None) == ErrorCode.SIGNATURE_UNEXPECTED:
+            hint = "; the MCU has no key: drop --key"
+        print(f"dhlearn mcu: {e}{hint}", file=sys.stderr)
         return 1
     return 0
