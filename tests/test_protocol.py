@@ -521,7 +521,9 @@ def test_c_header_packs_and_unpacks_the_vectors(tmp_path):
         '#include <stdio.h>\n#include "dhl_protocol.h"\n#include "dhl_robot.h"\n'
         "static void dump(const char *name, const uint8_t *b, size_t n) { printf(\"%s \", name);"
         " for (size_t i = 0; i < n; i++) printf(\"%02x\", b[i]); printf(\"\\n\"); }\n"
-        "int main(void) { static uint8_t buf[DHL_MAX_PAYLOAD]; " + "\n".join(blocks) + " return 0; }\n"
+        "int main(void) { static uint8_t buf[DHL_MAX_PAYLOAD]; " + "\n".join(blocks) +
+        ' for (unsigned t = 0; t < 256; t++) printf("class %u %d %d\\n", t, dhl_is_host_type((uint8_t)t),'
+        " dhl_is_session_type((uint8_t)t)); return 0; }\n"
     )
     c = tmp_path / "t.c"
     c.write_text(src)
@@ -529,6 +531,9 @@ def test_c_header_packs_and_unpacks_the_vectors(tmp_path):
     subprocess.run([gcc, "-std=c11", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Werror",
                     "-I", str(ROOT / "firmware" / "generated"), str(c), "-o", str(exe)], check=True, timeout=60)
     out = subprocess.run([str(exe)], check=True, capture_output=True, text=True, timeout=10).stdout.split("\n")
+    classes = {int(w[1]): (int(w[2]), int(w[3])) for w in (line.split() for line in out) if w and w[0] == "class"}
+    assert classes == {t: (int(t in spec.HOST_TYPES), int(t in spec.SESSION_TYPES)) for t in range(256)}
+    out = [line for line in out if not line.startswith("class ")]
     got = dict(line.split(" ") if " " in line else (line, "") for line in out if line)
     for vec in VECTORS["frames"]:
         b = bytes.fromhex(vec["body_hex"])

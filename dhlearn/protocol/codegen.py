@@ -428,6 +428,22 @@ def render_c_protocol(schema: dict[str, Any]) -> str:
     ]
     for lo in lays:
         L += _c_message(lo, schema)
+    host = [lo for lo in lays if lo.dir == "host_to_mcu"]
+    L.append("/* ---- message classes ---- */")
+    L.append("/* 1 for a host -> MCU type this version defines */")
+    L.append("static inline int dhl_is_host_type(uint8_t t) {")
+    L.append("    switch (t) {")
+    L += [f"    case DHL_MSG_{lo.name}:" for lo in host]
+    L += ["        return 1;", "    default:", "        return 0;", "    }", "}"]
+    L.append("/* 1 for a session command: its payload starts with session_id, counter (docs/protocol.md 5.2) */")
+    L.append("static inline int dhl_is_session_type(uint8_t t) {")
+    L.append("    switch (t) {")
+    L += [f"    case DHL_MSG_{lo.name}:" for lo in host if lo.session]
+    L += ["        return 1;", "    default:", "        return 0;", "    }", "}"]
+    L.append("/* the session prefix of a session command's payload (at least DHL_SESSION_PREFIX_LEN bytes) */")
+    L.append("static inline uint32_t dhl_session_id(const uint8_t *payload) { return dhl_get_u32(payload); }")
+    L.append("static inline uint32_t dhl_session_counter(const uint8_t *payload) { return dhl_get_u32(payload + 4u); }")
+    L.append("")
     L += ["#ifdef __cplusplus", "}", "#endif", "", "#endif /* DHL_PROTOCOL_H */", ""]
     return "\n".join(L)
 

@@ -590,6 +590,44 @@ static inline uint8_t dhl_nack_unpack(dhl_nack_t *m, const uint8_t *buf, size_t 
     return 0;
 }
 
+/* ---- message classes ---- */
+/* 1 for a host -> MCU type this version defines */
+static inline int dhl_is_host_type(uint8_t t) {
+    switch (t) {
+    case DHL_MSG_HELLO:
+    case DHL_MSG_HEARTBEAT:
+    case DHL_MSG_ENABLE:
+    case DHL_MSG_DISABLE:
+    case DHL_MSG_ESTOP:
+    case DHL_MSG_CLEAR:
+    case DHL_MSG_GET_STATE:
+    case DHL_MSG_END_SESSION:
+    case DHL_MSG_SET_JOINT_TARGETS:
+    case DHL_MSG_SET_GRIPPER:
+        return 1;
+    default:
+        return 0;
+    }
+}
+/* 1 for a session command: its payload starts with session_id, counter (docs/protocol.md 5.2) */
+static inline int dhl_is_session_type(uint8_t t) {
+    switch (t) {
+    case DHL_MSG_HEARTBEAT:
+    case DHL_MSG_ENABLE:
+    case DHL_MSG_DISABLE:
+    case DHL_MSG_CLEAR:
+    case DHL_MSG_END_SESSION:
+    case DHL_MSG_SET_JOINT_TARGETS:
+    case DHL_MSG_SET_GRIPPER:
+        return 1;
+    default:
+        return 0;
+    }
+}
+/* the session prefix of a session command's payload (at least DHL_SESSION_PREFIX_LEN bytes) */
+static inline uint32_t dhl_session_id(const uint8_t *payload) { return dhl_get_u32(payload); }
+static inline uint32_t dhl_session_counter(const uint8_t *payload) { return dhl_get_u32(payload + 4u); }
+
 #ifdef __cplusplus
 }
 #endif
