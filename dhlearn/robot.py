@@ -14,6 +14,7 @@ from torch import Tensor, nn
 
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
+from dhlearn.kinematics import fast
 from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
 from dhlearn.kinematics.rotations import make_pose
 
@@ -103,15 +104,24 @@ class Robot(nn.Module):
         With ``all_frames=True`` also returns ``T_base_frames``: (..., n+1, 4, 4), DH frames
         0 (base) to n (before the tool transform).
         """
+        T = None if all_frames else fast.try_fk(self, q)  # small batches: the C core
+        if T is not None:
+            return T
         return fk_chain(q, *self._dh(), self.convention, self._tool(), all_frames=all_frames)
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Geometric Jacobian at the tool point in the base frame: q (..., n) -> (..., 6, n),
         rows ``[v (m/rad); omega (rad/rad)]``."""
+        J = fast.try_jacobian(self, q)  # small batches: the C core
+        if J is not None:
+            return J
         return jacobian_chain(q, *self._dh(), self.convention, self._tool())
 
     def fk_and_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``(T_base_tool (..., 4, 4), J (..., 6, n))`` in one pass."""
+        TJ = fast.try_fk_and_jacobian(self, q)  # small batches: the C core
+        if TJ is not None:
+            return TJ
         return fk_and_jacobian(q, *self._dh(), self.convention, self._tool())
 
     def position_jacobian_columns(self, q: Tensor) -> tuple[Tensor, Tensor]:
@@ -127,7 +137,11 @@ class Robot(nn.Module):
         """Inverse kinematics: (..., 4, 4) poses or (..., 3) positions (m) -> ``IKResult``
         (``q`` (..., n) always within the limits, ``converged``, ``pos_err`` (m), ``rot_err``
         (rad), ``iterations``). ``method="lm"`` (default), ``"analytic"`` or ``"gradient"``;
-        other keyword arguments go to the solver (see :mod:`dhlearn.ik`)."""
+        other keyword arguments go to the solver (see :mod:`dhlearn.ik`). A few LM goals on the
+        CPU go to the C core (:mod:`dhlearn.kinematics.fast`)."""
+        res = fast.try_ik(self, target, kwargs)
+        if res is not None:
+            return res
         from dhlearn.ik import solve
 
         return solve(self, target, **kwargs)

@@ -18,6 +18,9 @@ from paper_closed_form import paper_fk
 ANALYTIC_TOL = 1e-10  # every entry of T, float64: each closed-form branch reproduces its target
 ANALYTIC_TOL_F32 = 1e-4  # the same in float32
 RECOVER_TOL = 1e-8  # rad: the configuration a target was made from is one of the branches
+# rad: the same on the shoulder-singular cylinder, where theta1 follows sqrt(r^2 - d2^2): one
+# rounding (1e-16 m) of the target's position moves it by up to sqrt(2 d2 1e-16) / d2 ~ 1e-7 rad
+SINGULAR_RECOVER_TOL = 1e-7
 POS_TOL = 1e-5  # m, the solver's tolerance (TRAC-IK's)
 ROT_TOL = 1e-5  # rad
 MIN_SUCCESS = 0.99  # of random reachable goals (the benchmark measures >= 99.9 % on 10,000)
@@ -131,7 +134,7 @@ def test_analytic_wrist_centre_on_the_shoulder_cylinder(paper):
     sol = analytic_ik(paper, T)
     assert bool(sol.reachable.all()) and bool(sol.within_limits.any())
     assert (paper.fk(sol.q) - T).abs().max() < ANALYTIC_TOL
-    assert (sol.q - q).abs().amax(-1).min() < RECOVER_TOL
+    assert (sol.q - q).abs().amax(-1).min() < SINGULAR_RECOVER_TOL
 
 
 def test_analytic_float32(paper):

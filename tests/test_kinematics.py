@@ -7,6 +7,7 @@ import torch
 import dhlearn
 from dhlearn.config import RobotConfig
 from dhlearn.convention import DHConvention
+from dhlearn.kinematics import fast
 from dhlearn.kinematics import (
     dh_transform,
     fk_chain,
@@ -127,8 +128,10 @@ def test_jacobian_matches_autograd(name, convention):
     # the components-first variant the reach env uses: same numbers, rows of B
     p_rows, Jp_rows = robot.position_jacobian_columns(q)
     assert p_rows.shape == (3, 20) and Jp_rows.shape == (3, n, 20)
+    with fast.disabled():  # at batch 20 robot.fk_and_jacobian would use the C core (test_fastkin)
+        T2, J2 = robot.fk_and_jacobian(q)
     assert torch.equal(p_rows.t(), T2[:, :3, 3])  # the same walk and cross products: bit for bit
-    assert torch.equal(Jp_rows.permute(2, 0, 1), J[:, :3])
+    assert torch.equal(Jp_rows.permute(2, 0, 1), J2[:, :3])
 
 
 def test_batch_shapes_all_frames_and_errors(robot):
