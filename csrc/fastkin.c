@@ -244,6 +244,7 @@ typedef struct {
 } IKOpts;
 
 #define DUD_MARGIN 0.1 /* rad outside the limits that marks a seed close to a solution as a dud (lm.py) */
+#define AT_LIMIT_ITERS 10 /* projected steps tried from a seed that converged just outside a limit */
 #define NEAR_E 1e-4    /* m^2: squared weighted error below which a seed has chosen its branch (lm.py) */
 
 static inline double wrap_into(double q, double lo) { double r = fmod(q - lo, TWO_PI); if (r < 0) r += TWO_PI; return lo + r; }
@@ -259,6 +260,34 @@ static Err measure(const Arm *arm, const double *q, const double *goal, int is_p
     errors(T, goal, is_pose, dp, dw, &e.pe, &e.re);
     e.E = e.pe * e.pe + (rw * e.re) * (rw * e.re);
     return e;
+}
+
+/* Monotone projected LM from in-limit q (lm.py's _refine): steps clamped into the limits and
+ * kept only if they lower the error (else the damping grows). q is updated in place; returns
+ * converged, the final errors in *out. */
+static int refine(const Arm *arm, double *q, const double *goal, int is_pose, double rw, const IKOpts *o,
+                  int iters, Err *out)
+{
+    const int n = arm->n;
+    double J[6 * MAXJ], Jn[6 * MAXJ], dp[3], dw[3], dpn[3], dwn[3], qn[MAXJ], dq[MAXJ];
+    Err e = measure(arm, q, goal, is_pose, rw, J, dp, dw);
+    double lam = 1e-2;
+    for (int k = 0; k < iters; k++) {
+        if (e.pe <= o->pos_tol && (!is_pose || e.re <= o->rot_tol)) break;
+        dls_step(n, J, dp, dw, is_pose, rw, 0.0, 0.0, lam, dq);
+        for (int i = 0; i < n; i++) qn[i] = fmin(fmax(q[i] + dq[i], arm->lo[i]), arm->hi[i]);
+        Err en = measure(arm, qn, goal, is_pose, rw, Jn, dpn, dwn);
+        if (en.E < e.E) {
+            e = en;
+            memcpy(q, qn, sizeof(double) * n); memcpy(J, Jn, sizeof(double) * 6 * n);
+            memcpy(dp, dpn, sizeof dp[0] * 3); memcpy(dw, dwn, sizeof dw[0] * 3);
+            lam = fmax(lam / 3.0, o->lam_min);
+        } else {
+            lam = fmin(lam * 4.0, 1e6);
+        }
+    }
+    *out = e;
+    return e.pe <= o->pos_tol && (!is_pose || e.re <= o->rot_tol);
 }
 
 /* One goal, lm.py's semantics with its seeds run one after another instead of side by side:
@@ -293,10 +322,15 @@ static int ik_one(const Arm *arm, const double *goal, int is_pose, const double 
             Err e = measure(arm, q, goal, is_pose, rw, J, dp, dw);
             iters++;
             const int conv = e.pe <= o->pos_tol && (!is_pose || e.re <= o->rot_tol);
-            double over = -INFINITY;
+            /* over: how far outside the limits (0 inside), going either way round the circle:
+             * lm.py measures qw - hi only, so an angle just below a lower limit looks far out */
+            double over = 0.0;
             for (int i = 0; i < n; i++) {
                 qw[i] = wrap_into(q[i], arm->lo[i]);
-                if (qw[i] - arm->hi[i] > over) over = qw[i] - arm->hi[i];
+                if (qw[i] > arm->hi[i]) {
+                    const double out = fmin(qw[i] - arm->hi[i], arm->lo[i] + TWO_PI - qw[i]);
+                    if (out > over) over = out;
+                }
             }
             const int inl = over <= 0;
             if (inl && e.E < s_E) { s_E = e.E; memcpy(s_q, qw, sizeof(double) * n); }
@@ -309,6 +343,24 @@ static int ik_one(const Arm *arm, const double *goal, int is_pose, const double 
             const int slow_ok = e.E < NEAR_E && inl && it < 3 * o->max_iter;
             int end = conv || (it >= o->max_iter && !slow_ok);
             if (o->early_reseed) end |= e.E < NEAR_E && over > DUD_MARGIN;
+            if (conv && !inl && over <= DUD_MARGIN) {
+                /* converged just outside a limit: the solution sits at (or within DUD_MARGIN of) the
+                 * limit, which free steps cross. lm.py re-seeds here (and projects only when every
+                 * seed failed); a few projected steps from the clamped point usually land on it. */
+                double qc[MAXJ];
+                Err ec;
+                for (int i = 0; i < n; i++)  /* onto the nearer limit, going round the circle */
+                    qc[i] = qw[i] <= arm->hi[i] ? qw[i]
+                          : qw[i] - arm->hi[i] <= arm->lo[i] + TWO_PI - qw[i] ? arm->hi[i] : arm->lo[i];
+                if (refine(arm, qc, goal, is_pose, rw, o, AT_LIMIT_ITERS, &ec)) {
+                    solved = 1;
+                    memcpy(q_out, qc, sizeof(double) * n);
+                    pe_sol = ec.pe; re_sol = ec.re;
+                    iters += AT_LIMIT_ITERS;
+                    break;
+                }
+                iters += AT_LIMIT_ITERS;
+            }
             if (end) {
                 if (isfinite(s_E) && s_E < best_E) { best_E = s_E; memcpy(best_q, s_q, sizeof(double) * n); }
                 if (isfinite(e.E) && e.E < any_E) { any_E = e.E; memcpy(any_q, qw, sizeof(double) * n); }
@@ -339,28 +391,12 @@ static int ik_one(const Arm *arm, const double *goal, int is_pose, const double 
 
     if (!solved) {
         /* best in-limit end, else the clamped best end of any seed; then monotone projected LM */
-        double Jn[6 * MAXJ], dpn[3], dwn[3], qn[MAXJ];
         if (isfinite(best_E)) memcpy(q, best_q, sizeof(double) * n);
         else for (int i = 0; i < n; i++) q[i] = fmin(fmax(any_q[i], arm->lo[i]), arm->hi[i]);
-        Err e = measure(arm, q, goal, is_pose, rw, J, dp, dw);
-        double lam = 1e-2;
-        for (int k = 0; k < o->refine_iters; k++) {
-            if (e.pe <= o->pos_tol && (!is_pose || e.re <= o->rot_tol)) break;
-            dls_step(n, J, dp, dw, is_pose, rw, 0.0, 0.0, lam, dq);
-            for (int i = 0; i < n; i++) qn[i] = fmin(fmax(q[i] + dq[i], arm->lo[i]), arm->hi[i]);
-            Err en = measure(arm, qn, goal, is_pose, rw, Jn, dpn, dwn);
-            if (en.E < e.E) {
-                e = en;
-                memcpy(q, qn, sizeof(double) * n); memcpy(J, Jn, sizeof(double) * 6 * n);
-                memcpy(dp, dpn, sizeof dp[0] * 3); memcpy(dw, dwn, sizeof dw[0] * 3);
-                lam = fmax(lam / 3.0, o->lam_min);
-            } else {
-                lam = fmin(lam * 4.0, 1e6);
-            }
-        }
+        Err e;
+        solved = refine(arm, q, goal, is_pose, rw, o, o->refine_iters, &e);
         memcpy(q_out, q, sizeof(double) * n);
         pe_sol = e.pe; re_sol = e.re;
-        solved = e.pe <= o->pos_tol && (!is_pose || e.re <= o->rot_tol);
     }
 
     if (o->round_f32) {

@@ -72,8 +72,8 @@ class Robot(nn.Module):
 
     def _dh(self) -> tuple:
         """DH parameters for the kernels: the tensors themselves when they need gradients,
-        else Python floats that the kernel folds as constants. The floats are re-read whenever
-        a buffer changes (in-place edits bump ``_version``; ``.to()`` makes new storage)."""
+        else Python floats that the kernel folds as constants, re-read whenever a buffer's
+        values change (however they were written)."""
         ts = (self.alpha, self.a, self.d, self.theta_offset)
         if any(t.requires_grad for t in ts):
             return ts
@@ -89,9 +89,10 @@ class Robot(nn.Module):
 
     def _refresh_constants(self) -> None:
         ts = (self.alpha, self.a, self.d, self.theta_offset, self.T_last_tool)
-        key = tuple((t._version, t.data_ptr()) for t in ts)
+        # keyed on the values themselves: writes through .data or a numpy view keep _version
+        key = tuple(tuple(t.detach().reshape(-1).tolist()) for t in ts)
         if key != self._const_key:
-            dh = tuple(tuple(float(v) for v in t.tolist()) for t in ts[:4])
+            dh = key[:4]
             T = self.T_last_tool
             identity = bool(torch.equal(T.detach().cpu().double(), torch.eye(4, dtype=torch.float64)))
             self._const = dh + (None if identity else T,)

@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
     """Every distinct solution (analytic branches where they exist, else many LM seeds)."""
-    from dhlearn.ik import analytic_ik, solve_lm
+    from dhlearn.ik import analytic_ik
     from dhlearn.ik.analytic import paper6r_geometry
 
     closed_form = is_pose
@@ -57,7 +57,7 @@ def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
         source = "analytic"
     else:
         k = 64 if is_pose else 16  # position only: infinitely many solutions, show a sample
-        res = solve_lm(robot, target.expand((k,) + target.shape), pos_tol=args.pos_tol, rot_tol=args.rot_tol,
+        res = robot.ik(target.expand((k,) + target.shape), pos_tol=args.pos_tol, rot_tol=args.rot_tol,
                        seed=args.seed, max_seeds=16)
         qs = res.q[res.converged]
         branch = [None] * len(qs)
@@ -149,9 +149,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _best(robot, target, is_pose: bool, args) -> dict:
-    from dhlearn.ik import solve_lm
-
-    res = solve_lm(robot, target, pos_tol=args.pos_tol, rot_tol=args.rot_tol, seed=args.seed)
+    # robot.ik: one goal goes to the C core (dhlearn.kinematics.fast) where it is built
+    res = robot.ik(target, pos_tol=args.pos_tol, rot_tol=args.rot_tol, seed=args.seed)
     d = _describe(robot, res.q, target, is_pose, "lm")
     d["converged"] = bool(res.converged)
     d["iterations"] = int(res.iterations)

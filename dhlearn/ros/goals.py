@@ -64,7 +64,9 @@ class IkGoalHandler:
             import inspect
 
             try:
-                takes_q0 = "q0" in inspect.signature(ik).parameters
+                params = inspect.signature(ik).parameters
+                # Robot.ik(target, **kwargs) passes q0 on to the solver: the warm start counts
+                takes_q0 = "q0" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
             except (TypeError, ValueError):
                 takes_q0 = False
             return ik(target, q0=q0) if takes_q0 else ik(target)
