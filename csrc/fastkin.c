@@ -554,15 +554,20 @@ static PyObject *py_kin(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_TRUE;
 }
 
-/* check(goal_addr, G, is_pose) -> (n_nonfinite, n_not_rigid): lm.check_target's tests on float64
- * goals (G x 16 or G x 3 at goal_addr), rigidity within 1e-4 as there. */
+/* check(goal_addr, G, is_pose, q0_addr, q0_count) -> (n_nonfinite, n_not_rigid, q0_nonfinite):
+ * lm.check_target's tests on float64 goals (G x 16 or G x 3 at goal_addr), rigidity within 1e-4
+ * as there, and whether any of the q0_count float64 warm-start values (at q0_addr) is not finite. */
 static PyObject *py_check(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 3) { PyErr_SetString(PyExc_TypeError, "_fastkin.check takes 3 arguments"); return NULL; }
+    if (nargs != 5) { PyErr_SetString(PyExc_TypeError, "_fastkin.check takes 5 arguments"); return NULL; }
     const double *g = (const double *)PyLong_AsVoidPtr(args[0]);
     const Py_ssize_t G = PyLong_AsSsize_t(args[1]);
     const int is_pose = PyObject_IsTrue(args[2]);
+    const double *q0 = (const double *)PyLong_AsVoidPtr(args[3]);
+    const Py_ssize_t nq0 = PyLong_AsSsize_t(args[4]);
     if (PyErr_Occurred()) return NULL;
+    int q0_bad = 0;
+    for (Py_ssize_t k = 0; q0 && k < nq0; k++) if (!isfinite(q0[k])) q0_bad = 1;
     const int m = is_pose ? 16 : 3;
     Py_ssize_t nonfinite = 0, bad = 0;
     for (Py_ssize_t k = 0; k < G; k++) {
@@ -585,7 +590,7 @@ static PyObject *py_check(PyObject *self, PyObject *const *args, Py_ssize_t narg
         const double bottom = fmax(fmax(fabs(t[12]), fabs(t[13])), fmax(fabs(t[14]), fabs(t[15] - 1.0)));
         if (ortho > 1e-4 || det < 0 || bottom > 1e-4) bad++;
     }
-    return Py_BuildValue("nn", nonfinite, bad);
+    return Py_BuildValue("nni", nonfinite, bad, q0_bad);
 }
 
 /* ik(arm, ptrs, goals_addr, G, is_pose, q0_addr or 0, q0_stride (0: one q0 for all goals, n: one per goal),
@@ -642,7 +647,7 @@ static PyObject *py_ik(PyObject *self, PyObject *args)
 static PyMethodDef methods[] = {
     {"make_arm", py_make_arm, METH_VARARGS, "make_arm(modified, params, sources) -> arm capsule"},
     {"kin", (PyCFunction)(void (*)(void))py_kin, METH_FASTCALL, "kin(arm, ptrs, q_addr, q_is_f32, B, T_out, J_out) -> fresh"},
-    {"check", (PyCFunction)(void (*)(void))py_check, METH_FASTCALL, "check(goal_addr, G, is_pose) -> (nonfinite, not_rigid)"},
+    {"check", (PyCFunction)(void (*)(void))py_check, METH_FASTCALL, "check(goal_addr, G, is_pose, q0_addr, q0_count) -> (nonfinite, not_rigid, q0_nonfinite)"},
     {"ik", py_ik, METH_VARARGS, "ik(arm, ptrs, goals_addr, G, is_pose, q0_addr, q0_stride, seed, opts, outputs...) -> fresh"},
     {NULL, NULL, 0, NULL},
 };

@@ -199,6 +199,18 @@ def try_fk_and_jacobian(robot, q: Tensor) -> Optional[tuple[Tensor, Tensor]]:
     return _kin(robot, q, True, True)  # type: ignore[return-value]
 
 
+_IK = None  # (IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64), read once from dhlearn.ik
+
+
+def _load_ik() -> None:
+    # dhlearn.ik imports this module's users; read its names on first use, not at import
+    global _IK
+    from dhlearn.ik.lm import _LAMBDA_MIN_F64, DEFAULT_POS_TOL, DEFAULT_ROT_TOL
+    from dhlearn.ik.result import IKResult
+
+    _IK = (IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64)
+
+
 def try_ik(robot, target: Tensor, kwargs: dict):
     """:func:`dhlearn.ik.lm.solve_lm` (same keywords) through the C core, or None where it does
     not apply (other method, options it does not know, a dtype other than the target's, q0 that
@@ -241,13 +253,15 @@ def try_ik(robot, target: Tensor, kwargs: dict):
             except RuntimeError:
                 return None
             q0_stride = n
-        if not bool(torch.isfinite(q0_arr).all()):
-            return None
     goal = target.detach()
     if goal.dtype is not torch.float64:
         goal = goal.to(torch.float64)
-    goal = goal.contiguous()
-    nonfinite, not_rigid = _ext.check(goal.data_ptr(), G, is_pose)
+    if not goal.is_contiguous():
+        goal = goal.contiguous()
+    nonfinite, not_rigid, q0_bad = _ext.check(goal.data_ptr(), G, is_pose, 0 if q0_arr is None else q0_arr.data_ptr(),
+                                              0 if q0_arr is None else q0_arr.numel())
+    if q0_bad:
+        return None  # the torch path raises its error
     if nonfinite:
         raise ValueError(f"IK target has NaN or infinite entries ({nonfinite} target(s)); nothing was solved")
     if not_rigid:
@@ -255,8 +269,9 @@ def try_ik(robot, target: Tensor, kwargs: dict):
             f"IK target poses must be rigid transforms (orthonormal rotation, det +1, last row 0 0 0 1); "
             f"{not_rigid} are not"
         )
-    from dhlearn.ik.lm import _LAMBDA_MIN_F64, DEFAULT_POS_TOL, DEFAULT_ROT_TOL
-
+    if _IK is None:
+        _load_ik()
+    IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64 = _IK
     get = kwargs.get
     max_seeds, max_iter, initial_seeds = int(get("max_seeds", 64)), int(get("max_iter", 30)), int(get("initial_seeds", 1))
     if max_seeds < 1 or max_iter < 1 or initial_seeds < 1:
@@ -282,8 +297,6 @@ def try_ik(robot, target: Tensor, kwargs: dict):
         arm = _build(robot)
         if arm is None or not _ext.ik(arm, ptrs, *args):
             return None
-    from dhlearn.ik.result import IKResult
-
     dt = _NP[target.dtype]
     if dt is not np.float64:
         q, pe, re = q.astype(dt), pe.astype(dt), re.astype(dt)
