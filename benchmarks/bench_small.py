@@ -100,9 +100,9 @@ def _timed(fn, x) -> float:
     return time.perf_counter() - t0
 
 
-def per_call_blocks(fn, inputs: list, repeat: int) -> float:
-    """Median over `repeat` blocks of the mean time of one call (s), each block calling fn on
-    every input once."""
+def per_call_blocks(fn, inputs: list, repeat: int, reduce=statistics.median) -> float:
+    """Median (or `reduce`) over `repeat` blocks of the mean time of one call (s), each block
+    calling fn on every input once."""
     for x in inputs[:50]:
         fn(x)  # warm-up
     times = []
@@ -111,7 +111,7 @@ def per_call_blocks(fn, inputs: list, repeat: int) -> float:
         for x in inputs:
             fn(x)
         times.append((time.perf_counter() - t0) / len(inputs))
-    return statistics.median(times)
+    return reduce(times)
 
 
 def per_goal(fn, goals: list) -> tuple[float, list]:
@@ -127,21 +127,39 @@ def per_goal(fn, goals: list) -> tuple[float, list]:
     return statistics.median(times) * 1e-9, out
 
 
-def import_times(checkout: Path, runs: int = 5) -> dict[str, float]:
-    """Median cumulative import time (ms) of dhlearn, dhlearn.robot and envs in a fresh
-    interpreter (python -X importtime), with `checkout` first on the path."""
+def _import_run(checkout: Path, mod: str) -> tuple[float, frozenset]:
+    """One fresh interpreter: cumulative import time (ms) of `mod` and the modules it loaded."""
+    env = dict(os.environ, PYTHONPATH=str(checkout))
+    r = subprocess.run([sys.executable, "-X", "importtime", "-c", f"import {mod}"], env=env, cwd=checkout,
+                       capture_output=True, text=True, check=True)
+    t, names = float("nan"), set()
+    for line in r.stderr.splitlines():
+        parts = [p.strip() for p in line.split("|")]
+        if len(parts) == 3 and parts[1].isdigit():
+            names.add(parts[2])
+            if parts[2] == mod:
+                t = int(parts[1]) / 1000.0
+    return t, frozenset(names)
+
+
+def import_times(after: Path, before: Path | None, runs: int = 11) -> dict[str, dict]:
+    """Import time (ms) of dhlearn, dhlearn.robot and envs, before and after, runs interleaved
+    (so that load hits both alike): min and median over `runs` fresh interpreters, and the
+    modules that one side loads and the other does not (a load-independent comparison)."""
     out = {}
     for mod in ("dhlearn", "dhlearn.robot", "envs"):
-        vals = []
+        ta, tb, sa, sb = [], [], set(), set()
         for _ in range(runs):
-            env = dict(os.environ, PYTHONPATH=str(checkout))
-            r = subprocess.run([sys.executable, "-X", "importtime", "-c", f"import {mod}"], env=env, cwd=checkout,
-                               capture_output=True, text=True, check=True)
-            for line in r.stderr.splitlines():
-                parts = [p.strip() for p in line.split("|")]
-                if len(parts) == 3 and parts[2] == mod:
-                    vals.append(int(parts[1]) / 1000.0)
-        out[mod] = statistics.median(vals) if vals else float("nan")
+            t, names = _import_run(after, mod)
+            ta.append(t)
+            sa = names
+            if before is not None:
+                t, names = _import_run(before, mod)
+                tb.append(t)
+                sb = names
+        out[mod] = dict(after=(min(ta), statistics.median(ta)), before=(min(tb), statistics.median(tb)) if tb else None,
+                        only_after=sorted(sa - sb) if before is not None else None,
+                        only_before=sorted(sb - sa) if before is not None else None)
     return out
 
 
@@ -271,14 +289,18 @@ def main(argv=None) -> int:
         out = [fn(i) for i in all_idx]
         return time.perf_counter() - t0, out
 
-    t0 = time.perf_counter()
-    res_batch = robot.ik(T_goal)  # > fast.MAX_IK_BATCH goals: the batched torch solver
-    t_batch = time.perf_counter() - t0
-    ok_batch = sum(checker.ok(res_batch.q[i].numpy(), T_np[i]) for i in all_idx)
-    with fast.disabled():  # the same call with the C core off everywhere (its LM tail included)
+    robot.ik(T_goal[: 2 * fast.MAX_IK_BATCH])  # warm-up of the batched solver
+    tb_on, tb_off = [], []
+    for _ in range(3):  # alternating, so that load hits both alike; median of 3
         t0 = time.perf_counter()
-        res_torch = robot.ik(T_goal)
-        t_torch_all = time.perf_counter() - t0
+        res_batch = robot.ik(T_goal)  # > fast.MAX_IK_BATCH goals: the batched torch solver
+        tb_on.append(time.perf_counter() - t0)
+        with fast.disabled():  # the same call with the C core off everywhere (its LM tail included)
+            t0 = time.perf_counter()
+            res_torch = robot.ik(T_goal)
+            tb_off.append(time.perf_counter() - t0)
+    t_batch, t_torch_all = statistics.median(tb_on), statistics.median(tb_off)
+    ok_batch = sum(checker.ok(res_batch.q[i].numpy(), T_np[i]) for i in all_idx)
     ok_torch_all = sum(checker.ok(res_torch.q[i].numpy(), T_np[i]) for i in all_idx)
     T_all = list(T_goal.unbind(0))
     tb_ours, b_ours = loop(lambda i: robot.ik(T_all[i]))
@@ -305,14 +327,14 @@ def main(argv=None) -> int:
                 break
             qb, Tb = q_goal[:B].clone(), T_goal[:B].clone()
             reps = max(3, 2048 // B)
-            t_c = per_call_blocks(robot.fk_and_jacobian, [qb] * reps, 3)
+            t_c = per_call_blocks(robot.fk_and_jacobian, [qb] * reps, 5, min)
             with fast.disabled():
-                t_t = per_call_blocks(robot.fk_and_jacobian, [qb] * reps, 3)
+                t_t = per_call_blocks(robot.fk_and_jacobian, [qb] * reps, 5, min)
             if B <= 1024:
                 ireps = max(1, 64 // B)
-                t_ic = per_call_blocks(robot.ik, [Tb] * ireps, 3)
+                t_ic = per_call_blocks(robot.ik, [Tb] * ireps, 5, min)
                 with fast.disabled():
-                    t_it = per_call_blocks(robot.ik, [Tb] * ireps, 3)
+                    t_it = per_call_blocks(robot.ik, [Tb] * ireps, 5, min)
             else:
                 t_ic = t_it = float("nan")
             cross.append((B, t_c / B, t_t / B, t_ic / B, t_it / B))
@@ -320,8 +342,7 @@ def main(argv=None) -> int:
         fast.MAX_FK_BATCH, fast.MAX_IK_BATCH = saved
 
     load1 = os.getloadavg()
-    imp_after = import_times(ROOT)
-    imp_before = import_times(args.import_before) if args.import_before else None
+    imp = import_times(ROOT, args.import_before)
 
     # ---- report
     us = lambda s: f"{s * 1e6:.2f}"  # noqa: E731
@@ -372,6 +393,8 @@ def main(argv=None) -> int:
     say()
     say(f"## 2. {N:,} goals (throughput, 1 thread)")
     say()
+    say("Wall time: median of 3 alternating rounds for the one-call rows, one pass for the loops.")
+    say()
     say("| solver | how | wall s | goals/s | success @1e-5 |")
     say("|---|---|---|---|---|")
     for name, how, t, ok in (
@@ -394,20 +417,24 @@ def main(argv=None) -> int:
     say()
     say(f"Per configuration / goal; robot.fk / jacobian / fk_and_jacobian use the C core up to "
         f"{fast.MAX_FK_BATCH} configurations and robot.ik up to {fast.MAX_IK_BATCH} goals (set in "
-        f"dhlearn/kinematics/fast.py); both paths forced here at every size.")
+        f"dhlearn/kinematics/fast.py); both paths forced here at every size; fastest of 5 blocks "
+        f"(the least disturbed by other jobs).")
     say()
     say("| batch | fk_and_jacobian C core, us/config | torch, us/config | IK C core, us/goal | torch LM, us/goal |")
     say("|---|---|---|---|---|")
     for B, tc, tt, tic, tit in cross:
         say(f"| {B} | {tc * 1e6:.3f} | {tt * 1e6:.3f} | {tic * 1e6:.1f} | {tit * 1e6:.1f} |")
     say()
-    say("## 4. Import time (python -X importtime, cumulative, median of 5 fresh interpreters)")
+    say("## 4. Import time (python -X importtime, cumulative ms; 11 fresh interpreters each, before and after "
+        "interleaved; min / median)")
     say()
-    say("| module | before (ms) | after (ms) |")
-    say("|---|---|---|")
-    for mod in imp_after:
-        b = f"{imp_before[mod]:.1f}" if imp_before else "not measured"
-        say(f"| `import {mod}` | {b} | {imp_after[mod]:.1f} |")
+    say("| module | before | after | modules loaded only after | only before |")
+    say("|---|---|---|---|---|")
+    for mod, r in imp.items():
+        b = f"{r['before'][0]:.1f} / {r['before'][1]:.1f}" if r["before"] else "not measured"
+        oa = ", ".join(f"`{m}`" for m in r["only_after"]) if r["only_after"] else ("none" if r["before"] else "")
+        ob = ", ".join(f"`{m}`" for m in r["only_before"]) if r["only_before"] else ("none" if r["before"] else "")
+        say(f"| `import {mod}` | {b} | {r['after'][0]:.1f} / {r['after'][1]:.1f} | {oa} | {ob} |")
     say()
     say("`import dhlearn` loads neither torch nor the C core; `dhlearn.robot` imports "
         "`dhlearn.kinematics.fast`, which loads the C core on the first small-batch call.")

@@ -10,8 +10,9 @@ job="${1:-demo}"; shift || true
 
 # check_urdf for the URDF tests; ROS 1 (Debian 12's packages, built for Python 3.11) for the
 # optional ROS bridge and its test. The venv must stay on Python 3.11 to match Debian's rospy.
+# gcc builds dhlearn's small-batch C core (setup.py; without it dhlearn installs on the torch path).
 APT_PACKAGES=(
-    liburdfdom-tools
+    gcc liburdfdom-tools
     ros-core python3-rospy python3-roslaunch ros-robot-state-publisher python3-tf2-ros
     python3-sensor-msgs python3-trajectory-msgs python3-geometry-msgs python3-std-msgs
     python3-std-srvs python3-diagnostic-msgs

@@ -18,15 +18,24 @@ The fast path applies (each ``try_*`` returns None otherwise, and the caller use
   ``torch.func`` transforms.
 
 Results have the types, shapes and dtypes of the torch path (float32 in, float32 out; the C core
-computes in double). The robot's parameters are read into a C structure once and re-read
-whenever a buffer changes (another tensor, new storage, or an in-place edit, which bumps the
-tensor's ``_version``), so a stale table cannot be used.
+computes in double). The robot's parameters are read into a C structure once; every call hands
+the C core the buffers' current addresses, and it compares them and the values there with those
+it was built from (a few dozen loads) before using it, rebuilding on any difference. So an edit
+of any kind (in place, through ``.data`` or a numpy view, which leave ``_version`` alone, or
+``robot.to(...)``) is never missed.
 
-IK follows :func:`dhlearn.ik.lm.solve_lm` (same error, damping, limit handling, re-seeding,
-polishing and fallback; see ``ik_one`` in csrc/fastkin.c), with a goal's seeds tried one after
-another instead of side by side: the same promises (``q`` within the limits, converged at
-the tolerances), not the same solution branch. Its random configurations come from a
-generator inside the C core seeded by ``seed`` (or drawn once from ``generator``).
+IK follows :func:`dhlearn.ik.lm.solve_lm` (same keywords, error, damping, limit handling,
+re-seeding, polishing and fallback; see ``ik_one`` in csrc/fastkin.c), with a goal's seeds tried
+one after another instead of side by side (``initial_seeds``, ``tail_pool`` and ``max_parallel``
+only schedule the batched pool and have no effect here): the same promises (``q`` within the
+limits, converged at the tolerances), not the same solution branch. Two differences, both for
+solutions at a joint limit, which free steps cross: the distance outside the limits is measured
+either way round the circle (lm.py's ``qw - upper`` makes an angle just below a lower limit look
+far out, so such seeds were dropped as duds), and a seed that converges just outside a limit
+gets a few projected steps from the nearer limit. The random configurations come from a
+generator inside the C core (xoshiro256**) seeded by ``seed``, or by one draw from
+``generator``; ``seed=None`` draws that seed from torch's global generator, as documented for
+the torch solver.
 """
 
 from __future__ import annotations
