@@ -1,25 +1,31 @@
 """Typed, validated robot configuration: the one source of truth for an arm.
 
 A robot YAML file (see ``configs/robots/paper6r.yaml``) holds the DH table, joint limits,
-velocity limits, home pose, tool transform, control rate and gripper range. Everything else
-(FK, URDF, env limits, IK bounds, the microcontroller's clamps and the handshake hash) is
-derived from the :class:`RobotConfig` loaded here. All values are SI: metres, radians, seconds.
+velocity limits, home pose, tool transform, control rate, gripper range and, for an arm that
+:mod:`dhlearn.calibrate` measured, a free-form ``calibration:`` section (nominal file, date,
+residuals). Everything else (FK, URDF, env limits, IK bounds, the microcontroller's clamps and
+the handshake hash) is derived from the :class:`RobotConfig` loaded here. All values are SI:
+metres, radians, seconds. The classes are walked by :func:`dhlearn.schema.parse`: a field's
+type, default and bounds are written once, on the field.
 
-Errors name the file and the field, e.g.
-``configs/robots/x.yaml: joints[2].lower: lower (1.2) > upper (0.5)``.
+Errors are one line that names the file and the field, e.g.
+``configs/robots/x.yaml: joints[2].lower: lower (1.2) > upper (0.5)``; a key given twice, a
+file that is not UTF-8 text and bad YAML are errors too (:func:`read_yaml`).
 """
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import math
 import struct
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 from dhlearn.convention import DHConvention
+from dhlearn.schema import ConfigError, join_path, parse, spec
 
 __all__ = [
     "ConfigError",
@@ -31,22 +37,25 @@ __all__ = [
     "load_robot_config",
     "robot_config_path",
     "read_yaml",
+    "reach_bound",
+    "UnknownRobotError",
     "ROBOTS_DIR",
+    "MAX_JOINTS",
+    "RATE_HZ_MIN",
+    "RATE_HZ_MAX",
 ]
 
 ROBOTS_DIR = Path(__file__).resolve().parent.parent / "configs" / "robots"
+# The most joints an arm may have. The protocol's JOINT_STATE carries up to
+# dhlearn.protocol.messages.MAX_JOINTS (29 in version 1, one frame); 16 leaves room for the fields
+# that later protocol versions add and bounds the firmware's fixed-size arrays (tested).
+MAX_JOINTS = 16
+# Bounds of control.rate_hz (see ControlConfig).
+RATE_HZ_MIN = 1.0
+RATE_HZ_MAX = 1000.0
 
 
-class ConfigError(ValueError):
-    """A configuration file is wrong. The message names the file and the field."""
-
-    def __init__(self, source: str, field_path: str, message: str) -> None:
-        self.source = source
-        self.field = field_path
-        super().__init__(f"{source}: {field_path}: {message}")
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class JointConfig:
     """One revolute joint: its DH row (convention given by the robot) and its limits.
 
@@ -54,31 +63,41 @@ class JointConfig:
     alpha_i and a_i. ``theta = q + theta_offset``.
     """
 
-    name: str
-    alpha: float  # rad
-    a: float  # m
-    d: float  # m
-    theta_offset: float  # rad
-    lower: float  # rad
-    upper: float  # rad
-    velocity: float  # rad/s, > 0
-    effort: float = 10.0  # N m, peak torque (URDF limit); > 0
+    name: str = spec(nonempty=True)
+    alpha: float = spec(doc="rad")
+    a: float = spec(doc="m")
+    d: float = spec(doc="m")
+    theta_offset: float = spec(0.0, doc="rad")
+    lower: float = spec(doc="rad")
+    upper: float = spec(doc="rad")
+    velocity: float = spec(gt=0, doc="rad/s")
+    effort: float = spec(10.0, gt=0, doc="N m, peak torque (URDF limit)")
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        if v["lower"] > v["upper"]:
+            ctx.fail("lower", f"lower ({v['lower']}) > upper ({v['upper']})")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ToolConfig:
     """Tool centre point relative to the last DH frame: translation (m) and roll-pitch-yaw (rad,
     URDF convention R = Rz(yaw) Ry(pitch) Rx(roll))."""
 
-    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    xyz: tuple[float, float, float] = spec((0.0, 0.0, 0.0), doc="m")
+    rpy: tuple[float, float, float] = spec((0.0, 0.0, 0.0), doc="rad")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ControlConfig:
-    """The joint servo loop of the controller; the reach env steps at the same rate."""
+    """The joint servo loop of the controller; the reach env steps at the same rate.
 
-    rate_hz: float = 20.0
+    ``rate_hz`` lies in [:data:`RATE_HZ_MIN`, :data:`RATE_HZ_MAX`]: the MCU's watchdog is a
+    whole number of control periods (5 by default) and travels in INFO as a u16 of
+    milliseconds, so 1 Hz (5 s) leaves it representable and 1 kHz is the simulator's servo
+    rate, which a control loop cannot outrun."""
+
+    rate_hz: float = spec(20.0, ge=RATE_HZ_MIN, le=RATE_HZ_MAX, doc="Hz")
 
     @property
     def dt(self) -> float:
@@ -86,24 +105,47 @@ class ControlConfig:
         return 1.0 / self.rate_hz
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class GripperConfig:
-    max_opening: float = 0.08  # m
-    speed: float = 0.1  # m/s
+    max_opening: float = spec(0.08, gt=0, doc="m")
+    speed: float = spec(0.1, gt=0, doc="m/s")
 
 
-@dataclass(frozen=True)
+def _default_home(v: dict[str, Any]) -> tuple[float, ...]:
+    """No ``home:`` in the file: 0 per joint, moved into the joint's limits."""
+    return tuple(min(max(0.0, j.lower), j.upper) for j in v.get("joints", ()))
+
+
+@dataclass(frozen=True, kw_only=True)
 class RobotConfig:
     """A serial revolute arm described by a DH table."""
 
-    name: str
-    convention: DHConvention
-    joints: tuple[JointConfig, ...]
-    home: tuple[float, ...]
-    tool: ToolConfig = field(default_factory=ToolConfig)
-    control: ControlConfig = field(default_factory=ControlConfig)
-    gripper: GripperConfig = field(default_factory=GripperConfig)
-    source: str = "<memory>"
+    name: str = spec(nonempty=True)
+    convention: DHConvention = spec()
+    joints: tuple[JointConfig, ...] = spec(nonempty=True)
+    home: tuple[float, ...] = spec(derive=_default_home, doc="rad")
+    tool: ToolConfig = spec(default_factory=ToolConfig)
+    control: ControlConfig = spec(default_factory=ControlConfig)
+    gripper: GripperConfig = spec(default_factory=GripperConfig)
+    calibration: dict[str, Any] | None = spec(None, doc="free-form: nominal file, date, residuals")
+    source: str = spec("<memory>", in_file=False)
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        joints = v["joints"]
+        if len(joints) > MAX_JOINTS:
+            ctx.fail("joints", f"{len(joints)} joints; at most {MAX_JOINTS} are supported (dhlearn.config.MAX_JOINTS)")
+        names = [j.name for j in joints]
+        for i, nm in enumerate(names):
+            if names.index(nm) != i:
+                ctx.fail(f"joints[{i}].name", f"duplicate joint name {nm!r}")
+        if len(v["home"]) != len(joints):
+            ctx.fail("home", f"expected a list of {len(joints)} numbers, got {list(v['home'])!r}")
+        for i, (h, j) in enumerate(zip(v["home"], joints)):
+            if not j.lower <= h <= j.upper:
+                ctx.fail(f"home[{i}]", f"{h} is outside [{j.lower}, {j.upper}] of {j.name}")
+        if v.get("calibration") is not None:
+            v["calibration"] = _plain(v["calibration"], "calibration", ctx.fail)
 
     @property
     def n_joints(self) -> int:
@@ -126,10 +168,13 @@ class RobotConfig:
         return tuple(j.velocity for j in self.joints)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (YAML/JSON ready) that :func:`RobotConfig.from_dict` reads back."""
+        """Plain-data form (YAML/JSON ready) that :func:`RobotConfig.from_dict` reads back.
+        ``calibration`` appears only when set (an uncalibrated arm keeps its hash)."""
         d = asdict(self)
         d["convention"] = self.convention.value
         d.pop("source")
+        if d["calibration"] is None:
+            d.pop("calibration")
         return d
 
     def config_hash(self) -> str:
@@ -151,137 +196,39 @@ class RobotConfig:
     @classmethod
     def from_dict(cls, data: Any, source: str = "<memory>") -> "RobotConfig":
         """Validate plain data (as loaded from YAML). Raises :class:`ConfigError`."""
-        return _parse_robot(data, source)
+        return parse(cls, data, source)
 
 
-# ----------------------------------------------------------------------------- parsing
+def reach_bound(config: RobotConfig) -> float:
+    """The workspace's radius: an upper bound (m) of the tool point's distance from the base
+    origin, the sum of every link length and offset and the tool offset (the triangle inequality
+    along the chain). The one reach function: env observations, goal checks, ROS goals, plots."""
+    links = sum(abs(j.a) + abs(j.d) for j in config.joints)
+    return float(links + math.sqrt(sum(x * x for x in config.tool.xyz)))
 
 
-def _mapping(value: Any, source: str, path: str) -> Mapping[str, Any]:
-    if not isinstance(value, Mapping):
-        raise ConfigError(source, path, f"expected a mapping, got {type(value).__name__}")
-    return value
+def _plain(value: Any, path: str, fail: Callable[[str, str], Any]) -> Any:
+    """A free-form section as JSON-ready data: str keys; str, number, bool, null, list and mapping
+    values; YAML dates become ISO strings (so the config hash can be computed)."""
+    if isinstance(value, Mapping):
+        out = {}
+        for k, x in value.items():
+            if not isinstance(k, str):
+                fail(path, f"keys must be strings, got {k!r}")
+            out[k] = _plain(x, f"{path}.{k}", fail)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_plain(x, f"{path}[{i}]", fail) for i, x in enumerate(value)]
+    if isinstance(value, (datetime.date, datetime.datetime)):
+        return value.isoformat()
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    fail(path, f"unsupported value {value!r}")
 
 
-def _unknown(m: Mapping[str, Any], allowed: set[str], source: str, path: str) -> None:
-    extra = sorted(set(m) - allowed)
-    if extra:
-        where = f"{path}.{extra[0]}" if path else str(extra[0])
-        raise ConfigError(source, where, f"unknown field (allowed: {', '.join(sorted(allowed))})")
-
-
-def _number(m: Mapping[str, Any], key: str, source: str, path: str, default: float | None = None) -> float:
-    where = f"{path}.{key}" if path else key
-    if key not in m:
-        if default is None:
-            raise ConfigError(source, where, "missing required field")
-        return default
-    v = m[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(source, where, f"expected a number, got {v!r}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise ConfigError(source, where, f"must be finite, got {v!r}")
-    return v
-
-
-def _vector(value: Any, length: int, source: str, where: str) -> tuple[float, ...]:
-    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != length:
-        raise ConfigError(source, where, f"expected a list of {length} numbers, got {value!r}")
-    out = []
-    for k, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-            raise ConfigError(source, f"{where}[{k}]", f"expected a finite number, got {v!r}")
-        out.append(float(v))
-    return tuple(out)
-
-
-def _parse_joint(m: Any, i: int, source: str) -> JointConfig:
-    path = f"joints[{i}]"
-    m = _mapping(m, source, path)
-    keys = {"name", "alpha", "a", "d", "theta_offset", "lower", "upper", "velocity", "effort"}
-    _unknown(m, keys, source, path)
-    name = m.get("name")
-    if not isinstance(name, str) or not name:
-        raise ConfigError(source, f"{path}.name", f"expected a non-empty string, got {name!r}")
-    j = JointConfig(
-        name=name,
-        alpha=_number(m, "alpha", source, path),
-        a=_number(m, "a", source, path),
-        d=_number(m, "d", source, path),
-        theta_offset=_number(m, "theta_offset", source, path, default=0.0),
-        lower=_number(m, "lower", source, path),
-        upper=_number(m, "upper", source, path),
-        velocity=_number(m, "velocity", source, path),
-        effort=_number(m, "effort", source, path, default=JointConfig.effort),
-    )
-    if j.lower > j.upper:
-        raise ConfigError(source, f"{path}.lower", f"lower ({j.lower}) > upper ({j.upper})")
-    if j.velocity <= 0:
-        raise ConfigError(source, f"{path}.velocity", f"must be > 0 rad/s, got {j.velocity}")
-    if j.effort <= 0:
-        raise ConfigError(source, f"{path}.effort", f"must be > 0 N m, got {j.effort}")
-    return j
-
-
-def _parse_robot(data: Any, source: str) -> RobotConfig:
-    m = _mapping(data, source, "<root>")
-    _unknown(m, {"name", "convention", "joints", "home", "tool", "control", "gripper"}, source, "")
-    name = m.get("name")
-    if not isinstance(name, str) or not name:
-        raise ConfigError(source, "name", f"expected a non-empty string, got {name!r}")
-    conv = m.get("convention")
-    try:
-        convention = DHConvention(conv)
-    except ValueError:
-        allowed = ", ".join(c.value for c in DHConvention)
-        raise ConfigError(source, "convention", f"unknown convention {conv!r} (allowed: {allowed})") from None
-    raw_joints = m.get("joints")
-    if not isinstance(raw_joints, Sequence) or isinstance(raw_joints, str) or not raw_joints:
-        raise ConfigError(source, "joints", "expected a non-empty list of joints")
-    joints = tuple(_parse_joint(j, i, source) for i, j in enumerate(raw_joints))
-    names = [j.name for j in joints]
-    for i, nm in enumerate(names):
-        if names.index(nm) != i:
-            raise ConfigError(source, f"joints[{i}].name", f"duplicate joint name {nm!r}")
-    n = len(joints)
-    if "home" in m:
-        home = _vector(m["home"], n, source, "home")
-    else:
-        home = tuple(min(max(0.0, j.lower), j.upper) for j in joints)
-    for i, (h, j) in enumerate(zip(home, joints)):
-        if not j.lower <= h <= j.upper:
-            raise ConfigError(source, f"home[{i}]", f"{h} is outside [{j.lower}, {j.upper}] of {j.name}")
-
-    tool = ToolConfig()
-    if "tool" in m:
-        t = _mapping(m["tool"], source, "tool")
-        _unknown(t, {"xyz", "rpy"}, source, "tool")
-        tool = ToolConfig(
-            xyz=_vector(t.get("xyz", [0, 0, 0]), 3, source, "tool.xyz"),  # type: ignore[arg-type]
-            rpy=_vector(t.get("rpy", [0, 0, 0]), 3, source, "tool.rpy"),  # type: ignore[arg-type]
-        )
-    control = ControlConfig()
-    if "control" in m:
-        c = _mapping(m["control"], source, "control")
-        _unknown(c, {"rate_hz"}, source, "control")
-        control = ControlConfig(rate_hz=_number(c, "rate_hz", source, "control"))
-        if control.rate_hz <= 0:
-            raise ConfigError(source, "control.rate_hz", f"must be > 0, got {control.rate_hz}")
-    gripper = GripperConfig()
-    if "gripper" in m:
-        g = _mapping(m["gripper"], source, "gripper")
-        _unknown(g, {"max_opening", "speed"}, source, "gripper")
-        gripper = GripperConfig(
-            max_opening=_number(g, "max_opening", source, "gripper", default=GripperConfig.max_opening),
-            speed=_number(g, "speed", source, "gripper", default=GripperConfig.speed),
-        )
-        if gripper.max_opening <= 0 or gripper.speed <= 0:
-            raise ConfigError(source, "gripper", "max_opening and speed must be > 0")
-    return RobotConfig(
-        name=name, convention=convention, joints=joints, home=home,
-        tool=tool, control=control, gripper=gripper, source=source,
-    )
+class UnknownRobotError(ConfigError, FileNotFoundError):
+    """A robot name that is neither a file nor a shipped config (a :class:`ConfigError`, so the
+    CLI reports it in one line, and a ``FileNotFoundError`` as before)."""
 
 
 def robot_config_path(name_or_path: str | Path) -> Path:
@@ -292,26 +239,63 @@ def robot_config_path(name_or_path: str | Path) -> Path:
     candidate = ROBOTS_DIR / f"{name_or_path}.yaml"
     if not candidate.exists():
         known = ", ".join(sorted(q.stem for q in ROBOTS_DIR.glob("*.yaml")))
-        raise FileNotFoundError(f"no robot {name_or_path!r}: not a file, and not one of: {known}")
+        raise UnknownRobotError(str(name_or_path), "<file>",
+                                f"no robot {str(name_or_path)!r}: not a file, and not one of: {known} (in {ROBOTS_DIR})")
     return candidate
 
 
+def _yaml_problem(e: Exception) -> str:
+    """One line for a PyYAML error: 'line L, column C: problem' (its str() spans several lines)."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or getattr(e, "context", None) or str(e).splitlines()[0]
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"{where}{problem}".replace("\n", " ")
+
+
+def _duplicate_keys(node: Any, path: str, source: str) -> None:
+    """ConfigError at the first mapping key given twice (YAML would silently keep the last)."""
+    import yaml  # local: keeps `import dhlearn` light
+
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[Any, int] = {}
+        for key_node, value_node in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else id(key_node)
+            where = join_path(path, str(key))
+            if key in seen:
+                raise ConfigError(source, where, f"key given twice (lines {seen[key]} and {key_node.start_mark.line + 1})")
+            seen[key] = key_node.start_mark.line + 1
+            _duplicate_keys(value_node, where, source)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _duplicate_keys(item, join_path(path, i), source)
+
+
 def read_yaml(path: str | Path) -> Any:
-    """Parse a YAML file; an unreadable file or bad YAML raises :class:`ConfigError` naming it."""
+    """Parse a YAML file. Raises :class:`ConfigError` naming the file, in one line, when it cannot
+    be read, is not UTF-8 text, is not valid YAML or gives a mapping key twice."""
     import yaml  # local: keeps `import dhlearn` light
 
     source = str(path)
     try:
-        text = Path(path).read_text()
+        raw = Path(path).read_bytes()
     except OSError as e:
         raise ConfigError(source, "<file>", f"cannot read: {e.strerror}") from e
     try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(source, "<file>", f"not a UTF-8 text file (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
+    if "\x00" in text:
+        raise ConfigError(source, "<file>", f"not a text file (NUL byte at offset {text.index(chr(0))})")
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        _duplicate_keys(node, "", source)
         return yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ConfigError(source, "<yaml>", f"not valid YAML: {e}") from e
+        raise ConfigError(source, "<yaml>", f"not valid YAML: {_yaml_problem(e)}") from None
 
 
 def load_robot_config(name_or_path: str | Path = "paper6r") -> RobotConfig:
-    """Load and validate a robot YAML by name (``paper6r``) or path."""
+    """Load and validate a robot YAML by name (``paper6r``) or path. Raises :class:`ConfigError`
+    (:class:`UnknownRobotError` for a name that is neither a file nor a shipped robot)."""
     path = robot_config_path(name_or_path)
-    return _parse_robot(read_yaml(path), str(path))
+    return parse(RobotConfig, read_yaml(path), str(path))

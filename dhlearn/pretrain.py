@@ -26,27 +26,31 @@ termination ends with 0. The summary reports the fit as the explained variance o
 from __future__ import annotations
 
 import time
+import typing
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 
+from dhlearn.schema import spec
+
 __all__ = ["PretrainConfig", "TEACHERS", "ik_teacher", "pretrain_policy"]
 
-TEACHERS = ("none", "ik")
+Teacher = Literal["none", "ik"]
+TEACHERS: tuple[str, ...] = typing.get_args(Teacher)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PretrainConfig:
-    """The ``pretrain:`` section of a training recipe."""
+    """The ``pretrain:`` section of a training recipe (walked by :func:`dhlearn.schema.parse`)."""
 
-    teacher: str = "none"  # none | ik (needs env.ik_feature)
-    steps: int = 200  # vec-env steps of teacher rollouts (x num_envs samples)
-    epochs: int = 10  # passes over the samples
-    batch_size: int = 2048
-    learning_rate: float = 1e-3
-    noise: float = 0.2  # std of the Gaussian noise on the executed action (action units)
-    value: bool = True  # also fit the critic to the discounted returns
+    teacher: Teacher = spec("none", doc="none | ik (needs env.ik_feature)")
+    steps: int = spec(200, gt=0, doc="vec-env steps of teacher rollouts (x num_envs samples)")
+    epochs: int = spec(10, gt=0, doc="passes over the samples")
+    batch_size: int = spec(2048, gt=0)
+    learning_rate: float = spec(1e-3, gt=0)
+    noise: float = spec(0.2, ge=0, doc="std of the Gaussian noise on the executed action (action units)")
+    value: bool = spec(True, doc="also fit the critic to the discounted returns")
 
     @property
     def enabled(self) -> bool:

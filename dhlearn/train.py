@@ -20,48 +20,85 @@ Heavy imports (torch, SB3, matplotlib) happen inside the functions that need the
 from __future__ import annotations
 
 import json
-import math
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+import typing
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 from dhlearn.config import ConfigError
-from dhlearn.pretrain import TEACHERS, PretrainConfig
+from dhlearn.pretrain import PretrainConfig
+from dhlearn.schema import parse, spec
 
-__all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "load_train_config", "parse_train_config",
-           "train", "ALGOS", "CURVE_SEED"]
+__all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "PPOOptions", "SACOptions",
+           "load_train_config", "parse_train_config", "train", "ALGOS", "CURVE_SEED"]
 
-ALGOS = ("ppo", "sac")
+Algo = Literal["ppo", "sac"]
+ALGOS: tuple[str, ...] = typing.get_args(Algo)
 CURVE_SEED = 2_000_000_029  # held-out goals for the learning curve (distinct from EVAL_SEED)
-_ALGO_KWARGS: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "ppo": {
-        "n_steps": int, "batch_size": int, "n_epochs": int, "gamma": float, "gae_lambda": float,
-        "clip_range": float, "ent_coef": float, "vf_coef": float, "max_grad_norm": float,
-        "target_kl": float, "normalize_advantage": bool,
-    },
-    "sac": {
-        "buffer_size": int, "learning_starts": int, "batch_size": int, "tau": float, "gamma": float,
-        "train_freq": int, "gradient_steps": int, "ent_coef": (float, str), "target_entropy": (float, str),
-    },
-}
+# the keys of env.reward: the fields of dhlearn.reach.task.RewardWeights (which imports torch; tested equal)
 _REWARD_KEYS = ("distance", "precision", "precision_eps", "success", "action")
 
 
-@dataclass(frozen=True)
-class EnvConfig:
-    """The training env: :class:`dhlearn.reach.vec_env.ReachVecEnv` arguments."""
+@dataclass(frozen=True, kw_only=True)
+class PPOOptions:
+    """``algo_kwargs`` of a PPO recipe: SB3's ``PPO`` keywords; an omitted one keeps SB3's default."""
 
-    robot: str = "paper6r"
-    num_envs: int = 256
-    start: str = "home"
-    action_scale: float = 1.0
-    success_threshold: float = 0.005  # m
-    terminate_on_success: bool = True
-    reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides
-    hard_goal_fraction: float = 0.0  # curriculum: share of resets replaying failed goals (training only)
-    ik_feature: bool | None = None  # closed-form IK slices in the observation; None: where the arm has them
+    n_steps: int | None = spec(None, gt=0)
+    batch_size: int | None = spec(None, gt=0)
+    n_epochs: int | None = spec(None, gt=0)
+    gamma: float | None = spec(None, gt=0, le=1)
+    gae_lambda: float | None = spec(None, gt=0, le=1)
+    clip_range: float | None = spec(None, gt=0)
+    ent_coef: float | None = spec(None, ge=0)
+    vf_coef: float | None = spec(None, gt=0)
+    max_grad_norm: float | None = spec(None, gt=0)
+    target_kl: float | None = spec(None, ge=0)
+    normalize_advantage: bool | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SACOptions:
+    """``algo_kwargs`` of a SAC recipe: SB3's ``SAC`` keywords; an omitted one keeps SB3's default."""
+
+    buffer_size: int | None = spec(None, gt=0)
+    learning_starts: int | None = spec(None, ge=0)
+    batch_size: int | None = spec(None, gt=0)
+    tau: float | None = spec(None, gt=0, le=1)
+    gamma: float | None = spec(None, gt=0, le=1)
+    train_freq: int | None = spec(None, gt=0)
+    gradient_steps: int | None = spec(None, gt=0)
+    ent_coef: float | str | None = spec(None, gt=0, doc="a number or 'auto' / 'auto_<init>'")
+    target_entropy: float | str | None = spec(None, doc="a number or 'auto'")
+
+
+_ALGO_OPTIONS: dict[str, type] = {"ppo": PPOOptions, "sac": SACOptions}
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """The training env: :class:`dhlearn.reach.vec_env.ReachVecEnv` arguments (the defaults are
+    :class:`dhlearn.reach.task.ReachTask`'s; tested equal)."""
+
+    robot: str = spec("paper6r", nonempty=True, doc="a robot name or a YAML path")
+    num_envs: int = spec(256, gt=0)
+    start: Literal["home", "random"] = spec("home")
+    action_scale: float = spec(1.0, gt=0)
+    success_threshold: float = spec(0.005, gt=0, doc="m")
+    terminate_on_success: bool = spec(True)
+    reward: dict[str, float] = spec(default_factory=dict, doc="RewardWeights overrides")
+    hard_goal_fraction: float = spec(0.0, ge=0, lt=1,
+                                     doc="curriculum: share of resets replaying failed goals (training only)")
+    ik_feature: bool | None = spec(None, doc="closed-form IK slices in the observation; None: where the arm has them")
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        for k, w in v.get("reward", {}).items():
+            if k not in _REWARD_KEYS:
+                ctx.fail(f"reward.{k}", f"unknown field (allowed: {', '.join(_REWARD_KEYS)})")
+            if (w <= 0) if k == "precision_eps" else (w < 0):
+                ctx.fail(f"reward.{k}", f"must be {'>' if k == 'precision_eps' else '>='} 0, got {w}")
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (reward as a RewardWeights)."""
@@ -74,85 +111,64 @@ class EnvConfig:
         }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PolicyConfig:
-    net_arch: tuple[int, ...] = (64, 64)
-    log_std_init: float = -1.5  # initial action noise std = exp(-1.5) = 0.22 (PPO, SAC's gSDE off)
-    activation: str = "tanh"
+    net_arch: tuple[int, ...] = spec((64, 64), nonempty=True, gt=0, doc="hidden layer widths")
+    log_std_init: float = spec(-1.5, doc="initial action noise std = exp(-1.5) = 0.22 (PPO, SAC's gSDE off)")
+    activation: Literal["tanh", "relu"] = spec("tanh")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EvalConfig:
-    goals: int = 1000  # held-out goals of the final evaluation
-    curve_goals: int = 200  # held-out goals of each learning-curve point
-    curve_every_s: float = 15.0
+    goals: int = spec(1000, gt=0, doc="held-out goals of the final evaluation")
+    curve_goals: int = spec(200, gt=0, doc="held-out goals of each learning-curve point")
+    curve_every_s: float = spec(15.0, gt=0, doc="s")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
-    """A validated training recipe."""
+    """A validated training recipe (walked by :func:`dhlearn.schema.parse`)."""
 
-    name: str
-    algo: str
-    seed: int
-    total_timesteps: int
-    env: EnvConfig
-    policy: PolicyConfig
-    eval: EvalConfig
-    learning_rate: float = 3e-4
-    lr_schedule: str = "linear"  # constant | linear (to 0 at total_timesteps, or at max_wall_s if sooner)
-    max_wall_s: float | None = None  # stop early at this training wall time (s)
-    torch_threads: int = 1
-    algo_kwargs: dict[str, Any] = field(default_factory=dict)
-    pretrain: PretrainConfig = PretrainConfig()
-    source: str = "<memory>"
+    name: str = spec(doc="the run's directory name under the output folder")
+    algo: Algo = spec()
+    seed: int = spec(0, ge=0)
+    total_timesteps: int = spec(gt=0)
+    env: EnvConfig = spec(default_factory=EnvConfig)
+    policy: PolicyConfig = spec(default_factory=PolicyConfig)
+    eval: EvalConfig = spec(default_factory=EvalConfig)
+    learning_rate: float = spec(3e-4, gt=0)
+    lr_schedule: Literal["constant", "linear"] = spec(
+        "linear", doc="constant | linear (to 0 at total_timesteps, or at max_wall_s if sooner)")
+    max_wall_s: float | None = spec(None, gt=0, doc="stop early at this training wall time (s)")
+    torch_threads: int = spec(1, gt=0)
+    algo_kwargs: dict[str, Any] = spec(default_factory=dict, doc="PPOOptions / SACOptions, by algo")
+    pretrain: PretrainConfig = spec(default_factory=PretrainConfig)
+    source: str = spec("<memory>", in_file=False)
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        from dhlearn.evaluate import EVAL_SEED
+
+        name = v["name"]
+        if not name or any(c in name for c in "/\\") or name.startswith("."):
+            ctx.fail("name", f"must be a plain directory name, got {name!r}")
+        options = ctx.parse(_ALGO_OPTIONS[v["algo"]], v.get("algo_kwargs"), "algo_kwargs")
+        v["algo_kwargs"] = {k: x for k, x in asdict(options).items() if x is not None}
+        env: EnvConfig = v.get("env", EnvConfig())
+        pre: PretrainConfig = v.get("pretrain", PretrainConfig())
+        if pre.enabled and v["algo"] != "ppo":
+            ctx.fail("pretrain.teacher", f"behaviour cloning warm-starts PPO's actor-critic, not {v['algo']}")
+        if pre.enabled and env.ik_feature is False:
+            ctx.fail("pretrain.teacher", "the ik teacher reads the observation's IK feature: env.ik_feature is false")
+        seed = v.get("seed", 0)
+        n_seeds = env.num_envs * (2 if pre.enabled else 1)  # the warm start's env takes the next block
+        if seed <= EVAL_SEED < seed + n_seeds or seed <= CURVE_SEED < seed + n_seeds:
+            ctx.fail("seed", f"env seeds {seed}..{seed + n_seeds - 1} would reuse the held-out goal seeds")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d.pop("source")
         return d
-
-
-# ----------------------------------------------------------------------------- validation
-
-
-def _get(m: Mapping[str, Any], key: str, kind: type | tuple[type, ...], default: Any, src: str, where: str) -> Any:
-    path = f"{where}.{key}" if where else key
-    if key not in m:
-        if default is _REQUIRED:
-            raise ConfigError(src, path, "missing required field")
-        return default
-    v = m[key]
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    if float in kinds and isinstance(v, int) and not isinstance(v, bool):
-        v = float(v)
-    if isinstance(v, bool) and bool not in kinds:
-        raise ConfigError(src, path, f"expected {'/'.join(k.__name__ for k in kinds)}, got {v!r}")
-    if not isinstance(v, kinds):
-        raise ConfigError(src, path, f"expected {'/'.join(k.__name__ for k in kinds)}, got {v!r}")
-    if isinstance(v, float) and not math.isfinite(v):
-        raise ConfigError(src, path, f"must be finite, got {v!r}")
-    return v
-
-
-_REQUIRED = object()
-
-
-def _section(m: Mapping[str, Any], key: str, allowed: set[str], src: str) -> Mapping[str, Any]:
-    v = m.get(key, {})
-    if v is None:
-        v = {}
-    if not isinstance(v, Mapping):
-        raise ConfigError(src, key, f"expected a mapping, got {type(v).__name__}")
-    extra = sorted(set(v) - allowed)
-    if extra:
-        raise ConfigError(src, f"{key}.{extra[0]}", f"unknown field (allowed: {', '.join(sorted(allowed))})")
-    return v
-
-
-def _positive(v: float, src: str, path: str, strict: bool = True) -> None:
-    if (v <= 0) if strict else (v < 0):
-        raise ConfigError(src, path, f"must be {'>' if strict else '>='} 0, got {v}")
 
 
 def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
@@ -167,122 +183,8 @@ def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
 
 
 def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
-    """Validate plain data (as loaded from YAML) into a :class:`TrainConfig`."""
-    from dhlearn.evaluate import EVAL_SEED
-
-    src = source
-    if not isinstance(data, Mapping):
-        raise ConfigError(src, "<root>", f"expected a mapping, got {type(data).__name__}")
-    top = {"name", "algo", "seed", "total_timesteps", "env", "policy", "eval", "learning_rate", "lr_schedule",
-           "max_wall_s", "torch_threads", "algo_kwargs", "pretrain"}
-    extra = sorted(set(data) - top)
-    if extra:
-        raise ConfigError(src, extra[0], f"unknown field (allowed: {', '.join(sorted(top))})")
-    name = _get(data, "name", str, _REQUIRED, src, "")
-    if not name or any(c in name for c in "/\\") or name.startswith("."):
-        raise ConfigError(src, "name", f"must be a plain directory name, got {name!r}")
-    algo = _get(data, "algo", str, _REQUIRED, src, "")
-    if algo not in ALGOS:
-        raise ConfigError(src, "algo", f"unknown algorithm {algo!r} (allowed: {', '.join(ALGOS)})")
-    seed = _get(data, "seed", int, 0, src, "")
-    total = _get(data, "total_timesteps", int, _REQUIRED, src, "")
-    _positive(total, src, "total_timesteps")
-    lr = _get(data, "learning_rate", float, 3e-4, src, "")
-    _positive(lr, src, "learning_rate")
-    sched = _get(data, "lr_schedule", str, "linear", src, "")
-    if sched not in ("constant", "linear"):
-        raise ConfigError(src, "lr_schedule", f"must be 'constant' or 'linear', got {sched!r}")
-    max_wall = _get(data, "max_wall_s", (float, type(None)), None, src, "")
-    if max_wall is not None:
-        _positive(max_wall, src, "max_wall_s")
-    threads = _get(data, "torch_threads", int, 1, src, "")
-    _positive(threads, src, "torch_threads")
-
-    e = _section(data, "env", {f.name for f in EnvConfig.__dataclass_fields__.values()}, src)
-    reward = e.get("reward", {}) or {}
-    if not isinstance(reward, Mapping):
-        raise ConfigError(src, "env.reward", f"expected a mapping, got {type(reward).__name__}")
-    for k, v in reward.items():
-        if k not in _REWARD_KEYS:
-            raise ConfigError(src, f"env.reward.{k}", f"unknown field (allowed: {', '.join(_REWARD_KEYS)})")
-        _get(reward, k, float, _REQUIRED, src, "env.reward")
-        _positive(float(v), src, f"env.reward.{k}", strict=(k == "precision_eps"))
-    env = EnvConfig(
-        robot=_get(e, "robot", str, "paper6r", src, "env"),
-        num_envs=_get(e, "num_envs", int, 256, src, "env"),
-        start=_get(e, "start", str, "home", src, "env"),
-        action_scale=_get(e, "action_scale", float, 1.0, src, "env"),
-        success_threshold=_get(e, "success_threshold", float, 0.005, src, "env"),
-        terminate_on_success=_get(e, "terminate_on_success", bool, True, src, "env"),
-        reward={k: float(v) for k, v in reward.items()},
-        hard_goal_fraction=_get(e, "hard_goal_fraction", float, 0.0, src, "env"),
-        ik_feature=_get(e, "ik_feature", (bool, type(None)), None, src, "env"),
-    )
-    if not 0.0 <= env.hard_goal_fraction < 1.0:
-        raise ConfigError(src, "env.hard_goal_fraction", f"must be in [0, 1), got {env.hard_goal_fraction}")
-    _positive(env.num_envs, src, "env.num_envs")
-    _positive(env.action_scale, src, "env.action_scale")
-    _positive(env.success_threshold, src, "env.success_threshold")
-    if env.start not in ("home", "random"):
-        raise ConfigError(src, "env.start", f"must be 'home' or 'random', got {env.start!r}")
-
-    p = _section(data, "policy", {"net_arch", "log_std_init", "activation"}, src)
-    arch = p.get("net_arch", [64, 64])
-    if not isinstance(arch, list) or not arch or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in arch):
-        raise ConfigError(src, "policy.net_arch", f"expected a non-empty list of positive ints, got {arch!r}")
-    act = _get(p, "activation", str, "tanh", src, "policy")
-    if act not in ("tanh", "relu"):
-        raise ConfigError(src, "policy.activation", f"must be 'tanh' or 'relu', got {act!r}")
-    policy = PolicyConfig(net_arch=tuple(arch), log_std_init=_get(p, "log_std_init", float, -1.5, src, "policy"),
-                          activation=act)
-
-    ev = _section(data, "eval", {"goals", "curve_goals", "curve_every_s"}, src)
-    evc = EvalConfig(
-        goals=_get(ev, "goals", int, 1000, src, "eval"),
-        curve_goals=_get(ev, "curve_goals", int, 200, src, "eval"),
-        curve_every_s=_get(ev, "curve_every_s", float, 15.0, src, "eval"),
-    )
-    _positive(evc.goals, src, "eval.goals")
-    _positive(evc.curve_goals, src, "eval.curve_goals")
-    _positive(evc.curve_every_s, src, "eval.curve_every_s")
-
-    pt = _section(data, "pretrain", set(PretrainConfig.__dataclass_fields__), src)
-    dflt = PretrainConfig()
-    pre = PretrainConfig(**{
-        k: _get(pt, k, type(getattr(dflt, k)), getattr(dflt, k), src, "pretrain")
-        for k in PretrainConfig.__dataclass_fields__
-    })
-    if pre.teacher not in TEACHERS:
-        raise ConfigError(src, "pretrain.teacher", f"must be one of {', '.join(TEACHERS)}, got {pre.teacher!r}")
-    if pre.enabled and algo != "ppo":
-        raise ConfigError(src, "pretrain.teacher", f"behaviour cloning warm-starts PPO's actor-critic, not {algo}")
-    if pre.enabled and env.ik_feature is False:
-        raise ConfigError(src, "pretrain.teacher", "the ik teacher reads the observation's IK feature: env.ik_feature is false")
-    for k in ("steps", "epochs", "batch_size", "learning_rate"):
-        _positive(getattr(pre, k), src, f"pretrain.{k}")
-    _positive(pre.noise, src, "pretrain.noise", strict=False)
-    if seed < 0:
-        raise ConfigError(src, "seed", f"must be >= 0, got {seed}")
-    n_seeds = env.num_envs * (2 if pre.enabled else 1)  # the warm start's env takes the next block
-    if seed <= EVAL_SEED < seed + n_seeds or seed <= CURVE_SEED < seed + n_seeds:
-        raise ConfigError(src, "seed", f"env seeds {seed}..{seed + n_seeds - 1} would reuse the held-out goal seeds")
-
-    ak = data.get("algo_kwargs", {}) or {}
-    if not isinstance(ak, Mapping):
-        raise ConfigError(src, "algo_kwargs", f"expected a mapping, got {type(ak).__name__}")
-    allowed = _ALGO_KWARGS[algo]
-    kwargs: dict[str, Any] = {}
-    for k in ak:
-        if k not in allowed:
-            raise ConfigError(src, f"algo_kwargs.{k}", f"not a {algo} option here (allowed: {', '.join(sorted(allowed))})")
-        kwargs[k] = _get(ak, k, allowed[k], _REQUIRED, src, "algo_kwargs")
-        if isinstance(kwargs[k], (int, float)) and not isinstance(kwargs[k], bool):
-            _positive(kwargs[k], src, f"algo_kwargs.{k}", strict=k not in ("ent_coef", "learning_starts", "target_kl"))
-    return TrainConfig(
-        name=name, algo=algo, seed=seed, total_timesteps=total, env=env, policy=policy, eval=evc,
-        learning_rate=lr, lr_schedule=sched, max_wall_s=max_wall, torch_threads=threads, algo_kwargs=kwargs,
-        pretrain=pre, source=src,
-    )
+    """Validate plain data (as loaded from YAML) into a :class:`TrainConfig`. Raises :class:`ConfigError`."""
+    return parse(TrainConfig, data, source)
 
 
 def load_train_config(path: str | Path) -> TrainConfig:

@@ -15,6 +15,7 @@ from gymnasium import spaces
 
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
+from dhlearn.reach.inputs import check_actions, check_goals
 from dhlearn.reach.observation import observation_bounds
 from dhlearn.reach.task import REWARD_TERMS, ReachTask
 
@@ -116,10 +117,7 @@ class ReachEnv(gym.Env):
         q, q_target, goal = self.task.reset_from_uniform(u)
         options = options or {}
         if "goal" in options:
-            g = np.asarray(options["goal"], dtype=np.float64).reshape(-1)
-            if g.shape != (3,) or not np.all(np.isfinite(g)):
-                raise ValueError(f"options['goal'] must be 3 finite numbers (m), got {options['goal']!r}")
-            goal = torch.as_tensor(g, dtype=self.task.dtype).reshape(1, 3)
+            goal = check_goals(self.task.config, options["goal"], 1, self.task.dtype)
         if "q" in options:
             qs = np.asarray(options["q"], dtype=np.float64).reshape(-1)
             if qs.shape != (self.task.n,) or not np.all(np.isfinite(qs)):
@@ -146,7 +144,7 @@ class ReachEnv(gym.Env):
     def _step_tensors(self, action: Any, action_term: bool):
         if self._q is None:
             raise RuntimeError("call reset() before step()")
-        a = torch.as_tensor(np.asarray(action, dtype=np.float32).reshape(1, self.task.n))
+        a = check_actions(action, 1, self.task.n)
         res = self.task.step(self._q, self._q_target, self._goal, a, action_term=action_term)  # type: ignore[arg-type]
         self._q, self._q_target, self._obs = res.q, res.q_target, res.obs
         info: dict[str, Any] = {k: float(v[0]) for k, v in res.terms.items()}

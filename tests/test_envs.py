@@ -17,7 +17,8 @@ import dhlearn
 import envs
 from dhlearn import load_robot
 from dhlearn.actuator import track_targets
-from dhlearn.reach.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim, reach_of
+from dhlearn.config import reach_bound
+from dhlearn.reach.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim
 from dhlearn.reach.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
 from dhlearn.reach.vec_env import ReachVecEnv
 from envs.reach import ReachEnv
@@ -125,7 +126,7 @@ def test_reset_seed_is_reproducible_and_goals_are_reachable():
     q = robot.lower + u * (robot.upper - robot.lower)
     expected = robot.fk(q)[:, :3, 3]
     np.testing.assert_allclose(task.goals_from_uniform(u).double().numpy(), expected.numpy(), atol=F32_TOL)
-    assert float(expected.norm(dim=-1).max()) <= reach_of(robot)
+    assert float(expected.norm(dim=-1).max()) <= reach_bound(robot.config)
 
 
 def test_reward_terms_sum_to_reward_and_distance_is_true():
@@ -174,8 +175,8 @@ def test_success_within_5mm_terminates_and_100_steps_truncate():
     env.reset(seed=0, options={"goal": p_home + np.array([0.0, 0.0, 0.006])})
     _, _, term, _, info = env.step(np.zeros(6, np.float32))
     assert not term and not info["is_success"]
-    # an unreachable goal never terminates: the time limit truncates at 100 steps
-    env.reset(seed=0, options={"goal": [5.0, 0.0, 0.0]})
+    # a goal the held arm never reaches never terminates: the time limit truncates at 100 steps
+    env.reset(seed=0, options={"goal": p_home + np.array([0.0, 0.0, 0.05])})
     steps = 0
     while True:
         steps += 1
@@ -191,13 +192,27 @@ def test_bad_inputs_raise_clear_errors():
         env.step(np.zeros(6, np.float32))
     with pytest.raises(ValueError, match="goal"):
         env.reset(options={"goal": [0.1, 0.2]})
+    for bad in ([np.nan, 0.0, 0.0], [1e30, 0.0, 0.0], [0.0, np.inf, 0.0]):
+        with pytest.raises(ValueError, match="goal must be finite" if not np.isfinite(bad).all() else "outside the workspace"):
+            env.reset(options={"goal": bad})
+    reach = reach_bound(env.task.config)
+    with pytest.raises(ValueError, match=r"outside the workspace of paper6r \(reach <= 0.557 m\)"):
+        env.reset(options={"goal": [0.0, 0.0, reach * 1.001]})
+    env.reset(seed=0, options={"goal": [0.0, 0.0, reach * 0.999]})  # at the boundary: accepted
     with pytest.raises(ValueError, match="start"):
         ReachEnv(start="sideways")
     with pytest.raises(ValueError, match="render_mode"):
         ReachEnv(render_mode="human")
     env.reset(seed=0)
-    with pytest.raises(ValueError):
-        env.step(np.zeros(5, np.float32))
+    for shape in ((5,), (7,), (2, 3), (1, 6, 1), ()):  # (2, 3) has 6 values: refused all the same
+        with pytest.raises(ValueError, match=r"action must have shape \(6,\)"):
+            env.step(np.zeros(shape, np.float32))
+    env.step(np.full(6, np.nan, np.float32))  # the right shape: a NaN holds its joint (not refused)
+    venv = ReachVecEnv(4, seed=0)
+    venv.reset()
+    with pytest.raises(ValueError, match=r"action must have shape \(4, 6\)"):
+        venv.step(np.zeros(24, np.float32))
+    venv.close()
 
 
 def test_render_rgb_array_draws_something():

@@ -236,3 +236,35 @@ def test_export_cli(exported, tmp_path, capsys):
     assert (tmp_path / "cli" / "policy.json").exists()
     assert main(["export", str(tmp_path / "no_such_run")]) == 1
     assert "no training run" in capsys.readouterr().err
+
+
+def test_metadata_is_typed_and_refuses_unknown_or_wrong_fields(exported, tmp_path):
+    """policy.json is walked into typed sections: unknown keys, wrong types and limits that are
+    not ordered are errors naming the file and the field."""
+    from dhlearn.policy.metadata import parse_metadata
+
+    _, _, meta_path = exported
+    doc = json.loads(meta_path.read_text())
+    m = parse_metadata(doc, "p.json")
+    assert m.robot.lower == tuple(doc["robot"]["lower"]) and m.onnx.sha256 == doc["onnx"]["sha256"]
+    assert m.input_names == ["q", "q_target", "goal"] and m.raw == doc
+    cases = [
+        (lambda d: d.__setitem__("colour", 1), "colour: unknown field"),
+        (lambda d: d["robot"].__setitem__("lenght", 1), "robot.lenght: unknown field"),
+        (lambda d: d["robot"].__setitem__("limits_hash", -1), "robot.limits_hash: must be >= 0"),
+        (lambda d: d["robot"].__setitem__("limits_hash", 2**32), "robot.limits_hash: must be <= 4.29497e+09"),
+        (lambda d: d["robot"]["upper"].__setitem__(2, -10.0), "robot.lower[2]: robot limits must have lower < upper"),
+        (lambda d: d["robot"]["lower"].pop(), "robot.lower: must be a list of 6 entries, got 5"),
+        (lambda d: d["control"].__setitem__("rate_hz", "fast"), "control.rate_hz: expected a number"),
+        (lambda d: d["inputs"][0].pop("shape"), "inputs[0].shape: missing required field"),
+        (lambda d: d.__setitem__("format_version", 2), "format_version: 2 is not supported"),
+        (lambda d: d.__setitem__("format", "other"), "format is 'other'"),
+    ]
+    for mutate, fragment in cases:
+        d = json.loads(meta_path.read_text())
+        mutate(d)
+        p = tmp_path / "policy.json"
+        p.write_text(json.dumps(d))
+        with pytest.raises(PolicyError) as e:
+            load_metadata(p)
+        assert str(e.value).startswith(f"{p}: ") and fragment in str(e.value), str(e.value)

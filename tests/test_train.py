@@ -76,6 +76,45 @@ def test_unknown_robot_and_bad_yaml_are_config_errors(tmp_path):
         load_train_config(p)
 
 
+def test_recipe_duplicate_keys_and_binary_files_are_refused(tmp_path):
+    p = tmp_path / "r.yaml"
+    p.write_text(SMOKE.read_text() + "\nseed: 7\n")  # smoke.yaml already has a seed
+    with pytest.raises(ConfigError, match=r"r.yaml: seed: key given twice"):
+        load_train_config(p)
+    p.write_bytes(b"\xff\xd8\xff\xe0 JFIF")
+    with pytest.raises(ConfigError, match=r"r.yaml: <file>: not a UTF-8 text file"):
+        load_train_config(p)
+
+
+def test_recipe_defaults_are_the_tasks_and_reward_keys_its_fields():
+    """EnvConfig states the task's defaults (it cannot import the torch task to read them):
+    they must not drift from ReachTask's signature, nor env.reward's keys from RewardWeights."""
+    import dataclasses
+    import inspect
+
+    from dhlearn.reach.task import ReachTask, RewardWeights
+    from dhlearn.train import _REWARD_KEYS, EnvConfig
+
+    sig = inspect.signature(ReachTask.__init__).parameters
+    env = EnvConfig()
+    for name in ("robot", "start", "action_scale", "success_threshold", "terminate_on_success", "ik_feature"):
+        assert getattr(env, name) == sig[name].default, name
+    assert _REWARD_KEYS == tuple(f.name for f in dataclasses.fields(RewardWeights))
+    cfg = parse_train_config({"name": "x", "algo": "ppo", "total_timesteps": 10})  # every section omitted
+    assert cfg.env == env and cfg.seed == 0 and cfg.algo_kwargs == {} and not cfg.pretrain.enabled
+
+
+def test_algo_kwargs_are_typed_per_algorithm():
+    base = {"name": "x", "total_timesteps": 10}
+    cfg = parse_train_config(dict(base, algo="sac", algo_kwargs={"ent_coef": "auto", "buffer_size": 100, "tau": None}))
+    assert cfg.algo_kwargs == {"ent_coef": "auto", "buffer_size": 100}
+    for algo, kw, field in [("ppo", {"gamma": 1.5}, "algo_kwargs.gamma"), ("ppo", {"normalize_advantage": 1}, "algo_kwargs.normalize_advantage"),
+                            ("sac", {"n_steps": 8}, "algo_kwargs.n_steps"), ("sac", {"ent_coef": [1]}, "algo_kwargs.ent_coef")]:
+        with pytest.raises(ConfigError) as err:
+            parse_train_config(dict(base, algo=algo, algo_kwargs=kw), "r.yaml")
+        assert err.value.field == field
+
+
 def test_smoke_training_writes_a_complete_run_and_eval_cli_reads_it(tmp_path, capsys):
     from dhlearn.cli import main
 

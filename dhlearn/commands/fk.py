@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 
+from dhlearn.commands._args import finite_float
+
 NAME = "fk"
 HELP = "tool pose for joint angles (matrix, xyz+rpy or JSON)"
 DESCRIPTION = """\
@@ -21,7 +23,7 @@ R = Rz(yaw) Ry(pitch) Rx(roll)), or deg with --deg.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("q", nargs="+", type=float, help="joint angles, one per joint")
+    p.add_argument("q", nargs="+", type=finite_float, help="joint angles, one per joint (finite)")
     p.add_argument("--robot", default="paper6r", help="robot name or YAML path (default: paper6r)")
     p.add_argument("--deg", action="store_true", help="angles in and rpy out in degrees")
     p.add_argument("--format", choices=("matrix", "xyzrpy", "json"), default="matrix", help="output (default: matrix)")

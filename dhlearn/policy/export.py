@@ -43,7 +43,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for
+from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for, parse_metadata
 
 __all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
 
@@ -323,5 +323,6 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         "check": {"states": int(check_states), "seed": int(seed + 1), "max_abs_diff": diffs,
                   "onnxruntime": ort.__version__},
     }
+    parse_metadata(meta, str(meta_path))  # what is written is what load_metadata reads
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")
     return onnx_path, meta_path

@@ -6,25 +6,28 @@ everything the host needs besides the graph: the arm it was trained for (config 
 hash, joint names and limits), the control rate, and the graph's inputs and outputs, so a
 deployment host needs neither torch nor the robot's YAML.
 
-Format (``format = "dhlearn-policy"``, ``format_version = 1``): see :data:`REQUIRED` and the
-exporter's docstring.
+Format (``format = "dhlearn-policy"``, ``format_version = 1``): the typed sections below (walked by
+:func:`dhlearn.schema.parse`: unknown keys are refused, each default is written once, on its
+field) and the exporter's docstring.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PolicyError", "PolicyMetadata", "load_metadata", "FORMAT", "FORMAT_VERSION", "REQUIRED", "metadata_path_for"]
+from dhlearn.schema import ConfigError, parse, spec
+
+__all__ = ["PolicyError", "PolicyMetadata", "RobotSection", "ControlSection", "TaskSection", "TensorSpec",
+           "OnnxSection", "load_metadata", "parse_metadata", "FORMAT", "FORMAT_VERSION", "REQUIRED",
+           "metadata_path_for"]
 
 FORMAT = "dhlearn-policy"
 FORMAT_VERSION = 1
 BATCH_DIM = "batch"  # name of the graph's symbolic batch axis
-# top-level keys every policy.json has
-REQUIRED = ("format", "format_version", "robot", "control", "inputs", "outputs", "observation", "action", "onnx")
 
 
 class PolicyError(ValueError):
@@ -38,57 +41,141 @@ def metadata_path_for(onnx_path: str | Path) -> Path:
     return p.with_suffix(".json")
 
 
-@dataclass(frozen=True)
-class PolicyMetadata:
-    """Parsed ``policy.json``. ``raw`` holds the whole document.
+@dataclass(frozen=True, kw_only=True)
+class RobotSection:
+    """``robot``: the arm the policy was trained for (from its :class:`dhlearn.config.RobotConfig`)."""
 
+    name: str = spec(nonempty=True)
+    source: str = spec("", doc="the robot YAML it was exported from")
+    config_hash: str = spec(nonempty=True, doc="RobotConfig.config_hash()")
+    limits_hash: int = spec(ge=0, le=0xFFFFFFFF, doc="RobotConfig.limits_hash(), uint32")
+    limits_hash_hex: str = spec("", doc="the same, for people")
+    n_joints: int = spec(ge=1)
+    joint_names: tuple[str, ...] = spec()
+    lower: tuple[float, ...] = spec(doc="rad")
+    upper: tuple[float, ...] = spec(doc="rad")
+    velocity: tuple[float, ...] = spec(gt=0, doc="rad/s")
+    home: tuple[float, ...] | None = spec(None, doc="rad")
+    reach_m: float = spec(gt=0, doc="upper bound of the tool point's distance from the base (m)")
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        n = v["n_joints"]
+        for k in ("joint_names", "lower", "upper", "velocity", "home"):
+            if v.get(k) is not None and len(v[k]) != n:
+                ctx.fail(k, f"must be a list of {n} entries, got {len(v[k])}")
+        for i, (lo, hi) in enumerate(zip(v["lower"], v["upper"])):
+            if not lo < hi:
+                ctx.fail(f"lower[{i}]", f"robot limits must have lower < upper, got {lo}, {hi}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlSection:
+    rate_hz: float = spec(gt=0, doc="Hz")
+    dt_s: float | None = spec(None, gt=0, doc="s, = 1 / rate_hz")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSection:
+    success_threshold_m: float = spec(0.005, gt=0, doc="the training task's success radius (m)")
+    start: str = spec("home")
+    action_scale: float = spec(1.0, gt=0)
+    dtype: str = spec("float32")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TensorSpec:
+    """One graph input or output."""
+
+    name: str = spec(nonempty=True)
+    shape: tuple[str | int, ...] = spec(nonempty=True, doc=f"'{BATCH_DIM}' for the symbolic batch axis")
+    dtype: str = spec("float32")
+    unit: str = spec("")
+    meaning: str = spec("")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OnnxSection:
+    file: str = spec(nonempty=True)
+    opset: int = spec(gt=0)
+    sha256: str | None = spec(None, doc="of the graph file; checked before loading it")
+    exporter: str = spec("")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PolicyMetadata:
+    """Parsed ``policy.json`` (walked by :func:`dhlearn.schema.parse`). ``raw`` holds the document.
+
+    The sections a host reads (robot, control, task, inputs, outputs, onnx) are typed; the records
+    of how the policy was made (run, observation, action, check) are kept as mappings.
     Also usable as the ``config`` of :meth:`dhlearn.protocol.client.McuClient.handshake` (it has
     ``name``, ``source``, ``n_joints`` and ``limits_hash()``), so deployment needs no robot YAML.
     """
 
-    raw: dict[str, Any]
-    source: str
+    format: str = spec()
+    format_version: int = spec()
+    created: str = spec("")
+    dhlearn_version: str = spec("")
+    run: dict[str, Any] = spec(default_factory=dict)
+    robot: RobotSection = spec()
+    control: ControlSection = spec()
+    task: TaskSection = spec(default_factory=TaskSection)
+    inputs: tuple[TensorSpec, ...] = spec()
+    outputs: tuple[TensorSpec, ...] = spec()
+    observation: dict[str, Any] = spec()
+    action: dict[str, Any] = spec()
+    onnx: OnnxSection = spec()
+    check: dict[str, Any] = spec(default_factory=dict)
+    raw: dict[str, Any] = spec(default_factory=dict, in_file=False)
+    source: str = spec("<memory>", in_file=False)
+
+    @staticmethod
+    def _validate(v: dict[str, Any], ctx: Any) -> None:
+        if v["format"] != FORMAT:
+            ctx.fail("format", f"is {v['format']!r}, expected {FORMAT!r}")
+        if v["format_version"] != FORMAT_VERSION:
+            ctx.fail("format_version", f"{v['format_version']!r} is not supported (this dhlearn reads {FORMAT_VERSION})")
 
     # ---------------------------------------------------------------- robot
     @property
     def name(self) -> str:
-        return str(self.raw["robot"]["name"])
+        return self.robot.name
 
     @property
     def n_joints(self) -> int:
-        return int(self.raw["robot"]["n_joints"])
+        return self.robot.n_joints
 
     @property
     def joint_names(self) -> list[str]:
-        return list(self.raw["robot"]["joint_names"])
+        return list(self.robot.joint_names)
 
     @property
     def lower(self) -> list[float]:
         """(n,) joint lower limits (rad)."""
-        return [float(v) for v in self.raw["robot"]["lower"]]
+        return list(self.robot.lower)
 
     @property
     def upper(self) -> list[float]:
         """(n,) joint upper limits (rad)."""
-        return [float(v) for v in self.raw["robot"]["upper"]]
+        return list(self.robot.upper)
 
     @property
     def config_hash(self) -> str:
-        return str(self.raw["robot"]["config_hash"])
+        return self.robot.config_hash
 
     def limits_hash(self) -> int:
         """The robot's ``limits_hash()`` at export time (uint32), checked in the MCU handshake."""
-        return int(self.raw["robot"]["limits_hash"])
+        return self.robot.limits_hash
 
     @property
     def reach(self) -> float:
         """Upper bound of the tool point's distance from the base (m)."""
-        return float(self.raw["robot"]["reach_m"])
+        return self.robot.reach_m
 
     # ---------------------------------------------------------------- control
     @property
     def rate_hz(self) -> float:
-        return float(self.raw["control"]["rate_hz"])
+        return self.control.rate_hz
 
     @property
     def dt(self) -> float:
@@ -97,54 +184,37 @@ class PolicyMetadata:
 
     @property
     def input_names(self) -> list[str]:
-        return [i["name"] for i in self.raw["inputs"]]
+        return [i.name for i in self.inputs]
 
     @property
     def output_names(self) -> list[str]:
-        return [o["name"] for o in self.raw["outputs"]]
+        return [o.name for o in self.outputs]
 
     @property
     def success_threshold(self) -> float:
         """The training task's success radius (m)."""
-        return float(self.raw.get("task", {}).get("success_threshold_m", 0.005))
+        return self.task.success_threshold_m
+
+
+# top-level keys every policy.json has: the fields of PolicyMetadata without a default
+REQUIRED: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(PolicyMetadata)
+                                  if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+
+
+def parse_metadata(d: Any, source: str = "<memory>") -> PolicyMetadata:
+    """Validate a loaded ``policy.json`` document. Raises :class:`PolicyError` naming the source
+    and the field (``policy.json: robot.limits_hash: must be <= 4.29497e+09, got -1``)."""
+    if isinstance(d, dict) and d.get("format") != FORMAT:  # say what the file is before its fields
+        raise _fail(source, f"format is {d.get('format')!r}, expected {FORMAT!r}: not a dhlearn policy.json")
+    try:
+        meta = parse(PolicyMetadata, d, source)
+    except ConfigError as e:
+        raise PolicyError(str(e)) from None
+    return dataclasses.replace(meta, raw=d)
 
 
 def _fail(src: str, msg: str) -> PolicyError:
     return PolicyError(f"{src}: {msg}")
-
-
-def _validate(d: Any, src: str) -> dict[str, Any]:
-    if not isinstance(d, dict):
-        raise _fail(src, f"expected a JSON object, got {type(d).__name__}")
-    missing = [k for k in REQUIRED if k not in d]
-    if missing:
-        raise _fail(src, f"missing field(s) {missing}: not a dhlearn policy.json")
-    if d["format"] != FORMAT:
-        raise _fail(src, f"format is {d['format']!r}, expected {FORMAT!r}")
-    if d["format_version"] != FORMAT_VERSION:
-        raise _fail(src, f"format_version {d['format_version']!r} is not supported (this dhlearn reads {FORMAT_VERSION})")
-    r = d["robot"]
-    for k in ("name", "n_joints", "joint_names", "lower", "upper", "velocity", "limits_hash", "config_hash", "reach_m"):
-        if k not in r:
-            raise _fail(src, f"robot.{k} is missing")
-    n = r["n_joints"]
-    if not isinstance(n, int) or n < 1:
-        raise _fail(src, f"robot.n_joints must be a positive int, got {n!r}")
-    for k in ("joint_names", "lower", "upper", "velocity"):
-        if not isinstance(r[k], list) or len(r[k]) != n:
-            raise _fail(src, f"robot.{k} must be a list of {n} entries")
-    for lo, hi in zip(r["lower"], r["upper"]):
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise _fail(src, f"robot limits must be finite with lower < upper, got {lo}, {hi}")
-    if not isinstance(r["limits_hash"], int) or not 0 <= r["limits_hash"] <= 0xFFFFFFFF:
-        raise _fail(src, f"robot.limits_hash must be a uint32, got {r['limits_hash']!r}")
-    rate = d["control"].get("rate_hz")
-    if not isinstance(rate, (int, float)) or not (math.isfinite(rate) and rate > 0):
-        raise _fail(src, f"control.rate_hz must be > 0, got {rate!r}")
-    for key in ("inputs", "outputs"):
-        if not isinstance(d[key], list) or not all(isinstance(e, dict) and "name" in e and "shape" in e for e in d[key]):
-            raise _fail(src, f"{key} must be a list of {{name, shape, ...}}")
-    return d
 
 
 def load_metadata(path: str | Path) -> PolicyMetadata:
@@ -160,8 +230,10 @@ def load_metadata(path: str | Path) -> PolicyMetadata:
         text = p.read_text()
     except OSError as e:
         raise _fail(src, f"cannot read the policy metadata ({e.strerror}); export writes it next to policy.onnx") from e
+    except UnicodeDecodeError:
+        raise _fail(src, "not a UTF-8 text file: not a dhlearn policy.json") from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
         raise _fail(src, f"not valid JSON: {e}") from e
-    return PolicyMetadata(_validate(d, src), src)
+    return parse_metadata(d, src)

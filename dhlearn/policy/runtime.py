@@ -59,7 +59,7 @@ class PolicyRuntime:
             raise PolicyError(f"{self.path}: no such policy file (dhlearn export writes policy.onnx)")
         self.meta: PolicyMetadata = load_metadata(meta_path if meta_path is not None else metadata_path_for(self.path))
         blob = self.path.read_bytes()
-        want = self.meta.raw["onnx"].get("sha256")
+        want = self.meta.onnx.sha256
         if verify_hash and want and hashlib.sha256(blob).hexdigest() != want:
             raise PolicyError(f"{self.path}: SHA-256 differs from {self.meta.source}: the graph and its metadata "
                               "come from different exports")
@@ -89,7 +89,7 @@ class PolicyRuntime:
         self.n = self.meta.n_joints
         self._lower = np.asarray(self.meta.lower, dtype=np.float64)
         self._upper = np.asarray(self.meta.upper, dtype=np.float64)
-        self._widths = {i["name"]: int(i["shape"][-1]) for i in self.meta.raw["inputs"]}
+        self._widths = {i.name: int(i.shape[-1]) for i in self.meta.inputs}
         self._outputs = list(got_out)
         self._in_names = list(got_in)
 

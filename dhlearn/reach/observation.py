@@ -53,7 +53,6 @@ and a tool offset of zero.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -61,10 +60,11 @@ import torch
 from torch import Tensor, nn
 
 from dhlearn.actuator import clamp_targets
+from dhlearn.config import reach_bound
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
-           "resolve_ik_feature", "reach_of", "observation_bounds", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
+           "resolve_ik_feature", "observation_bounds", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
 
 ERROR_SCALE = 0.01  # m: errors are amplified by 1/ERROR_SCALE (100x) before clipping
 DIRECTION_EPS = 1e-4  # m: smooths the unit direction and the log distance at zero error
@@ -143,12 +143,6 @@ def resolve_ik_feature(robot: Robot, ik_feature: bool | None) -> bool:
     return bool(ik_feature)
 
 
-def reach_of(robot: Robot) -> float:
-    """An upper bound of the tool point's distance from the base (m): the sum of link lengths."""
-    c = robot.config
-    return sum(abs(j.a) + abs(j.d) for j in c.joints) + math.sqrt(sum(v * v for v in c.tool.xyz))
-
-
 def _dls_step(Jp: Tensor, e: Tensor, damping: float) -> Tensor:
     """Damped least-squares joint step ``Jp^T (Jp Jp^T + damping^2 I)^-1 e``, components-first.
 
@@ -201,7 +195,7 @@ class ReachObservation(nn.Module):
         self.robot = robot
         self.ik_feature = resolve_ik_feature(robot, ik_feature)
         self.layout = observation_layout(robot.config.n_joints, self.ik_feature)
-        self.reach = reach_of(robot)
+        self.reach = reach_bound(robot.config)
         lo, hi = robot.lower, robot.upper
         self.register_buffer("center", (lo + hi) / 2)
         self.register_buffer("half_range", ((hi - lo) / 2).clamp(min=1e-9))

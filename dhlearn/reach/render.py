@@ -19,12 +19,12 @@ def render_arm(robot: Robot, q: torch.Tensor, goal: torch.Tensor | None = None, 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from dhlearn.reach.observation import reach_of
+    from dhlearn.config import reach_bound
 
     with torch.no_grad():
         T, frames = robot.fk(q.reshape(1, -1), all_frames=True)  # type: ignore[misc]
     pts = torch.cat([frames[0, :, :3, 3], T[0, :3, 3].reshape(1, 3)]).double().numpy()
-    reach = reach_of(robot)
+    reach = reach_bound(robot.config)
     dpi = 80
     fig = Figure(figsize=(size / dpi, size / dpi), dpi=dpi)
     canvas = FigureCanvasAgg(fig)

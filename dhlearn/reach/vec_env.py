@@ -26,6 +26,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from dhlearn.config import RobotConfig
 from dhlearn.robot import Robot
+from dhlearn.reach.inputs import check_actions
 from dhlearn.reach.observation import observation_bounds
 from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
 
@@ -163,7 +164,7 @@ class ReachVecEnv(VecEnv):
             raise RuntimeError("step_async() must be called before step_wait()")
         if not self._rngs:
             raise RuntimeError("call reset() before step()")
-        a = torch.as_tensor(np.asarray(self._actions, dtype=np.float32)).reshape(self.num_envs, self.task.n)
+        a = check_actions(self._actions, self.num_envs, self.task.n)
         self._actions = None
         res = self.task.step(self.q, self.q_target, self.goal, a)
         self.q, self.q_target, self._obs = res.q, res.q_target, res.obs

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from dhlearn.actuator import clamp_targets
-from dhlearn.config import RobotConfig
+from dhlearn.config import RobotConfig, reach_bound
 
 __all__ = [
     "RejectedMessage",
@@ -111,13 +111,6 @@ def check_joint_trajectory(
         qc = clamp_targets(q, lo, hi)
         out.append(TrajectoryPoint(t, qc, bool(np.any(qc != q))))
     return out
-
-
-def reach_bound(config: RobotConfig) -> float:
-    """An upper bound (m) on the tool point's distance from the base origin: the sum of every
-    link length, offset and the tool offset (the triangle inequality along the chain)."""
-    links = sum(abs(j.a) + abs(j.d) for j in config.joints)
-    return float(links + math.sqrt(sum(x * x for x in config.tool.xyz)))
 
 
 def _position(config: RobotConfig, xyz: Sequence[float]) -> np.ndarray:
