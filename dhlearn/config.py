@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from dhlearn.convention import DHConvention
+from dhlearn.resources import shipped_dir
 from dhlearn.schema import ConfigError, join_path, parse, spec
 
 __all__ = [
@@ -45,7 +46,8 @@ __all__ = [
     "RATE_HZ_MAX",
 ]
 
-ROBOTS_DIR = Path(__file__).resolve().parent.parent / "configs" / "robots"
+# configs/robots of the checkout, else the wheel's packaged copy (dhlearn.resources)
+ROBOTS_DIR = shipped_dir("robots", must_exist=False)
 # The most joints an arm may have. The protocol's JOINT_STATE carries up to
 # dhlearn.protocol.messages.MAX_JOINTS (29 in version 1, one frame); 16 leaves room for the fields
 # that later protocol versions add and bounds the firmware's fixed-size arrays (tested).
@@ -232,7 +234,8 @@ class UnknownRobotError(ConfigError, FileNotFoundError):
 
 
 def robot_config_path(name_or_path: str | Path) -> Path:
-    """Resolve a robot name (``paper6r``) to ``configs/robots/<name>.yaml``, or return a path."""
+    """Resolve a robot name (``paper6r``) to ``<ROBOTS_DIR>/<name>.yaml`` (``configs/robots`` of a
+    checkout, the packaged copy in a wheel), or return a path."""
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return p

@@ -26,12 +26,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from dhlearn.resources import shipped_dir
+
 __all__ = ["DemoConfig", "run_demo", "STEPS", "DemoStepError", "SHIPPED_RUN", "DEMO_IK_Q"]
 
 # FK agreement demanded of pytorch-kinematics (which parses the URDF in float32)
 PK_TOL = {"float64": 1e-7, "float32": 1e-5}
-REPO = Path(__file__).resolve().parent.parent
-SHIPPED_RUN = REPO / "runs" / "reach_ppo"  # the shipped policy (dhlearn train configs/train/reach_ppo.yaml)
+# the shipped policy (dhlearn train configs/train/reach_ppo.yaml): runs/reach_ppo, or the wheel's copy
+SHIPPED_RUN = shipped_dir("runs/reach_ppo", must_exist=False)
 # the IK query's configuration (rad); the tool pose there is the IK target and its position the reach goal
 DEMO_IK_Q = (0.6, -0.9, -0.6, 0.4, -0.7, 0.3)
 IK_POS_TOL = 1e-6  # m: a solution counts as exact below this (both solvers reach ~1e-12 here)

@@ -32,7 +32,7 @@ from dhlearn.pretrain import PretrainConfig
 from dhlearn.schema import parse, spec
 
 __all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "PPOOptions", "SACOptions",
-           "load_train_config", "parse_train_config", "train", "ALGOS", "CURVE_SEED"]
+           "load_train_config", "parse_train_config", "recipe_path", "train", "ALGOS", "CURVE_SEED"]
 
 Algo = Literal["ppo", "sac"]
 ALGOS: tuple[str, ...] = typing.get_args(Algo)
@@ -187,10 +187,23 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     return parse(TrainConfig, data, source)
 
 
+def recipe_path(name_or_path: str | Path) -> Path:
+    """A recipe file, or the name of a shipped recipe (``reach_ppo`` -> ``configs/train/reach_ppo.yaml``
+    of the checkout, or the wheel's packaged copy)."""
+    from dhlearn.resources import shipped_dir
+
+    p = Path(name_or_path)
+    if p.exists() or p.suffix in (".yaml", ".yml") or len(p.parts) != 1:
+        return p
+    candidate = shipped_dir("train") / f"{p}.yaml"
+    return candidate if candidate.is_file() else p
+
+
 def load_train_config(path: str | Path) -> TrainConfig:
-    """Read and validate a training recipe YAML. Raises :class:`ConfigError`."""
+    """Read and validate a training recipe YAML (a path, or a shipped recipe's name). Raises :class:`ConfigError`."""
     from dhlearn.config import read_yaml
 
+    path = recipe_path(path)
     src = str(path)
     cfg = parse_train_config(read_yaml(path), src)
     # fail now, not after training, if the robot is unknown

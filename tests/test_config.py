@@ -245,3 +245,18 @@ def test_schema_walker_type_errors():
         with pytest.raises(ConfigError) as e:
             parse(Outer, data, "f.yaml")
         assert e.value.field == field and fragment in str(e.value), str(e.value)
+
+
+def test_shipped_folders_resolve_to_the_checkout():
+    """In a checkout the names read the top-level folders a user edits (tests/test_wheel.py covers
+    the wheel's packaged copies and that they equal these files)."""
+    from dhlearn.config import ROBOTS_DIR
+    from dhlearn.resources import checkout_dir, packaged_dir, shipped_dir
+    from dhlearn.train import load_train_config
+
+    root = Path(__file__).resolve().parent.parent
+    assert ROBOTS_DIR == shipped_dir("robots") == checkout_dir("robots") == root / "configs" / "robots"
+    assert shipped_dir("runs/reach_ppo") == root / "runs" / "reach_ppo" and packaged_dir("robots") is None
+    assert load_train_config("reach_ppo").source == str(root / "configs" / "train" / "reach_ppo.yaml")
+    with pytest.raises(ConfigError, match="no_such_recipe: <file>: cannot read"):
+        load_train_config("no_such_recipe")

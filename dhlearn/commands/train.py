@@ -17,7 +17,7 @@ example:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="training recipe YAML (configs/train/<name>.yaml)")
+    parser.add_argument("config", help="training recipe YAML (configs/train/<name>.yaml), or a shipped recipe's name")
     parser.add_argument("--out", default="runs", help="parent directory of the run (default: runs/)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing run of the same name")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_train_config(args.config)
     try:
         run_dir = train(cfg, args.out, progress=not args.no_progress, force=args.force,
-                        config_text=Path(args.config).read_text())
+                        config_text=Path(cfg.source).read_text())
     except FileExistsError as e:
         print(f"dhlearn train: {e}", file=sys.stderr)
         return 1
