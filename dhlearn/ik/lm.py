@@ -24,15 +24,17 @@ candidate, and return that with ``converged=False``: returned ``q`` is always wi
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Optional
+from dataclasses import dataclass
+from typing import Any, Optional
 
 import torch
 from torch import Tensor
 
 from dhlearn.ik.result import IKResult
 
-__all__ = ["solve_lm", "check_target", "flatten_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
+__all__ = ["solve_lm", "LMOptions", "check_target", "flatten_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
 
 DEFAULT_POS_TOL = 1e-5  # m
 DEFAULT_ROT_TOL = 1e-5  # rad
@@ -41,8 +43,7 @@ _LAMBDA_MIN_F64 = 1e-9  # damping floor (m^2) in float64
 _LAMBDA_MIN_F32 = 1e-6  # and in float32, whose rounding is 1e-7 relative
 _DUD_MARGIN = 0.1  # rad outside the limits that marks a seed close to a solution as a dud
 _NEAR_E = 1e-4  # m^2: squared weighted error below which a seed has chosen its solution branch
-_ROTATION_TOL = 1e-4
-_TRACE: Optional[list] = None  # diagnostics: set to a list to record the pool size of each iteration  # how far |R^T R - I| may be from 0 for a target to count as a pose
+_ROTATION_TOL = 1e-4  # how far |R^T R - I| may be from 0 for a target to count as a pose
 
 
 def check_target(target: Tensor, pose_only: bool = False) -> bool:
@@ -186,35 +187,11 @@ def _refine(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float, lo: Tensor
     return q, pe, re, conv
 
 
-def solve_lm(
-    robot,
-    target: Tensor,
-    *,
-    q0: Optional[Tensor] = None,
-    pos_tol: float = DEFAULT_POS_TOL,
-    rot_tol: float = DEFAULT_ROT_TOL,
-    rot_weight: float = 1.0,
-    max_seeds: int = 64,
-    max_iter: int = 30,
-    initial_seeds: int = 1,
-    tail_pool: int = 2048,
-    max_parallel: int = 16,
-    lambda_scale: float = 0.01,
-    lambda_min: Optional[float] = None,
-    early_reseed: bool = True,
-    refine_iters: int = 30,
-    polish: bool = True,
-    seed: Optional[int] = 0,
-    generator: Optional[torch.Generator] = None,
-    dtype: Optional[torch.dtype] = None,
-) -> IKResult:
-    """Batched IK by Levenberg-Marquardt with re-seeding (see the module docstring).
+@dataclass(frozen=True)
+class LMOptions:
+    """The settings of :func:`solve_lm` (each can also be given to it as a keyword).
 
-    Args:
-        robot: a :class:`~dhlearn.robot.Robot` (any revolute DH arm).
-        target: (..., 4, 4) tool poses, or (..., 3) tool positions (position-only mode), in the
-            base frame (m). Sets the result's dtype and device.
-        q0: optional warm start, (n,) or (..., n) broadcastable to the batch (rad); tried first.
+    Attributes:
         pos_tol: position tolerance (m) on ``|p_goal - p|``.
         rot_tol: rotation tolerance (rad) on ``|log(R_goal R^T)|``; ignored for positions.
         rot_weight: weight (m/rad) of the rotation rows in the least-squares step.
@@ -230,138 +207,182 @@ def solve_lm(
         refine_iters: monotone clamped LM iterations for targets no seed solved (from their best
             in-limit point): the closest in-limit configuration for unreachable targets.
         polish: one extra step on the solutions (errors drop from the tolerance to rounding).
-        seed: seed of the random initial configurations (deterministic results); None draws
-            from torch's global generator. Ignored when ``generator`` is given.
-        generator: a CPU :class:`torch.Generator` for the initial configurations.
-        dtype: compute dtype (default: the target's).
-    Returns:
-        :class:`~dhlearn.ik.result.IKResult` with batch shape ``target.shape[:-2]`` (poses) or
-        ``target.shape[:-1]`` (positions).
     """
-    is_pose, batch, goal = flatten_target(target, dtype)
-    n = robot.n_joints
-    out_dtype, device, cdt = target.dtype, target.device, goal.dtype
-    G = goal.shape[0]
-    if max_seeds < 1 or max_iter < 1 or initial_seeds < 1:
-        raise ValueError("max_seeds, max_iter and initial_seeds must be >= 1")
-    if generator is None and seed is not None:
-        generator = torch.Generator().manual_seed(int(seed))
-    lo = robot.lower.to(dtype=cdt, device=device)
-    hi = robot.upper.to(dtype=cdt, device=device)
-    span = hi - lo
-    rw = float(rot_weight) if is_pose else 0.0
-    if lambda_min is None:
-        lambda_min = _LAMBDA_MIN_F64 if cdt == torch.float64 else _LAMBDA_MIN_F32
-    gidx_all = torch.arange(G, device=device)
 
-    def random_q(k: int) -> Tensor:
-        u = torch.rand((k, n), generator=generator, dtype=torch.float64)
-        return (lo + u.to(dtype=cdt, device=device) * span)
+    pos_tol: float = DEFAULT_POS_TOL
+    rot_tol: float = DEFAULT_ROT_TOL
+    rot_weight: float = 1.0
+    max_seeds: int = 64
+    max_iter: int = 30
+    initial_seeds: int = 1
+    tail_pool: int = 2048
+    max_parallel: int = 16
+    lambda_scale: float = 0.01
+    lambda_min: Optional[float] = None
+    early_reseed: bool = True
+    refine_iters: int = 30
+    polish: bool = True
 
-    # ---- per-target state
-    solved = torch.zeros(G, dtype=torch.bool, device=device)
-    q_sol = torch.zeros((G, n), dtype=cdt, device=device)
-    pe_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
-    re_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
-    best_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best weighted error of an in-limit end
-    best_q = lo.expand(G, n).clone() if G else torch.zeros((0, n), dtype=cdt, device=device)
-    any_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best end of any seed (for the fallback)
-    any_q = best_q.clone()
-    seeds_used = torch.zeros(G, dtype=torch.long, device=device)
-    iters_used = torch.zeros(G, dtype=torch.long, device=device)
+    def __post_init__(self) -> None:
+        if self.max_seeds < 1 or self.max_iter < 1 or self.initial_seeds < 1:
+            raise ValueError("max_seeds, max_iter and initial_seeds must be >= 1")
 
-    # ---- slots
-    gi = gidx_all.repeat_interleave(initial_seeds)
-    q = random_q(gi.numel())
-    if q0 is not None:
-        if not isinstance(q0, Tensor) or q0.shape[-1:] != (n,):
-            raise ValueError(f"q0 must be a tensor of shape (..., {n}), got {getattr(q0, 'shape', type(q0))}")
-        if not bool(torch.isfinite(q0).all()):
-            raise ValueError("q0 has NaN or infinite entries")
-        q_start = torch.broadcast_to(q0.detach().to(dtype=cdt, device=device), batch + (n,)).reshape(G, n)
-        q = q.view(G, initial_seeds, n)
-        q[:, 0] = q_start
-        q = q.view(-1, n)
-    seeds_used += initial_seeds
-    it = torch.zeros(gi.numel(), dtype=torch.long, device=device)
-    g_slot = goal[gi]
-    s_E = torch.full((gi.numel(),), math.inf, dtype=cdt, device=device)  # each seed's best in-limit point
-    s_q = q.clone()
-    margin = _DUD_MARGIN  # rad outside the limits that marks a seed as headed out of limits
-    near_E = _NEAR_E  # squared weighted error below which a seed has chosen its branch
+    def damping_floor(self, dtype: torch.dtype) -> float:
+        """``lambda_min``, or its default for the compute dtype."""
+        if self.lambda_min is not None:
+            return self.lambda_min
+        return _LAMBDA_MIN_F64 if dtype == torch.float64 else _LAMBDA_MIN_F32
 
-    while gi.numel() > 0:
-        if _TRACE is not None:
-            _TRACE.append(gi.numel())
-        T, J = robot.fk_and_jacobian(q)
-        dp, dw = _errors(T, g_slot, is_pose)
+
+class _Search:
+    """One solve: the per-target results and the pool of slots (one seed of one target each).
+
+    The steps of :func:`solve_lm`, in order: :meth:`seed_pool`, :meth:`iterate` until the pool
+    is empty, :meth:`polish`, :meth:`fall_back`, :meth:`result`.
+    """
+
+    def __init__(self, robot, goal: Tensor, batch: torch.Size, is_pose: bool, opts: LMOptions,
+                 generator: Optional[torch.Generator]) -> None:
+        self.robot, self.goal, self.batch, self.is_pose, self.o = robot, goal, batch, is_pose, opts
+        self.generator = generator
+        self.n = n = robot.n_joints
+        self.cdt, self.device = cdt, device = goal.dtype, goal.device
+        self.G = G = goal.shape[0]
+        self.lo = robot.lower.to(dtype=cdt, device=device)
+        self.hi = robot.upper.to(dtype=cdt, device=device)
+        self.span = self.hi - self.lo
+        self.rw = float(opts.rot_weight) if is_pose else 0.0
+        self.lambda_min = opts.damping_floor(cdt)
+        # ---- per-target state
+        self.solved = torch.zeros(G, dtype=torch.bool, device=device)
+        self.q_sol = torch.zeros((G, n), dtype=cdt, device=device)
+        self.pe_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
+        self.re_sol = torch.full((G,), math.inf, dtype=cdt, device=device)
+        self.best_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best weighted error of an in-limit end
+        self.best_q = self.lo.expand(G, n).clone() if G else torch.zeros((0, n), dtype=cdt, device=device)
+        self.any_E = torch.full((G,), math.inf, dtype=cdt, device=device)  # best end of any seed (for the fallback)
+        self.any_q = self.best_q.clone()
+        self.seeds_used = torch.zeros(G, dtype=torch.long, device=device)
+        self.iters_used = torch.zeros(G, dtype=torch.long, device=device)
+
+    def random_q(self, k: int) -> Tensor:
+        """k uniform in-limit configurations (drawn in float64 so both dtypes see the same seeds)."""
+        u = torch.rand((k, self.n), generator=self.generator, dtype=torch.float64)
+        return (self.lo + u.to(dtype=self.cdt, device=self.device) * self.span)
+
+    # ------------------------------------------------------------------ the pool
+    def seed_pool(self, q0: Optional[Tensor]) -> None:
+        """The first slots: ``initial_seeds`` per target, the warm start ``q0`` first."""
+        n, G, cdt, device = self.n, self.G, self.cdt, self.device
+        initial = self.o.initial_seeds
+        gi = torch.arange(G, device=device).repeat_interleave(initial)
+        q = self.random_q(gi.numel())
+        if q0 is not None:
+            if not isinstance(q0, Tensor) or q0.shape[-1:] != (n,):
+                raise ValueError(f"q0 must be a tensor of shape (..., {n}), got {getattr(q0, 'shape', type(q0))}")
+            if not bool(torch.isfinite(q0).all()):
+                raise ValueError("q0 has NaN or infinite entries")
+            q_start = torch.broadcast_to(q0.detach().to(dtype=cdt, device=device), self.batch + (n,)).reshape(G, n)
+            q = q.view(G, initial, n)
+            q[:, 0] = q_start
+            q = q.view(-1, n)
+        self.seeds_used += initial
+        self.gi, self.q = gi, q
+        self.it = torch.zeros(gi.numel(), dtype=torch.long, device=device)
+        self.g_slot = self.goal[gi]
+        self.s_E = torch.full((gi.numel(),), math.inf, dtype=cdt, device=device)  # each seed's best in-limit point
+        self.s_q = q.clone()
+
+    @property
+    def pool_size(self) -> int:
+        return self.gi.numel()
+
+    def iterate(self) -> None:
+        """One LM iteration of every slot: measure, record solutions and ended seeds, step,
+        re-seed or drop the ended slots, and widen the tail."""
+        o, G, gi = self.o, self.G, self.gi
+        T, J = self.robot.fk_and_jacobian(self.q)
+        dp, dw = _errors(T, self.g_slot, self.is_pose)
         pe = torch.linalg.vector_norm(dp, dim=-1)
-        conv = pe <= pos_tol
+        conv = pe <= o.pos_tol
         if dw is not None:
             re = torch.linalg.vector_norm(dw, dim=-1)
-            conv &= re <= rot_tol
-            E = pe * pe + (rw * re) ** 2
+            conv &= re <= o.rot_tol
+            E = pe * pe + (self.rw * re) ** 2
         else:
             re = torch.zeros_like(pe)
             E = pe * pe
-        qw = _wrap_into(q, lo)
-        over = (qw - hi).amax(-1)  # > 0: outside the limits by that much (rad)
+        qw = _wrap_into(self.q, self.lo)
+        over = (qw - self.hi).amax(-1)  # > 0: outside the limits by that much (rad)
         inl = over <= 0
-        iters_used += torch.bincount(gi, minlength=G)
+        self.iters_used += torch.bincount(gi, minlength=G)
         key = torch.where(inl, E, math.inf)
-        better = key < s_E
-        s_E = torch.where(better, key, s_E)
-        s_q = torch.where(better.unsqueeze(-1), qw, s_q)
-        it += 1
+        better = key < self.s_E
+        self.s_E = torch.where(better, key, self.s_E)
+        self.s_q = torch.where(better.unsqueeze(-1), qw, self.s_q)
+        self.it += 1
 
         ok = conv & inl
         # a seed that is close and inside the limits but slow (near a singularity, where the
         # damping dominates) gets up to 3 x max_iter before it is given up
-        slow_ok = (E < near_E) & inl & (it < 3 * max_iter)
-        end = conv | ((it >= max_iter) & ~slow_ok)
-        if early_reseed:
-            end |= (E < near_E) & (over > margin)
+        slow_ok = (E < _NEAR_E) & inl & (self.it < 3 * o.max_iter)
+        end = conv | ((self.it >= o.max_iter) & ~slow_ok)
+        if o.early_reseed:
+            # close to a solution (its branch chosen) but outside the limits by more than the margin
+            end |= (E < _NEAR_E) & (over > _DUD_MARGIN)
         if bool(ok.any()):
-            # first ok slot of each target wins (deterministic)
-            slot_ids = torch.arange(gi.numel(), device=device)
-            first = torch.full((G,), gi.numel(), dtype=torch.long, device=device)
-            first.scatter_reduce_(0, gi[ok], slot_ids[ok], reduce="amin", include_self=True)
-            win = first[first < gi.numel()]
-            gw = gi[win]
-            new = ~solved[gw]
-            win, gw = win[new], gw[new]
-            solved[gw] = True
-            q_sol[gw] = qw[win]
-            pe_sol[gw] = pe[win]
-            re_sol[gw] = re[win]
+            self._record_solutions(ok, qw, pe, re)
         if bool(end.any()):
-            # remember, per target, the best in-limit point of its ended seeds, and the best
-            # end point of any seed (the fallback when no seed was ever inside the limits)
-            ends = end.nonzero().squeeze(-1)
-            g_e = gi[ends]
-            for E_store, q_store, E_src, q_src in ((best_E, best_q, s_E, s_q), (any_E, any_q, E, qw)):
-                Es = E_src[ends]
-                fin = torch.isfinite(Es)
-                sel, gs, Es = ends[fin], g_e[fin], Es[fin]
-                if sel.numel() == 0:
-                    continue
-                cand = torch.full((G,), math.inf, dtype=cdt, device=device)
-                cand.scatter_reduce_(0, gs, Es, reduce="amin", include_self=True)
-                better = cand < E_store
-                if bool(better.any()):
-                    # slot holding the minimum (first one on ties)
-                    hit = Es == cand[gs]
-                    pick = torch.full((G,), -1, dtype=torch.long, device=device)
-                    pick.scatter_reduce_(0, gs[hit], sel[hit], reduce="amin", include_self=False)
-                    gb = better.nonzero().squeeze(-1)
-                    E_store[gb] = cand[gb]
-                    q_store[gb] = q_src[pick[gb]]
+            self._record_ends(end, E, qw)
+        self.q = self.q + _step(J, dp, dw, self.rw, o.lambda_scale, self.lambda_min)
+        self._reseed_or_drop(end)
+        if 0 < self.gi.numel() < o.tail_pool:
+            self._widen_tail()
 
-        step = _step(J, dp, dw, rw, lambda_scale, lambda_min)
-        q = q + step
+    def _record_solutions(self, ok: Tensor, qw: Tensor, pe: Tensor, re: Tensor) -> None:
+        """The first ok slot of each unsolved target solves it (deterministic)."""
+        gi, G = self.gi, self.G
+        slot_ids = torch.arange(gi.numel(), device=self.device)
+        first = torch.full((G,), gi.numel(), dtype=torch.long, device=self.device)
+        first.scatter_reduce_(0, gi[ok], slot_ids[ok], reduce="amin", include_self=True)
+        win = first[first < gi.numel()]
+        gw = gi[win]
+        new = ~self.solved[gw]
+        win, gw = win[new], gw[new]
+        self.solved[gw] = True
+        self.q_sol[gw] = qw[win]
+        self.pe_sol[gw] = pe[win]
+        self.re_sol[gw] = re[win]
 
-        # re-seed ended slots of unsolved targets that still have seeds; drop the rest
-        alive = ~solved[gi]
+    def _record_ends(self, end: Tensor, E: Tensor, qw: Tensor) -> None:
+        """Remember, per target, the best in-limit point of its ended seeds, and the best end
+        point of any seed (the fallback when no seed was ever inside the limits)."""
+        G, cdt, device = self.G, self.cdt, self.device
+        ends = end.nonzero().squeeze(-1)
+        g_e = self.gi[ends]
+        for E_store, q_store, E_src, q_src in ((self.best_E, self.best_q, self.s_E, self.s_q),
+                                               (self.any_E, self.any_q, E, qw)):
+            Es = E_src[ends]
+            fin = torch.isfinite(Es)
+            sel, gs, Es = ends[fin], g_e[fin], Es[fin]
+            if sel.numel() == 0:
+                continue
+            cand = torch.full((G,), math.inf, dtype=cdt, device=device)
+            cand.scatter_reduce_(0, gs, Es, reduce="amin", include_self=True)
+            better = cand < E_store
+            if bool(better.any()):
+                # slot holding the minimum (first one on ties)
+                hit = Es == cand[gs]
+                pick = torch.full((G,), -1, dtype=torch.long, device=device)
+                pick.scatter_reduce_(0, gs[hit], sel[hit], reduce="amin", include_self=False)
+                gb = better.nonzero().squeeze(-1)
+                E_store[gb] = cand[gb]
+                q_store[gb] = q_src[pick[gb]]
+
+    def _reseed_or_drop(self, end: Tensor) -> None:
+        """Re-seed ended slots of unsolved targets that still have seeds; drop the rest."""
+        gi, device = self.gi, self.device
+        alive = ~self.solved[gi]
         if bool(end.any()):
             rs = end & alive
             if bool(rs.any()):
@@ -375,80 +396,137 @@ def solve_lm(
                     gs = g_r[order]
                     startpos = torch.searchsorted(gs, gs, right=False)
                     rank[order] = torch.arange(gs.numel(), device=device) - startpos
-                allowed = seeds_used[g_r] + rank < max_seeds
+                allowed = self.seeds_used[g_r] + rank < self.o.max_seeds
                 give = idx[allowed]
                 if give.numel():
-                    q[give] = random_q(give.numel())
-                    it[give] = 0
-                    s_E[give] = math.inf
-                    seeds_used.index_add_(0, g_r[allowed], torch.ones_like(g_r[allowed]))
+                    self.q[give] = self.random_q(give.numel())
+                    self.it[give] = 0
+                    self.s_E[give] = math.inf
+                    self.seeds_used.index_add_(0, g_r[allowed], torch.ones_like(g_r[allowed]))
                 alive[idx[~allowed]] = False
         if not bool(alive.all()):
-            gi, q, it, g_slot = gi[alive], q[alive], it[alive], g_slot[alive]
-            s_E, s_q = s_E[alive], s_q[alive]
+            self.gi, self.q, self.it, self.g_slot = gi[alive], self.q[alive], self.it[alive], self.g_slot[alive]
+            self.s_E, self.s_q = self.s_E[alive], self.s_q[alive]
 
-        # tail: few slots left -> give unsolved targets parallel seeds
-        if 0 < gi.numel() < tail_pool:
-            live_g, per = torch.unique(gi, return_counts=True)
-            room = (max_seeds - seeds_used[live_g]).clamp_min(0)
-            cap = min(max_parallel, tail_pool // max(live_g.numel(), 1))
-            want = torch.minimum(cap - per, room).clamp_min(0)
-            if bool((want > 0).any()):
-                add_g = live_g.repeat_interleave(want)
-                seeds_used.index_add_(0, add_g, torch.ones_like(add_g))
-                gi = torch.cat((gi, add_g))
-                q = torch.cat((q, random_q(add_g.numel())))
-                it = torch.cat((it, torch.zeros_like(add_g)))
-                s_E = torch.cat((s_E, torch.full((add_g.numel(),), math.inf, dtype=cdt, device=device)))
-                s_q = torch.cat((s_q, q[-add_g.numel():]))
-                g_slot = torch.cat((g_slot, goal[add_g]))
+    def _widen_tail(self) -> None:
+        """Few slots left: give the unsolved targets parallel seeds (a small batch costs about
+        the same per iteration)."""
+        o = self.o
+        live_g, per = torch.unique(self.gi, return_counts=True)
+        room = (o.max_seeds - self.seeds_used[live_g]).clamp_min(0)
+        cap = min(o.max_parallel, o.tail_pool // max(live_g.numel(), 1))
+        want = torch.minimum(cap - per, room).clamp_min(0)
+        if bool((want > 0).any()):
+            add_g = live_g.repeat_interleave(want)
+            self.seeds_used.index_add_(0, add_g, torch.ones_like(add_g))
+            self.gi = torch.cat((self.gi, add_g))
+            self.q = torch.cat((self.q, self.random_q(add_g.numel())))
+            self.it = torch.cat((self.it, torch.zeros_like(add_g)))
+            self.s_E = torch.cat((self.s_E, torch.full((add_g.numel(),), math.inf, dtype=self.cdt, device=self.device)))
+            self.s_q = torch.cat((self.s_q, self.q[-add_g.numel():]))
+            self.g_slot = torch.cat((self.g_slot, self.goal[add_g]))
 
-    # ---- polish: one more Gauss-Newton step takes a solution at the tolerance (1e-5) to
-    # rounding level, nearly free next to the search; kept only if it is better and in limits
-    if polish and bool(solved.any()):
-        win = solved.nonzero().squeeze(-1)
-        qs, gs = q_sol[win], goal[win]
+    # ------------------------------------------------------------------ after the search
+    def polish(self) -> None:
+        """One more Gauss-Newton step takes a solution at the tolerance (1e-5) to rounding
+        level, nearly free next to the search; kept only if it is better and in limits."""
+        if not bool(self.solved.any()):
+            return
+        robot, is_pose, rw = self.robot, self.is_pose, self.rw
+        win = self.solved.nonzero().squeeze(-1)
+        qs, gs = self.q_sol[win], self.goal[win]
         T, J = robot.fk_and_jacobian(qs)
         dp, dw = _errors(T, gs, is_pose)
-        qn = _wrap_into(qs + _step(J, dp, dw, rw, lambda_scale, lambda_min), lo)
+        qn = _wrap_into(qs + _step(J, dp, dw, rw, self.o.lambda_scale, self.lambda_min), self.lo)
         dpn, dwn = _errors(robot.fk(qn), gs, is_pose)
         pen = torch.linalg.vector_norm(dpn, dim=-1)
         ren = torch.linalg.vector_norm(dwn, dim=-1) if dwn is not None else torch.zeros_like(pen)
-        take = (qn <= hi).all(-1) & (pen <= pe_sol[win]) & (ren <= re_sol[win])
-        q_sol[win] = torch.where(take.unsqueeze(-1), qn, qs)
-        pe_sol[win] = torch.where(take, pen, pe_sol[win])
-        re_sol[win] = torch.where(take, ren, re_sol[win])
+        take = (qn <= self.hi).all(-1) & (pen <= self.pe_sol[win]) & (ren <= self.re_sol[win])
+        self.q_sol[win] = torch.where(take.unsqueeze(-1), qn, qs)
+        self.pe_sol[win] = torch.where(take, pen, self.pe_sol[win])
+        self.re_sol[win] = torch.where(take, ren, self.re_sol[win])
 
-    # ---- targets no seed solved: best in-limit end, else the clamped best end; refine clamped
-    fail = (~solved).nonzero().squeeze(-1)
-    if fail.numel():
-        use_any = ~torch.isfinite(best_E[fail])
-        qf = torch.where(use_any.unsqueeze(-1), any_q[fail].clamp(lo, hi), best_q[fail])
-        q_sol[fail], pe_sol[fail], re_sol[fail], solved[fail] = _refine(
-            robot, qf, goal[fail], is_pose, rw, lo, hi, pos_tol, rot_tol, refine_iters, lambda_min
+    def fall_back(self) -> None:
+        """Targets no seed solved: the best in-limit end, else the clamped best end, refined by
+        monotone clamped LM (:func:`_refine`)."""
+        fail = (~self.solved).nonzero().squeeze(-1)
+        if not fail.numel():
+            return
+        use_any = ~torch.isfinite(self.best_E[fail])
+        qf = torch.where(use_any.unsqueeze(-1), self.any_q[fail].clamp(self.lo, self.hi), self.best_q[fail])
+        o = self.o
+        self.q_sol[fail], self.pe_sol[fail], self.re_sol[fail], self.solved[fail] = _refine(
+            self.robot, qf, self.goal[fail], self.is_pose, self.rw, self.lo, self.hi, o.pos_tol, o.rot_tol,
+            o.refine_iters, self.lambda_min
         )
 
-    if cdt != out_dtype:
-        # computed in another precision: report errors (and convergence) in the target's
-        q_out = q_sol.to(out_dtype).clamp(robot.lower.to(out_dtype), robot.upper.to(out_dtype))
-        g_out = target.detach().reshape(goal.shape)
-        J, dp, dw, pe_sol, re_sol, E = _measure(robot, q_out, g_out, is_pose, rw)
-        if polish:  # one step in the target's precision
-            lo_o, hi_o = robot.lower.to(out_dtype), robot.upper.to(out_dtype)
-            lam_o = _LAMBDA_MIN_F64 if out_dtype == torch.float64 else _LAMBDA_MIN_F32
-            qn = _wrap_into(q_out + _step(J, dp, dw, rw, lambda_scale, lam_o), lo_o)
-            _, _, _, pen, ren, En = _measure(robot, qn, g_out, is_pose, rw)
-            take = (qn <= hi_o).all(-1) & (En < E)
-            q_out = torch.where(take.unsqueeze(-1), qn, q_out)
-            pe_sol, re_sol = torch.where(take, pen, pe_sol), torch.where(take, ren, re_sol)
-        solved = (pe_sol <= pos_tol) & (re_sol <= rot_tol)
-        q_sol = q_out
+    def result(self, target: Tensor) -> IKResult:
+        """The IKResult in the target's dtype (errors and convergence re-measured, and one step
+        taken, in the target's precision where the search ran in another)."""
+        robot, is_pose, rw, o = self.robot, self.is_pose, self.rw, self.o
+        out_dtype, batch, n = target.dtype, self.batch, self.n
+        q_sol, solved, pe_sol, re_sol = self.q_sol, self.solved, self.pe_sol, self.re_sol
+        if self.cdt != out_dtype:
+            q_out = q_sol.to(out_dtype).clamp(robot.lower.to(out_dtype), robot.upper.to(out_dtype))
+            g_out = target.detach().reshape(self.goal.shape)
+            J, dp, dw, pe_sol, re_sol, E = _measure(robot, q_out, g_out, is_pose, rw)
+            if o.polish:  # one step in the target's precision
+                lo_o, hi_o = robot.lower.to(out_dtype), robot.upper.to(out_dtype)
+                lam_o = _LAMBDA_MIN_F64 if out_dtype == torch.float64 else _LAMBDA_MIN_F32
+                qn = _wrap_into(q_out + _step(J, dp, dw, rw, o.lambda_scale, lam_o), lo_o)
+                _, _, _, pen, ren, En = _measure(robot, qn, g_out, is_pose, rw)
+                take = (qn <= hi_o).all(-1) & (En < E)
+                q_out = torch.where(take.unsqueeze(-1), qn, q_out)
+                pe_sol, re_sol = torch.where(take, pen, pe_sol), torch.where(take, ren, re_sol)
+            solved = (pe_sol <= o.pos_tol) & (re_sol <= o.rot_tol)
+            q_sol = q_out
+        return IKResult(
+            q=q_sol.to(out_dtype).reshape(batch + (n,)),
+            converged=solved.reshape(batch),
+            pos_err=pe_sol.to(out_dtype).reshape(batch),
+            rot_err=re_sol.to(out_dtype).reshape(batch),
+            iterations=self.iters_used.reshape(batch),
+            seeds=self.seeds_used.reshape(batch),
+        )
 
-    return IKResult(
-        q=q_sol.to(out_dtype).reshape(batch + (n,)),
-        converged=solved.reshape(batch),
-        pos_err=pe_sol.to(out_dtype).reshape(batch),
-        rot_err=re_sol.to(out_dtype).reshape(batch),
-        iterations=iters_used.reshape(batch),
-        seeds=seeds_used.reshape(batch),
-    )
+
+def solve_lm(
+    robot,
+    target: Tensor,
+    *,
+    q0: Optional[Tensor] = None,
+    options: Optional[LMOptions] = None,
+    seed: Optional[int] = 0,
+    generator: Optional[torch.Generator] = None,
+    dtype: Optional[torch.dtype] = None,
+    **settings: Any,
+) -> IKResult:
+    """Batched IK by Levenberg-Marquardt with re-seeding (see the module docstring).
+
+    Args:
+        robot: a :class:`~dhlearn.robot.Robot` (any revolute DH arm).
+        target: (..., 4, 4) tool poses, or (..., 3) tool positions (position-only mode), in the
+            base frame (m). Sets the result's dtype and device.
+        q0: optional warm start, (n,) or (..., n) broadcastable to the batch (rad); tried first.
+        options: the solver's settings (:class:`LMOptions`; default ``LMOptions()``).
+        seed: seed of the random initial configurations (deterministic results); None draws
+            from torch's global generator. Ignored when ``generator`` is given.
+        generator: a CPU :class:`torch.Generator` for the initial configurations.
+        dtype: compute dtype (default: the target's).
+        **settings: fields of :class:`LMOptions` that override ``options`` (``pos_tol=1e-6``).
+    Returns:
+        :class:`~dhlearn.ik.result.IKResult` with batch shape ``target.shape[:-2]`` (poses) or
+        ``target.shape[:-1]`` (positions).
+    """
+    is_pose, batch, goal = flatten_target(target, dtype)
+    opts = dataclasses.replace(options or LMOptions(), **settings)
+    if generator is None and seed is not None:
+        generator = torch.Generator().manual_seed(int(seed))
+    search = _Search(robot, goal, batch, is_pose, opts, generator)
+    search.seed_pool(q0)
+    while search.pool_size > 0:
+        search.iterate()
+    if opts.polish:
+        search.polish()
+    search.fall_back()
+    return search.result(target)
