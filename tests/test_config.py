@@ -173,7 +173,7 @@ def test_rate_bounds_keep_the_watchdog_representable(tmp_path, paper_dict):
     from dhlearn.protocol.messages import Info
 
     u16_max = 2 ** (8 * struct.calcsize("<H")) - 1
-    assert Info._S.format.endswith("HHHH")  # ..., servo_rate_hz, state_rate_hz, watchdog_ms, reserved
+    assert Info._S.format[1:].startswith("BBBBBBHIHHH")  # v2: ..., servo_rate_hz, state_rate_hz, watchdog_ms (u16), ...
     for rate in (RATE_HZ_MIN, RATE_HZ_MAX):
         paper_dict["control"]["rate_hz"] = rate
         cfg = load_robot_config(_write(tmp_path, paper_dict))

@@ -235,6 +235,11 @@ class Firmware:
             s |= StatusFlags.SIGNING
         return s
 
+    @property
+    def info(self) -> Info:
+        """The INFO this firmware would answer a matching HELLO with now (session_id: the open one, or 0)."""
+        return self._info(hello_ok=int(self.session_open))
+
     def next_deadline(self) -> float:
         """The latest time (s) at which :meth:`step` must be called next, even with no input:
         the next state-stream frame or the session watchdog's deadline."""
