@@ -775,7 +775,9 @@ def main() -> int:
     out(f"- 0 corrupted frames applied out of >= 100,000: **{f['applied']} of {f['n']:,}** "
         f"({'met' if f['applied'] == 0 and f['n'] >= 100_000 else 'NOT met'})")
     out(f"- round trip over a pty p99 < 1 ms: **{pty['p99']:.0f} us** unsigned, **{med['mcu-sim, pty, signed']['p99']:.0f} us** signed "
-        f"({'met' if pty['p99'] < 1000 else 'NOT met'} / {'met' if med['mcu-sim, pty, signed']['p99'] < 1000 else 'NOT met'})")
+        f"({'met' if pty['p99'] < 1000 else 'NOT met'} / {'met' if med['mcu-sim, pty, signed']['p99'] < 1000 else 'NOT met'}; "
+        f"the bare pty echo, the floor, had p99 {floor['p99']:.0f} us in the same run; over TCP "
+        f"{med['mcu-sim, TCP socket://']['p99']:.0f} us)")
     out(f"- watchdog 250 ms +- one servo period: last moving tick {wd['min_ms']:.3f} .. {wd['max_ms']:.3f} ms after the command "
         f"({'met' if wd['min_ms'] >= 249.0 - 1e-9 and wd['max_ms'] <= 251.0 + 1e-9 and wd['pos_err_max'] < 1e-12 else 'NOT met'})")
     out(f"- >= 500 Hz sustained: **{max(sustained, 0):.0f} Hz paced, {ls['hz']:.0f} Hz lock-step** "
@@ -783,9 +785,10 @@ def main() -> int:
     out()
     out("## Notes")
     out()
-    out("- Both processes (client and `mcu-sim`) are plain CPython, default scheduling, not under `nice`: on this "
-        "shared 2-core machine other jobs preempt them now and then, which is what the multi-ms p99.9 and max are; "
-        "the bare pty echo shows the same tail. Medians over runs are reported, and each run's p99 is listed.")
+    out("- Both processes (client and `mcu-sim`) are plain CPython" + (" under SCHED_FIFO" if args.realtime else ", default scheduling, not under `nice`")
+        + ": on this shared 2-core machine other jobs (and, for a pty, the kernel's own worker threads, which SCHED_FIFO "
+        "does not cover) delay them now and then, which is what the multi-ms p99.9 and max are; the bare pty echo shows "
+        "the same tail. Medians over runs are reported, and each run's p99 is listed.")
     if args.realtime:
         out(f"- Sections 1-2 ran at nice {args.fuzz_nice}; sections 3-6 under SCHED_FIFO priority 20 (the client, "
             "the simulator and the echo peer alike): the other jobs on this shared machine cannot preempt them.")
