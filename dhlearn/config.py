@@ -104,6 +104,9 @@ class RobotConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
     source: str = "<memory>"
+    # free-form record of a calibration (dhlearn calibrate: nominal file, date, residuals);
+    # not geometry, so not compared; the house engineer's typed config takes this over
+    calibration: Mapping[str, Any] | None = field(default=None, compare=False)
 
     @property
     def n_joints(self) -> int:
@@ -130,6 +133,8 @@ class RobotConfig:
         d = asdict(self)
         d["convention"] = self.convention.value
         d.pop("source")
+        if d["calibration"] is None:
+            d.pop("calibration")
         return d
 
     def config_hash(self) -> str:
@@ -226,7 +231,7 @@ def _parse_joint(m: Any, i: int, source: str) -> JointConfig:
 
 def _parse_robot(data: Any, source: str) -> RobotConfig:
     m = _mapping(data, source, "<root>")
-    _unknown(m, {"name", "convention", "joints", "home", "tool", "control", "gripper"}, source, "")
+    _unknown(m, {"name", "convention", "joints", "home", "tool", "control", "gripper", "calibration"}, source, "")
     name = m.get("name")
     if not isinstance(name, str) or not name:
         raise ConfigError(source, "name", f"expected a non-empty string, got {name!r}")
@@ -278,9 +283,10 @@ def _parse_robot(data: Any, source: str) -> RobotConfig:
         )
         if gripper.max_opening <= 0 or gripper.speed <= 0:
             raise ConfigError(source, "gripper", "max_opening and speed must be > 0")
+    calibration = dict(_mapping(m["calibration"], source, "calibration")) if "calibration" in m else None
     return RobotConfig(
         name=name, convention=convention, joints=joints, home=home,
-        tool=tool, control=control, gripper=gripper, source=source,
+        tool=tool, control=control, gripper=gripper, source=source, calibration=calibration,
     )
 
 
