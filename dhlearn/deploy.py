@@ -61,7 +61,7 @@ from dhlearn.protocol.client import (
 )
 from dhlearn.protocol.messages import ErrorCode, JointState, McuState, StatusFlags
 
-__all__ = ["deploy", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
+__all__ = ["deploy", "check_geometry", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
 
 DEFAULT_TOL_M = 0.005  # m: success radius of the tool point
 # consecutive periods within the radius: 1 is the env's success (its episode ends there). The
@@ -238,6 +238,33 @@ def deploy(
     finally:
         if own:
             client.close()  # sends DISABLE if still enabled here; harmless on a dead link
+
+
+def check_geometry(meta: Any, mcu_config: Any, strict: bool = False) -> str | None:
+    """Compare the geometry a policy was trained on with the arm's config as the MCU runs it.
+
+    The handshake's limits hash does not see the DH table or the tool, so a policy trained on the
+    nominal arm passes it on a calibrated one (same limits) and vice versa. Returns None when the
+    geometry hashes agree, else the warning text; with ``strict`` a difference (or a policy that
+    carries no geometry hash) raises :class:`DeployError` instead.
+
+    Args:
+        meta: the policy's :class:`~dhlearn.policy.metadata.PolicyMetadata`.
+        mcu_config: the :class:`~dhlearn.config.RobotConfig` the MCU was configured from.
+    """
+    from dhlearn.calibrate.geometry import geometry_hash
+
+    want, have = meta.geometry_hash, geometry_hash(mcu_config)
+    if want == have:
+        return None
+    if want is None:
+        msg = f"{meta.source} carries no geometry hash (exported before it existed); cannot check it against {mcu_config.source}"
+    else:
+        msg = (f"the policy was trained on geometry {want[:12]} but the MCU's config {mcu_config.source} has "
+               f"{have[:12]} (a different DH table or tool, e.g. a calibrated arm): re-export or retrain on it")
+    if strict:
+        raise DeployError(msg)
+    return msg
 
 
 def _handshake(rt: PolicyRuntime, client: McuClient, dt: float, link_timeout_s: float) -> Any:

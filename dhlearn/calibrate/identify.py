@@ -21,6 +21,7 @@ uncertainty, and a held-out validation.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from dhlearn.calibrate.model import (DEVICE_PARAMS, TOOL_ROT_PARAMS, Geometry, p
                                      rigid_fit)
 
 __all__ = ["IDENT_TOL", "LOSSES", "Held", "FitResult", "Calibration", "start_geometry", "select_parameters",
-           "structural_parameters", "fit", "calibrate", "pose_errors", "DEFAULT_ROT_WEIGHT", "DEFAULT_LOSS_SCALE"]
+           "structural_parameters", "check_pose_count", "fit", "calibrate", "pose_errors", "DEFAULT_ROT_WEIGHT", "DEFAULT_LOSS_SCALE"]
 
 IDENT_TOL = 1e-6  # new direction (of a unit column) below which a parameter is not identifiable
 LOSSES = ("linear", "huber", "soft_l1")
@@ -138,29 +139,27 @@ def select_parameters(geom: Geometry, q: Tensor, *, frame: str = "device", orien
     A = _stack(geom.jacobian(q), orientation, rot_weight)[:, [names.index(k) for k in cand]]
     norms = torch.linalg.vector_norm(A, dim=0)
     big = float(norms.max())
-    basis: list[Tensor] = []
+    zero = norms <= 1e-12 * big
+    An = A / torch.where(zero, torch.ones_like(norms), norms)
+    # |R_jj| of the QR in this column order is the new direction column j adds to those before it
+    new_dir = torch.linalg.qr(An[:, ~zero], mode="r").R.diagonal().abs()
     kept: list[int] = []
+    dependent: list[int] = []
+    nz = iter(new_dir.tolist())
     for j, name in enumerate(cand):
-        if float(norms[j]) <= 1e-12 * big:
+        if bool(zero[j]):
             held.append(Held(name, "does not move the measured tool point in these poses"))
-            continue
-        a = A[:, j] / norms[j]
-        r = a
-        if basis:
-            Q = torch.stack(basis, 1)
-            for _ in range(2):  # twice: Gram-Schmidt keeps its orthogonality in float64
-                r = r - Q @ (Q.T @ r)
-        rn = float(torch.linalg.vector_norm(r))
-        if rn > tol:
-            basis.append(r / rn)
+        elif next(nz) > tol:
             kept.append(j)
-            continue
-        K = A[:, kept] / norms[kept]
-        coef = torch.linalg.lstsq(K, a[:, None]).solution[:, 0]
-        order = torch.argsort(coef.abs(), descending=True)[:3]
-        top = float(coef.abs().max())
-        partners = tuple((cand[kept[int(i)]], float(coef[i])) for i in order if float(coef[i].abs()) > 0.05 * top)
-        held.append(Held(name, "moves the measurements only as the kept parameters do", partners))
+        else:
+            dependent.append(j)
+    if dependent:
+        coef = torch.linalg.lstsq(An[:, kept], An[:, dependent]).solution  # (kept, dependent)
+        for c, j in zip(coef.T, dependent):
+            top = float(c.abs().max())
+            order = torch.argsort(c.abs(), descending=True)[:3]
+            partners = tuple((cand[kept[int(i)]], float(c[i])) for i in order if float(c[i].abs()) > 0.05 * top)
+            held.append(Held(cand[j], "moves the measurements only as the kept parameters do", partners))
     free = [cand[j] for j in kept]
     order = {k: i for i, k in enumerate(names)}
     held.sort(key=lambda h: order[h.name])
@@ -170,11 +169,34 @@ def select_parameters(geom: Geometry, q: Tensor, *, frame: str = "device", orien
 def structural_parameters(config: Any, *, frame: str = "device", orientation: bool = False) -> list[str]:
     """The parameters that a rich pose set identifies for this arm (:data:`STRUCTURE_POSES`
     random in-limit poses, a fixed seed): what any pose set can at best determine."""
+    return list(_structural(config, frame, orientation))
+
+
+@functools.lru_cache(maxsize=16)  # a RobotConfig is frozen and hashable; the answer depends on it alone
+def _structural(config: Any, frame: str, orientation: bool) -> tuple[str, ...]:
     gen = torch.Generator().manual_seed(0)
     lo, hi = torch.tensor(config.lower, dtype=_F64), torch.tensor(config.upper, dtype=_F64)
     q = lo + torch.rand((STRUCTURE_POSES, config.n_joints), generator=gen, dtype=_F64) * (hi - lo)
     free, _ = select_parameters(Geometry.from_config(config), q, frame=frame, orientation=orientation)
-    return free
+    return tuple(free)
+
+
+def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", held_out: int = 0) -> None:
+    """Raise :class:`MeasurementError` unless the poses give more measured values (3 per pose, 6
+    with orientation) than the arm has identifiable parameters (:func:`structural_parameters`).
+    ``held_out``: poses of the file set aside for validation (named in the message)."""
+    orientation = meas.quat is not None
+    k = 6 if orientation else 3
+    n_struct = len(structural_parameters(config, frame=frame, orientation=orientation))
+    n = meas.n_poses
+    if n * k > n_struct:
+        return
+    need = n_struct // k + 1
+    whose = f"{n} poses" if not held_out else f"{n} poses left after holding out {held_out} for validation"
+    hint = "" if not held_out else f" (or use --holdout 0)"
+    raise MeasurementError(
+        f"{meas.source}: {whose} give {n * k} values for {n_struct} identifiable parameters of {config.name}: "
+        f"measure at least {need + held_out} poses{hint}; {max(3 * need, 30)} or more for a good fit")
 
 
 def _rho_and_weight(s: Tensor, loss: str, scale: float) -> tuple[Tensor, Tensor]:
@@ -213,12 +235,7 @@ def fit(config: Any, meas: Measurements, *, frame: str = "device", loss: str = "
     orientation = meas.quat is not None
     k = 6 if orientation else 3
     if check_count:
-        n_struct = len(structural_parameters(config, frame=frame, orientation=orientation))
-        if meas.n_poses * k <= n_struct:
-            need = n_struct // k + 1
-            raise MeasurementError(
-                f"{meas.source}: {meas.n_poses} poses give {meas.n_poses * k} values for {n_struct} identifiable "
-                f"parameters of {config.name}: measure at least {need} poses (more than {max(3 * need, 30)} for a good fit)")
+        check_pose_count(config, meas, frame=frame)
     q, p, R_meas = _tensors(meas)
     start = start_geometry(config, meas, frame)
     free, held = select_parameters(start, q, frame=frame, orientation=orientation, rot_weight=rot_weight)
@@ -306,14 +323,17 @@ def calibrate(config: Any, meas: Measurements, *, holdout: float = 0.25, seed: i
     if not 0 <= holdout < 1:
         raise ValueError(f"holdout must be in [0, 1), got {holdout}")
     val: dict[str, Any] = {}
+    frame = fit_kwargs.get("frame", "device")
+    check_pose_count(config, meas, frame=frame)
     if holdout > 0:
         perm = np.random.default_rng(seed).permutation(meas.n_poses)
         n_test = max(1, int(round(holdout * meas.n_poses)))
         test, train = meas.subset(np.sort(perm[:n_test])), meas.subset(np.sort(perm[n_test:]))
-        ft = fit(config, train, **fit_kwargs)
+        check_pose_count(config, train, frame=frame, held_out=n_test)
+        ft = fit(config, train, check_count=False, **fit_kwargs)
         val = {
             "holdout": holdout, "seed": seed, "n_train": train.n_poses, "n_test": test.n_poses,
             "before": pose_errors(ft.start, test), "after": pose_errors(ft.geometry, test),
             "train_before": pose_errors(ft.start, train), "train_after": pose_errors(ft.geometry, train),
         }
-    return Calibration(fit=fit(config, meas, **fit_kwargs), validation=val)
+    return Calibration(fit=fit(config, meas, check_count=False, **fit_kwargs), validation=val)

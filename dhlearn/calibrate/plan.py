@@ -63,10 +63,18 @@ def plan_poses(config: Any, n: int, *, frame: str = "device", seed: int = 0, can
     J = g.jacobian(qc)[:, :3][..., [names.index(k) for k in free]]  # (C, 3, P)
     J = J / J.pow(2).mean((0, 1)).sqrt()  # unit RMS columns
     P = J.shape[-1]
-    eye3 = torch.eye(3, dtype=_F64)
+    JP = J.reshape(-1, P)
 
-    def gains(Minv: Tensor) -> Tensor:  # log det(I + J_k Minv J_k^T) for every candidate
-        return torch.logdet(eye3 + J @ Minv @ J.transpose(1, 2))
+    def gains(Minv: Tensor) -> Tensor:
+        """log det(I + J_k Minv J_k^T) for every candidate k: (C,). Elementwise 3x3 algebra:
+        far faster than batched matmuls and determinants of C tiny matrices."""
+        JM = (JP @ Minv).reshape(-1, 3, P)
+        G = (JM.unsqueeze(2) * J.unsqueeze(1)).sum(-1)  # (C, 3, 3)
+        G = G + torch.eye(3, dtype=_F64)
+        det = (G[:, 0, 0] * (G[:, 1, 1] * G[:, 2, 2] - G[:, 1, 2] * G[:, 2, 1])
+               - G[:, 0, 1] * (G[:, 1, 0] * G[:, 2, 2] - G[:, 1, 2] * G[:, 2, 0])
+               + G[:, 0, 2] * (G[:, 1, 0] * G[:, 2, 1] - G[:, 1, 1] * G[:, 2, 0]))
+        return torch.log(det)
 
     M = _RIDGE * torch.eye(P, dtype=_F64)
     chosen: list[int] = []
@@ -83,9 +91,10 @@ def plan_poses(config: Any, n: int, *, frame: str = "device", seed: int = 0, can
             k_old = chosen[pos]
             M_minus = M - J[k_old].T @ J[k_old]
             gain = gains(torch.linalg.inv(M_minus))
+            g_old = float(gain[k_old])
             gain[[c for c in chosen if c != k_old]] = -torch.inf
             k_new = int(gain.argmax())
-            if k_new != k_old and float(gain[k_new]) > float(gains(torch.linalg.inv(M_minus))[k_old]) + 1e-9:
+            if k_new != k_old and float(gain[k_new]) > g_old + 1e-9:
                 chosen[pos] = k_new
                 M = M_minus + J[k_new].T @ J[k_new]
                 changed = True

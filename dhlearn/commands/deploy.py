@@ -38,6 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")
     p.add_argument("--realtime", action="store_true",
                    help="run the loop under SCHED_FIFO priority 20 (needs root or CAP_SYS_NICE): steadier periods on a busy host")
+    p.add_argument("--robot", default=None, metavar="YAML",
+                   help="the arm's config as the MCU runs it (e.g. a calibrated YAML): its geometry (DH table, tool) is "
+                        "compared with the policy's; a difference is a warning, or a refusal with --strict")
+    p.add_argument("--strict", action="store_true", help="refuse (exit 2) when --robot's geometry differs from the policy's")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -61,6 +65,21 @@ def run(args: argparse.Namespace) -> int:
         except (PermissionError, AttributeError, OSError) as e:
             print(f"dhlearn deploy: cannot switch to SCHED_FIFO ({e}); run as root or drop --realtime", file=sys.stderr)
             return EXIT_CODES["refused"]
+    if args.robot is not None:
+        from dhlearn.config import load_robot_config
+        from dhlearn.deploy import check_geometry
+        from dhlearn.policy.metadata import PolicyError, load_metadata
+
+        try:
+            warning = check_geometry(load_metadata(args.policy), load_robot_config(args.robot), strict=args.strict)
+        except (DeployError, PolicyError) as e:
+            print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
+            return EXIT_CODES["refused"]
+        if warning:
+            print(f"dhlearn deploy: warning: {warning}", file=sys.stderr)
+    elif args.strict:
+        print("dhlearn deploy: refused: --strict needs --robot (the MCU's config) to compare geometry with", file=sys.stderr)
+        return EXIT_CODES["refused"]
     try:
         res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
                      hold_periods=args.hold, link_timeout_s=args.link_timeout,

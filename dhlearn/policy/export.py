@@ -43,6 +43,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from dhlearn.calibrate.geometry import geometry_hash
 from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for
 
 __all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
@@ -276,6 +277,7 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         },
         "robot": {
             "name": rc.name, "source": str(rc.source), "config_hash": rc.config_hash(),
+            "geometry_hash": geometry_hash(rc),  # DH table + tool the policy was trained on (deploy compares)
             "limits_hash": int(rc.limits_hash()), "limits_hash_hex": f"0x{rc.limits_hash():08x}",
             "n_joints": rc.n_joints, "joint_names": list(rc.joint_names),
             "lower": list(rc.lower), "upper": list(rc.upper), "velocity": list(rc.velocity),

@@ -76,6 +76,13 @@ class PolicyMetadata:
     def config_hash(self) -> str:
         return str(self.raw["robot"]["config_hash"])
 
+    @property
+    def geometry_hash(self) -> str | None:
+        """SHA-256 of the DH table and tool the policy was trained on
+        (:func:`dhlearn.calibrate.geometry.geometry_hash`); None for policies exported before it."""
+        v = self.raw["robot"].get("geometry_hash")
+        return None if v is None else str(v)
+
     def limits_hash(self) -> int:
         """The robot's ``limits_hash()`` at export time (uint32), checked in the MCU handshake."""
         return int(self.raw["robot"]["limits_hash"])
