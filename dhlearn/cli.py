@@ -27,6 +27,7 @@ examples:
                                         every IK solution of a pose within the limits
   dhlearn mcu-sim                       simulated microcontroller on a pty
   dhlearn urdf -o paper6r.urdf          write the URDF generated from the config
+  dhlearn calibrate m.csv -o cal.yaml   identify the DH table from measured tool points
   dhlearn <command> --help              options of one command
 """
 

@@ -11,7 +11,8 @@ Steps, in order (each a function of a :class:`DemoConfig` returning rows for the
    pty, and the exported policy driving the arm to the goal over the protocol
    (:func:`dhlearn.deploy.deploy`);
 6. ``reach-png``: the arm at the start and the end of the reach, the tool's path, the goal, and
-   the distance over time.
+   the distance over time;
+7. ``calibrate``: DH calibration of a simulated built arm (:mod:`dhlearn.calibrate.demo_step`).
 
 Steps share results through ``DemoConfig.context``; a step whose input is missing (no shipped
 policy, IK step not run, no export) fails with a message that says what to run, and the steps
@@ -301,6 +302,14 @@ def step_reach_png(cfg: DemoConfig) -> StepResult:
     return StepResult("reach-png", True, [("path", f"{len(path)} tool points, from {d[0] * 1e3:.0f} mm to {d[-1] * 1e3:.2f} mm")], [p1, p2])
 
 
+def step_calibrate(cfg: DemoConfig) -> StepResult:
+    """Calibration of a simulated built arm: plan, measure, identify; before/after and residual PNGs."""
+    from dhlearn.calibrate.demo_step import run_step
+
+    ok, rows, files = run_step(cfg.robot, cfg.out, cfg.seed)
+    return StepResult("calibrate", ok, rows, files)
+
+
 STEPS: dict[str, Callable[[DemoConfig], StepResult]] = {
     "fk-check": step_fk_check,
     "poses-png": step_poses_png,
@@ -308,6 +317,7 @@ STEPS: dict[str, Callable[[DemoConfig], StepResult]] = {
     "export": step_export,
     "deploy": step_deploy,
     "reach-png": step_reach_png,
+    "calibrate": step_calibrate,
 }
 
 

@@ -446,3 +446,16 @@ def test_writers_round_trip(tmp_path):
     assert load_robot_config.__module__  # noqa
     back = dhlearn.config.RobotConfig.from_dict(yaml.safe_load(robot_yaml_text(CFG)))
     assert back.joints == CFG.joints and back.tool == CFG.tool and back.config_hash() == CFG.config_hash()
+
+
+def test_demo_calibration_step(tmp_path):
+    from dhlearn.demo import DemoConfig, run_demo
+
+    lines: list[str] = []
+    assert run_demo(DemoConfig(out=tmp_path, steps=["calibrate"]), echo=lines.append)
+    d = tmp_path / "calibration"
+    for name in ("calibrated.yaml", "report.json", "calibrated_residuals.png", "before_after.png", "true.yaml",
+                 "measurements.csv", "poses.csv"):
+        assert (d / name).stat().st_size > 0, name
+    text = "\n".join(lines)
+    assert "PASS  calibrate" in text and "reach within 1 mm" in text

@@ -2,5 +2,5 @@
 
 # the order verbs are listed in `dhlearn --help`; unlisted ones follow alphabetically
 ORDER = [
-    "demo", "fk", "ik", "urdf", "train", "eval", "export", "deploy", "mcu", "mcu-sim", "ros-bridge",
+    "demo", "fk", "ik", "urdf", "calibrate", "train", "eval", "export", "deploy", "mcu", "mcu-sim", "ros-bridge",
 ]

@@ -17,6 +17,7 @@ whole chain in steps:
   export      the shipped reach policy exported to ONNX (+ metadata)
   deploy      simulated microcontroller on a pty; torch-free closed-loop reach to a goal
   reach-png   the tool's path to the goal
+  calibrate   DH calibration of a simulated built arm: before/after and residual PNGs
 
 It prints a summary table and writes PNGs and reports to --out.
 
