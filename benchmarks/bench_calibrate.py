@@ -18,6 +18,9 @@ Sections:
    the joint angles; success = true tool point within 1 mm of the goal.
 4. wall time of a calibration (`identify.fit`: selection, LM, covariance) for 60 and 1,000
    poses, median of 5, and SciPy's on the same problem.
+5. full-pose IK on the calibrated arm (10,000 goals, 1e-5 m / 1e-5 rad): dhlearn's LM from
+   random seeds, and seeded by the nominal arm's closed form (``dhlearn.calibrate.ik``), against
+   the same LM on the nominal arm (today's); median of 3.
 
     python benchmarks/bench_calibrate.py --quick
     nice python benchmarks/bench_calibrate.py --results benchmarks/results/calibrate.md
@@ -191,6 +194,33 @@ def main() -> int:
             scipy_fit(cfg, meas)
             peer.append(time.perf_counter() - t0)
         timing[n] = (statistics.median(ours), statistics.median(peer))
+    # ---- 5
+    from dhlearn.calibrate.ik import seeded_ik
+    from dhlearn.ik import solve_lm
+
+    cal_robot = dhlearn.Robot(calibrated_config(cfg, r0["fit"].geometry))
+    nom_robot = dhlearn.Robot(cfg)
+    n_ik = 2000 if args.quick else 10_000
+    ik_rows = []
+    for name, rob, fn in (("nominal arm, LM (random seeds)", nom_robot, solve_lm),
+                          ("calibrated arm, LM (random seeds)", cal_robot, solve_lm),
+                          ("calibrated arm, LM seeded by the nominal closed form", cal_robot,
+                           lambda r, T, **kw: seeded_ik(r, T, nominal=nom_robot, **kw))):
+        # goals from a generator of their own (LM's seeds use seed 0: the goals must not be its seeds)
+        T_goal = rob.fk(rob.random_q(n_ik, torch.Generator().manual_seed(4242)))
+        walls = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            res = fn(rob, T_goal, pos_tol=1e-5, rot_tol=1e-5)
+            walls.append(time.perf_counter() - t0)
+        from dhlearn.kinematics import rotation_angle
+
+        T = rob.fk(res.q)  # checked here, independently of the solver
+        pe = (T[:, :3, 3] - T_goal[:, :3, 3]).norm(dim=-1)
+        re = rotation_angle(T_goal[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
+        ok = (pe <= 1e-5) & (re <= 1e-5) & rob.within_limits(res.q)
+        ik_rows.append((name, float(ok.double().mean()), statistics.median(walls), float(res.iterations.double().mean()),
+                        float(res.seeds.double().mean())))
     load1 = os.getloadavg()
 
     # ---- write
@@ -297,6 +327,16 @@ def main() -> int:
     say("|---|---|---|---|")
     for n, (o, p) in timing.items():
         say(f"| {n:,} | {o:.3f} | {p:.3f} | {p / o:.1f}x |")
+    say()
+    say(f"## 5. Full-pose IK on the calibrated arm ({n_ik:,} goals, 1e-5 m / 1e-5 rad)")
+    say()
+    say("Goals: FK of random in-limit configurations of each arm; success checked here (FK of the answer, limits). "
+        "The calibrated arm (arm 0's) has no exact closed form; the nominal arm's seeds LM on it.")
+    say()
+    say("| solver | success | wall s (median of 3) | solves/s | LM iterations / goal | seeds / goal |")
+    say("|---|---|---|---|---|---|")
+    for name, succ, wall, it, sd in ik_rows:
+        say(f"| {name} | {succ * 100:.2f} % | {wall:.3f} | {n_ik / wall:,.0f} | {it:.1f} | {sd:.2f} |")
     if args.results:
         args.results.write_text("\n".join(lines) + "\n")
     return 0

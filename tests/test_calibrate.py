@@ -371,6 +371,16 @@ def test_ik_and_env_work_on_the_calibrated_arm(workflow):
     res = robot.ik(robot.fk(q), pos_tol=IK_TOL, rot_tol=IK_TOL)
     assert float(res.converged.double().mean()) >= 0.999
     assert bool(robot.within_limits(res.q).all())
+    # the nominal closed form seeds LM: the calibrated arm has no exact one
+    from dhlearn.calibrate.ik import seeded_ik
+    from dhlearn.ik.analytic import analytic_ik
+
+    with pytest.raises(ValueError):
+        analytic_ik(robot, robot.fk(q))
+    res = seeded_ik(robot, robot.fk(q).reshape(20, 20, 4, 4), pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert res.q.shape == (20, 20, 6) and float(res.converged.double().mean()) >= 0.999
+    err = (robot.fk(res.q.reshape(-1, 6))[:, :3, 3] - robot.fk(q)[:, :3, 3]).norm(dim=-1)
+    assert float(err.max()) <= 1.01 * IK_TOL
     from envs.reach import ReachEnv
 
     env = ReachEnv(robot)
