@@ -21,7 +21,7 @@ import yaml
 import dhlearn
 from dhlearn.calibrate.device import SimulatedDevice, perturb_config
 from dhlearn.calibrate.geometry import geometry_hash
-from dhlearn.calibrate.identify import calibrate, fit, pose_errors, structural_parameters
+from dhlearn.calibrate.identify import calibrate, fit, structural_parameters
 from dhlearn.calibrate.io import MeasurementError, Measurements, read_measurements, write_measurements
 from dhlearn.calibrate.model import Geometry, param_names
 from dhlearn.calibrate.plan import plan_poses
@@ -307,7 +307,6 @@ def test_cli_workflow_writes_config_report_and_png(workflow):
     # the truth is recovered: the calibrated arm predicts the true arm's points (device frame removed)
     true = load_robot_config(d / "true.yaml")
     q = torch.as_tensor(_random_q(CFG, 300, seed=30))
-    e = (dhlearn.Robot(cal).fk(q)[:, :3, 3] - dhlearn.Robot(true).fk(q)[:, :3, 3]).norm(dim=-1)
     # base frames differ by the first joint's held parameters (a rigid motion): compare after
     # registering the two point sets, which is what a base-frame goal means on the built arm
     from dhlearn.calibrate.model import rigid_fit
@@ -315,7 +314,7 @@ def test_cli_workflow_writes_config_report_and_png(workflow):
     a, b = dhlearn.Robot(cal).fk(q)[:, :3, 3], dhlearn.Robot(true).fk(q)[:, :3, 3]
     R, t = rigid_fit(a, b)
     assert float((a @ R.T + t - b).norm(dim=-1).max()) < HELDOUT_MAX_TARGET_M
-    assert float(e.max()) > 0  # (they are not trivially equal)
+    assert float((a - b).norm(dim=-1).max()) > 10 * HELDOUT_MAX_TARGET_M  # without registering: the base frames differ
 
 
 def _pk_chain_float64(urdf: str, tip: str):
@@ -453,7 +452,6 @@ def test_writers_round_trip(tmp_path):
     assert np.array_equal(m.q, q) and np.array_equal(m.p, p) and list(m.rows) == [3, 4, 5, 6, 7]
     from dhlearn.calibrate.output import robot_yaml_text
 
-    assert load_robot_config.__module__  # noqa
     back = dhlearn.config.RobotConfig.from_dict(yaml.safe_load(robot_yaml_text(CFG)))
     assert back.joints == CFG.joints and back.tool == CFG.tool and back.config_hash() == CFG.config_hash()
 

@@ -193,7 +193,7 @@ def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", 
         return
     need = n_struct // k + 1
     whose = f"{n} poses" if not held_out else f"{n} poses left after holding out {held_out} for validation"
-    hint = "" if not held_out else f" (or use --holdout 0)"
+    hint = "" if not held_out else " (or use --holdout 0)"
     raise MeasurementError(
         f"{meas.source}: {whose} give {n * k} values for {n_struct} identifiable parameters of {config.name}: "
         f"measure at least {need + held_out} poses{hint}; {max(3 * need, 30)} or more for a good fit")

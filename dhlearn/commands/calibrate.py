@@ -33,6 +33,13 @@ Each form has its own --help, e.g. `dhlearn calibrate plan --help`, `dhlearn cal
 """
 
 FORMS = ("plan", "measure", "simulate", "fit")
+_FORM_HELP = {
+    "fit": "Identify the DH table, tool point and device frame from a measurement CSV; write the calibrated "
+           "robot YAML, a residual PNG and optionally a JSON report (docs/calibration.md).",
+    "plan": "Propose N in-limit poses chosen for observability (D-optimal over the identification Jacobian).",
+    "measure": "Drive each pose over the MCU protocol (--port) and read the simulated device measuring the true arm.",
+    "simulate": "Write a simulated built arm: the nominal one with random DH and tool errors, limits unchanged.",
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,7 +52,8 @@ def _parser(form: str) -> argparse.ArgumentParser:
     from dhlearn.calibrate.device import DEFAULT_NOISE_M
     from dhlearn.calibrate.identify import DEFAULT_LOSS_SCALE, DEFAULT_ROT_WEIGHT, LOSSES
 
-    p = argparse.ArgumentParser(prog=f"dhlearn calibrate {form}" if form != "fit" else "dhlearn calibrate [fit]")
+    p = argparse.ArgumentParser(prog=f"dhlearn calibrate {form}" if form != "fit" else "dhlearn calibrate [fit]",
+                                description=_FORM_HELP[form])
     p.add_argument("--robot", default="paper6r", help="nominal robot: name or YAML path (default: paper6r)")
     if form == "fit":
         p.add_argument("measurements", help="measurement CSV (q1..qn, x, y, z[, qx, qy, qz, qw])")
@@ -93,7 +101,8 @@ def _parser(form: str) -> argparse.ArgumentParser:
 
 
 def _check_out(path: Path) -> None:
-    if not path.parent.exists() if str(path.parent) else False:
+    """Refuse before any work when an output's folder is missing (nothing is written then)."""
+    if not path.parent.is_dir():
         raise _BadInput(f"{path}: folder {path.parent} does not exist")
 
 
