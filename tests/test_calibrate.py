@@ -240,7 +240,7 @@ def test_bad_measurement_file_one_line_error_nothing_written(tmp_path, capsys, c
         lines[4] = ",".join(cells)
     elif case == "text":
         cells = lines[6].split(",")
-        cells[1] = "12,5".replace(",", ";")
+        cells[1] = "12;5"  # a decimal comma written with the wrong separator
         lines[6] = ",".join(cells)
     elif case == "short_row":
         lines[3] = ",".join(lines[3].split(",")[:-1])
