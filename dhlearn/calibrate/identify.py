@@ -21,7 +21,6 @@ uncertainty, and a held-out validation.
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -169,16 +168,20 @@ def select_parameters(geom: Geometry, q: Tensor, *, frame: str = "device", orien
 def structural_parameters(config: Any, *, frame: str = "device", orientation: bool = False) -> list[str]:
     """The parameters that a rich pose set identifies for this arm (:data:`STRUCTURE_POSES`
     random in-limit poses, a fixed seed): what any pose set can at best determine."""
-    return list(_structural(config, frame, orientation))
+    from dhlearn.calibrate.geometry import geometry_hash
+
+    # keyed on what the answer depends on (a config with a calibration mapping is not hashable)
+    key = (geometry_hash(config), tuple(config.lower), tuple(config.upper), frame, orientation)
+    if key not in _STRUCTURAL:
+        gen = torch.Generator().manual_seed(0)
+        lo, hi = torch.tensor(config.lower, dtype=_F64), torch.tensor(config.upper, dtype=_F64)
+        q = lo + torch.rand((STRUCTURE_POSES, config.n_joints), generator=gen, dtype=_F64) * (hi - lo)
+        free, _ = select_parameters(Geometry.from_config(config), q, frame=frame, orientation=orientation)
+        _STRUCTURAL[key] = tuple(free)
+    return list(_STRUCTURAL[key])
 
 
-@functools.lru_cache(maxsize=16)  # a RobotConfig is frozen and hashable; the answer depends on it alone
-def _structural(config: Any, frame: str, orientation: bool) -> tuple[str, ...]:
-    gen = torch.Generator().manual_seed(0)
-    lo, hi = torch.tensor(config.lower, dtype=_F64), torch.tensor(config.upper, dtype=_F64)
-    q = lo + torch.rand((STRUCTURE_POSES, config.n_joints), generator=gen, dtype=_F64) * (hi - lo)
-    free, _ = select_parameters(Geometry.from_config(config), q, frame=frame, orientation=orientation)
-    return tuple(free)
+_STRUCTURAL: dict[tuple, tuple[str, ...]] = {}
 
 
 def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", held_out: int = 0) -> None:
