@@ -467,3 +467,25 @@ def test_demo_calibration_step(tmp_path):
         assert (d / name).stat().st_size > 0, name
     text = "\n".join(lines)
     assert "PASS  calibrate" in text and "reach within 1 mm" in text
+
+
+def test_plan_and_measure_refuse_bad_requests(tmp_path, capsys):
+    # too few poses for the identifiable parameters
+    assert main(["calibrate", "plan", "5", "-o", str(tmp_path / "poses.csv")]) == 2
+    assert "N = 5 poses give 15 values for 20 identifiable parameters" in capsys.readouterr().err
+    # a "true arm" with other limits than the MCU's config
+    import dataclasses
+
+    from dhlearn.calibrate.io import write_poses
+    from dhlearn.calibrate.output import write_robot_yaml
+
+    j0 = dataclasses.replace(CFG.joints[0], upper=CFG.joints[0].upper - 0.1)
+    write_robot_yaml(tmp_path / "other.yaml", dataclasses.replace(CFG, joints=(j0,) + CFG.joints[1:]))
+    write_poses(tmp_path / "poses.csv", np.asarray([CFG.home]))
+    assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--true-robot", str(tmp_path / "other.yaml"),
+                 "-o", str(tmp_path / "m.csv")]) == 2
+    assert "must have paper6r's joints and limits" in capsys.readouterr().err
+    # an output folder that does not exist: refused before any work
+    assert main(["calibrate", "plan", "30", "-o", str(tmp_path / "no" / "poses.csv")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["other.yaml", "poses.csv"]
