@@ -578,3 +578,21 @@ def test_key_files_are_checked_and_errors_name_the_file(tmp_path):
     clock = TimestampClock(clock=lambda: 1_700_000_000.0)  # a clock that stands still
     ts = [clock.next() for _ in range(5)]
     assert ts == sorted(set(ts)) and ts[0] == (1_700_000_000 - 1_420_070_400) * 100_000
+
+
+def test_c_headers_compile_for_the_cortex_m4(tmp_path):
+    """The firmware's target (QEMU mps2-an386, Cortex-M4F): C11, hard float, no double promotion."""
+    gcc = shutil.which("arm-none-eabi-gcc")
+    if gcc is None:
+        pytest.skip("arm-none-eabi-gcc not installed (Debian package gcc-arm-none-eabi, which the firmware build needs)")
+    src = tmp_path / "m4.c"
+    src.write_text(
+        '#include "dhl_protocol.h"\n#include "dhl_robot.h"\nuint8_t buf[DHL_MAX_PAYLOAD];\n'
+        "int f(void) { dhl_joint_state_t s; uint8_t d; memset(&s, 0, sizeof s); s.n = DHL_ROBOT_N_JOINTS;\n"
+        "  for (unsigned i = 0; i < DHL_ROBOT_N_JOINTS; i++) s.positions[i] = DHL_ROBOT_HOME[i];\n"
+        "  size_t n = dhl_joint_state_pack(&s, buf);\n"
+        "  return (int)dhl_joint_state_unpack(&s, buf, n, &d) + dhl_is_session_type(buf[0]); }\n")
+    subprocess.run([gcc, "-std=c11", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Wall",
+                    "-Wextra", "-Wpedantic", "-Wconversion", "-Wdouble-promotion", "-Werror", "-O2", "-c",
+                    "-I", str(ROOT / "firmware" / "generated"), str(src), "-o", str(tmp_path / "m4.o")],
+                   check=True, timeout=60)
