@@ -266,7 +266,7 @@ static Err measure(const Arm *arm, const double *q, const double *goal, int is_p
  * kept only if they lower the error (else the damping grows). q is updated in place; returns
  * converged, the final errors in *out. */
 static int refine(const Arm *arm, double *q, const double *goal, int is_pose, double rw, const IKOpts *o,
-                  int iters, Err *out)
+                  int iters, Err *out, int64_t *used)
 {
     const int n = arm->n;
     double J[6 * MAXJ], Jn[6 * MAXJ], dp[3], dw[3], dpn[3], dwn[3], qn[MAXJ], dq[MAXJ];
@@ -277,6 +277,7 @@ static int refine(const Arm *arm, double *q, const double *goal, int is_pose, do
         dls_step(n, J, dp, dw, is_pose, rw, 0.0, 0.0, lam, dq);
         for (int i = 0; i < n; i++) qn[i] = fmin(fmax(q[i] + dq[i], arm->lo[i]), arm->hi[i]);
         Err en = measure(arm, qn, goal, is_pose, rw, Jn, dpn, dwn);
+        (*used)++;
         if (en.E < e.E) {
             e = en;
             memcpy(q, qn, sizeof(double) * n); memcpy(J, Jn, sizeof(double) * 6 * n);
@@ -352,14 +353,12 @@ static int ik_one(const Arm *arm, const double *goal, int is_pose, const double 
                 for (int i = 0; i < n; i++)  /* onto the nearer limit, going round the circle */
                     qc[i] = qw[i] <= arm->hi[i] ? qw[i]
                           : qw[i] - arm->hi[i] <= arm->lo[i] + TWO_PI - qw[i] ? arm->hi[i] : arm->lo[i];
-                if (refine(arm, qc, goal, is_pose, rw, o, AT_LIMIT_ITERS, &ec)) {
+                if (refine(arm, qc, goal, is_pose, rw, o, AT_LIMIT_ITERS, &ec, &iters)) {
                     solved = 1;
                     memcpy(q_out, qc, sizeof(double) * n);
                     pe_sol = ec.pe; re_sol = ec.re;
-                    iters += AT_LIMIT_ITERS;
                     break;
                 }
-                iters += AT_LIMIT_ITERS;
             }
             if (end) {
                 if (isfinite(s_E) && s_E < best_E) { best_E = s_E; memcpy(best_q, s_q, sizeof(double) * n); }
@@ -394,7 +393,8 @@ static int ik_one(const Arm *arm, const double *goal, int is_pose, const double 
         if (isfinite(best_E)) memcpy(q, best_q, sizeof(double) * n);
         else for (int i = 0; i < n; i++) q[i] = fmin(fmax(any_q[i], arm->lo[i]), arm->hi[i]);
         Err e;
-        solved = refine(arm, q, goal, is_pose, rw, o, o->refine_iters, &e);
+        int64_t refined = 0; /* lm.py does not count the refining iterations either */
+        solved = refine(arm, q, goal, is_pose, rw, o, o->refine_iters, &e, &refined);
         memcpy(q_out, q, sizeof(double) * n);
         pe_sol = e.pe; re_sol = e.re;
     }
