@@ -169,7 +169,9 @@ def main(argv=None) -> int:
     ap.add_argument("--goals", type=int, default=10_000, help="goals of the batch section (default 10,000)")
     ap.add_argument("--single", type=int, default=1000, help="goals timed one per call (default 1,000)")
     ap.add_argument("--repeat", type=int, default=7, help="blocks for the FK / Jacobian medians")
-    ap.add_argument("--seed", type=int, default=0)
+    # not 0: dhlearn's solvers draw their initial configurations from seed 0 by default, and goals
+    # made from the same stream would hand the batched solver its answers as seeds
+    ap.add_argument("--seed", type=int, default=2026, help="seed of the goal configurations (default 2026)")
     ap.add_argument("--quick", action="store_true", help="1,000 goals, 200 single, 3 blocks")
     ap.add_argument("--import-before", type=Path, help="checkout of the commit before the fast path (import times)")
     ap.add_argument("--results", type=Path, help="write a markdown report here")

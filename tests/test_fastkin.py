@@ -290,6 +290,10 @@ def test_ik_warm_start_and_limits(arms):
     # a warm start outside the limits is allowed; the answer is inside
     res = robot.ik(T, q0=robot.upper + 1.0)
     assert bool(res.converged) and bool(robot.within_limits(res.q))
+    # one warm start per goal
+    qs = robot.random_q(3, torch.Generator().manual_seed(6))
+    res = robot.ik(robot.fk(qs), q0=qs + 1e-4)
+    assert bool(res.converged.all()) and bool((res.seeds == 1).all()) and (res.q - qs).abs().max() < 1e-6
 
 
 def test_ik_unreachable_and_bad_targets(arms, monkeypatch):
