@@ -19,7 +19,10 @@ one checker, independent of the solvers: Pinocchio's FK of the returned angles, 
 |p_goal - p|, rotation angle of R_goal R^T, and the joint limits (float64, no slack).
 
 Batch 1: the median over goals of the wall time of one call (``time.perf_counter_ns`` around
-each call; FK and Jacobian: blocks of calls over different configurations, median over blocks).
+each call, the solvers taking turns goal by goal; FK and Jacobian: each call timed too, one
+library's pass through the configurations after the other, `--repeat` rounds, the timer's own
+overhead subtracted). A call of microseconds
+is rarely cut by another job's time slice, so medians of single calls hold on a loaded machine.
 Batch 10,000: throughput, one thread (torch's intra-op threads set to 1; the peers are
 single-threaded). dhlearn's calls go through ``robot.fk`` / ``robot.jacobian`` / ``robot.ik``,
 which send small batches to the C core (``dhlearn.kinematics.fast``) and large ones to torch.
@@ -114,17 +117,49 @@ def per_call_blocks(fn, inputs: list, repeat: int, reduce=statistics.median) -> 
     return reduce(times)
 
 
-def per_goal(fn, goals: list) -> tuple[float, list]:
-    """Median wall time (s) of one call over the goals, and the answers."""
-    for g in goals[:20]:
-        fn(g)  # warm-up
-    times, out = [], []
+def per_goal(fns: dict, goals: list) -> dict[str, tuple[float, list]]:
+    """For each solver in `fns`: median wall time (s) of one call over the goals, and the answers.
+    The solvers take turns goal by goal, so that a burst of load hits them alike."""
+    for fn in fns.values():
+        for g in goals[:20]:
+            fn(g)  # warm-up
+    times = {k: [] for k in fns}
+    out = {k: [] for k in fns}
     for g in goals:
-        t0 = time.perf_counter_ns()
-        r = fn(g)
-        times.append(time.perf_counter_ns() - t0)
-        out.append(r)
-    return statistics.median(times) * 1e-9, out
+        for k, fn in fns.items():
+            t0 = time.perf_counter_ns()
+            r = fn(g)
+            times[k].append(time.perf_counter_ns() - t0)
+            out[k].append(r)
+    return {k: (statistics.median(times[k]) * 1e-9, out[k]) for k in fns}
+
+
+def interleaved_calls(fns: dict, repeat: int) -> tuple[dict[str, float], float]:
+    """``fns``: name -> (fn, inputs). Each call is timed on its own (``perf_counter_ns``); a
+    library makes one pass through its inputs (its code and data hot, as in a loop), then the next
+    library, `repeat` rounds; returns the median per library (s) less the timer's own overhead,
+    and that overhead (s). A call of a few microseconds is rarely preempted, so the median is
+    what an undisturbed call costs even on a loaded machine (blocks of calls would be cut by other
+    jobs' time slices)."""
+    ns = time.perf_counter_ns
+    for fn, inputs in fns.values():
+        for x in inputs[:50]:
+            fn(x)
+    empty = []
+    for _ in range(20_000):
+        t0 = ns()
+        empty.append(ns() - t0)
+    overhead = statistics.median(empty)
+    times = {k: [] for k in fns}
+    items = list(fns.items())
+    for _ in range(repeat):
+        for k, (fn, inputs) in items:
+            tk = times[k]
+            for x in inputs:
+                t0 = ns()
+                fn(x)
+                tk.append(ns() - t0)
+    return {k: (statistics.median(v) - overhead) * 1e-9 for k, v in times.items()}, overhead * 1e-9
 
 
 def _import_run(checkout: Path, mod: str) -> tuple[float, frozenset]:
@@ -168,7 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", default="paper6r", help="robot name or YAML (default paper6r)")
     ap.add_argument("--goals", type=int, default=10_000, help="goals of the batch section (default 10,000)")
     ap.add_argument("--single", type=int, default=1000, help="goals timed one per call (default 1,000)")
-    ap.add_argument("--repeat", type=int, default=7, help="blocks for the FK / Jacobian medians")
+    ap.add_argument("--repeat", type=int, default=7, help="rounds of the FK / Jacobian timings")
     # not 0: dhlearn's solvers draw their initial configurations from seed 0 by default, and goals
     # made from the same stream would hand the batched solver its answers as seeds
     ap.add_argument("--seed", type=int, default=2026, help="seed of the goal configurations (default 2026)")
@@ -241,23 +276,24 @@ def main(argv=None) -> int:
         return pin.computeFrameJacobian(model, pdata, q, fid, pin.LOCAL_WORLD_ALIGNED)
 
     rep = args.repeat
-    fk_rows = [
-        ("Pinocchio framesForwardKinematics + oMf[tool].homogeneous", per_call_blocks(pin_fk, q_np_list, rep), "pin"),
-        ("Pinocchio framesForwardKinematics only", per_call_blocks(pin_fk_only, q_np_list, rep), None),
-        ("robotics-toolbox ETS.eval", per_call_blocks(ets.eval, q_np_list, rep), None),
-        ("dhlearn robot.fk (C core)", per_call_blocks(robot.fk, q_list, rep), "ours"),
-    ]
+    fk_t, timer_ns = interleaved_calls({
+        "Pinocchio framesForwardKinematics + oMf[tool].homogeneous": (pin_fk, q_np_list),
+        "Pinocchio framesForwardKinematics only": (pin_fk_only, q_np_list),
+        "robotics-toolbox ETS.eval": (ets.eval, q_np_list),
+        "dhlearn robot.fk (C core)": (robot.fk, q_list),
+    }, rep)
     with fast.disabled():
-        fk_rows.append(("dhlearn robot.fk, torch path (before)", per_call_blocks(robot.fk, q_list, max(1, rep // 2)), None))
-    jac_rows = [
-        ("Pinocchio computeFrameJacobian (LOCAL_WORLD_ALIGNED)", per_call_blocks(pin_jac, q_np_list, rep), "pin"),
-        ("robotics-toolbox ETS.jacob0", per_call_blocks(ets.jacob0, q_np_list, rep), None),
-        ("dhlearn robot.jacobian (C core)", per_call_blocks(robot.jacobian, q_list, rep), "ours"),
-        ("dhlearn robot.fk_and_jacobian (C core)", per_call_blocks(robot.fk_and_jacobian, q_list, rep), None),
-    ]
+        fk_t["dhlearn robot.fk, torch path (before)"] = interleaved_calls({"t": (robot.fk, q_list)}, 1)[0]["t"]
+    fk_rows = [(k, v, None) for k, v in fk_t.items()]
+    jac_t, _ = interleaved_calls({
+        "Pinocchio computeFrameJacobian (LOCAL_WORLD_ALIGNED)": (pin_jac, q_np_list),
+        "robotics-toolbox ETS.jacob0": (ets.jacob0, q_np_list),
+        "dhlearn robot.jacobian (C core)": (robot.jacobian, q_list),
+        "dhlearn robot.fk_and_jacobian (C core)": (robot.fk_and_jacobian, q_list),
+    }, rep)
     with fast.disabled():
-        jac_rows.append(("dhlearn robot.jacobian, torch path (before)",
-                         per_call_blocks(robot.jacobian, q_list, max(1, rep // 2)), None))
+        jac_t["dhlearn robot.jacobian, torch path (before)"] = interleaved_calls({"t": (robot.jacobian, q_list)}, 1)[0]["t"]
+    jac_rows = [(k, v, None) for k, v in jac_t.items()]
 
     # ---- 1. batch 1: IK
     def rtb_ik(i):
@@ -272,11 +308,10 @@ def main(argv=None) -> int:
         return robot.ik(T_list[i])
 
     idx = list(range(single))
-    t_rtb, a_rtb = per_goal(rtb_ik, idx)
-    t_tr, a_tr = per_goal(tracik_ik, idx)
-    t_ours, a_ours = per_goal(ours_ik, idx)
+    r1 = per_goal({"rtb": rtb_ik, "tracik": tracik_ik, "ours": ours_ik}, idx)
+    (t_rtb, a_rtb), (t_tr, a_tr), (t_ours, a_ours) = r1["rtb"], r1["tracik"], r1["ours"]
     with fast.disabled():
-        t_torch1, a_torch1 = per_goal(ours_ik, idx[: max(20, single // 10)])
+        t_torch1, a_torch1 = per_goal({"torch": ours_ik}, idx[: max(20, single // 10)])["torch"]
     ok_rtb = sum(checker.ok(a[0], T_np[i]) for i, a in zip(idx, a_rtb))
     ok_tr = sum(checker.ok(a[1:] if a[0] >= 0 else None, T_np[i]) for i, a in zip(idx, a_tr))
     ok_ours = sum(checker.ok(a.q.numpy(), T_np[i]) for i, a in zip(idx, a_ours))
@@ -367,6 +402,10 @@ def main(argv=None) -> int:
         f"eps {TRACIK_EPS:.2e}, random in-limit initial guesses; dhlearn `robot.ik(T)` at its defaults")
     say()
     say(f"## 1. One call at a time (batch 1), median over {single} different inputs")
+    say()
+    say(f"Each call timed on its own; each library makes a pass through the inputs in turn ({rep} rounds for "
+        f"FK and Jacobian, 1 for the torch path; timer overhead {timer_ns * 1e9:.0f} ns subtracted). IK: the "
+        f"solvers take turns goal by goal.")
     say()
     say("| FK: one tool pose | us per call | ratio to Pinocchio |")
     say("|---|---|---|")
