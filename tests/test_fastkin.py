@@ -334,6 +334,12 @@ def test_ik_dispatch_rules(arms, monkeypatch):
     assert spy.ik == 0
     robot.ik(T[:2], max_seeds=8, max_iter=40, rot_weight=0.5, polish=False)
     assert spy.ik == 1
+    from dhlearn.ik.lm import LMOptions
+
+    res = robot.ik(T[:2], options=LMOptions(max_iter=40), pos_tol=1e-7)  # the torch solver's settings object
+    assert spy.ik == 2 and bool(res.converged.all()) and float(res.pos_err.max()) <= 1e-7
+    with pytest.raises(ValueError, match="max_seeds"):
+        robot.ik(T[:2], max_seeds=0)
 
 
 def test_ros_goal_and_cli_use_the_fast_path(arms, monkeypatch, capsys):

@@ -41,6 +41,7 @@ the torch solver.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import weakref
 from typing import Iterator, Optional
@@ -64,11 +65,7 @@ _ENV_SWITCH = "DHLEARN_FASTKIN"  # "0": always use the torch kernels
 _ext = None  # the extension module once imported; False when it is not importable
 _off = 0  # nesting depth of disabled()
 _NP = {torch.float64: np.float64, torch.float32: np.float32}
-_IK_KEYS = frozenset({
-    "q0", "pos_tol", "rot_tol", "rot_weight", "max_seeds", "max_iter", "initial_seeds", "tail_pool",
-    "max_parallel", "lambda_scale", "lambda_min", "early_reseed", "refine_iters", "polish", "seed",
-    "generator", "dtype", "method",
-})
+_IK_CALL_KEYS = frozenset({"q0", "options", "seed", "generator", "dtype", "method"})  # besides LMOptions' fields
 _SEED_MAX = 2 ** 63 - 1
 
 
@@ -208,16 +205,17 @@ def try_fk_and_jacobian(robot, q: Tensor) -> Optional[tuple[Tensor, Tensor]]:
     return _kin(robot, q, True, True)  # type: ignore[return-value]
 
 
-_IK = None  # (IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64), read once from dhlearn.ik
+_IK = None  # (IKResult, LMOptions, LMOptions(), keywords try_ik takes), read once from dhlearn.ik
 
 
 def _load_ik() -> None:
-    # dhlearn.ik imports this module's users; read its names on first use, not at import
+    # on first use, not at import: dhlearn.robot imports this module, and most robots never solve IK
     global _IK
-    from dhlearn.ik.lm import _LAMBDA_MIN_F64, DEFAULT_POS_TOL, DEFAULT_ROT_TOL
+    from dhlearn.ik.lm import LMOptions
     from dhlearn.ik.result import IKResult
 
-    _IK = (IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64)
+    keys = _IK_CALL_KEYS | {f.name for f in dataclasses.fields(LMOptions)}
+    _IK = (IKResult, LMOptions, LMOptions(), keys)
 
 
 def try_ik(robot, target: Tensor, kwargs: dict):
@@ -228,8 +226,11 @@ def try_ik(robot, target: Tensor, kwargs: dict):
     Raises:
         ValueError: NaN or infinite targets, poses that are not rigid (as :func:`check_target`).
     """
-    if kwargs.get("method", "lm") != "lm" or not _IK_KEYS.issuperset(kwargs):
-        return None
+    if _IK is None:
+        _load_ik()
+    IKResult, LMOptions, default_options, keys = _IK
+    if kwargs.get("method", "lm") != "lm" or not keys.issuperset(kwargs):
+        return None  # another solver, or a keyword the torch path will refuse
     if type(target) is not Tensor or target.dim() == 0:
         return None
     is_pose = target.dim() >= 2 and tuple(target.shape[-2:]) == (4, 4)
@@ -278,24 +279,22 @@ def try_ik(robot, target: Tensor, kwargs: dict):
             f"IK target poses must be rigid transforms (orthonormal rotation, det +1, last row 0 0 0 1); "
             f"{not_rigid} are not"
         )
-    if _IK is None:
-        _load_ik()
-    IKResult, DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _LAMBDA_MIN_F64 = _IK
     get = kwargs.get
-    max_seeds, max_iter, initial_seeds = int(get("max_seeds", 64)), int(get("max_iter", 30)), int(get("initial_seeds", 1))
-    if max_seeds < 1 or max_iter < 1 or initial_seeds < 1:
-        raise ValueError("max_seeds, max_iter and initial_seeds must be >= 1")
+    options = get("options")
+    if options is not None and type(options) is not LMOptions:
+        return None
+    settings = {k: v for k, v in kwargs.items() if k not in _IK_CALL_KEYS}
+    # the torch solver's settings object: one place for the defaults and their validation
+    o = (options or default_options) if not settings else dataclasses.replace(options or default_options, **settings)
     generator, seed = get("generator"), get("seed", 0)
     if generator is not None:
         seed = int(torch.randint(0, _SEED_MAX, (), generator=generator))
     elif seed is None:
         seed = int(torch.randint(0, _SEED_MAX, ()))  # the documented "None: torch's global generator"
-    lam_min = get("lambda_min")
-    opts = (float(get("pos_tol", DEFAULT_POS_TOL)), float(get("rot_tol", DEFAULT_ROT_TOL)),
-            float(get("rot_weight", 1.0)), float(get("lambda_scale", 0.01)),
-            _LAMBDA_MIN_F64 if lam_min is None else float(lam_min),  # the core computes in float64
-            max_seeds, max_iter, bool(get("early_reseed", True)), int(get("refine_iters", 30)),
-            bool(get("polish", True)), target.dtype is torch.float32)
+    opts = (float(o.pos_tol), float(o.rot_tol), float(o.rot_weight), float(o.lambda_scale),
+            float(o.damping_floor(torch.float64)),  # the core computes in float64
+            int(o.max_seeds), int(o.max_iter), bool(o.early_reseed), int(o.refine_iters), bool(o.polish),
+            target.dtype is torch.float32)
     q = np.empty((G, n), np.float64)
     conv = np.empty(G, np.bool_)
     pe, re = np.empty(G, np.float64), np.empty(G, np.float64)
