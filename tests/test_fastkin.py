@@ -7,6 +7,7 @@ by the torch FK of the returned angles, independently of the solver's own error 
 
 import copy
 import math
+import os
 import pickle
 
 import numpy as np
@@ -25,6 +26,8 @@ IK_ROT_TOL = 1e-5  # rad
 
 @pytest.fixture(scope="module", autouse=True)
 def _needs_core():
+    if os.environ.get("DHLEARN_FASTKIN") == "0":
+        pytest.skip("DHLEARN_FASTKIN=0 switches the C core off")
     if not fast.available():
         pytest.fail("dhlearn._fastkin is not built: run `pip install -e .` or `python setup.py build_ext --inplace`")
 
