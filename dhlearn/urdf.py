@@ -24,6 +24,7 @@ import numpy as np
 
 from dhlearn.config import RobotConfig
 from dhlearn.convention import DHConvention
+from dhlearn.rotations import matrix_to_rpy, rot_x, rot_z, rpy_to_matrix
 
 __all__ = ["robot_to_urdf", "BASE_LINK", "TOOL_LINK", "link_names"]
 
@@ -40,37 +41,6 @@ _MOTOR_MASS = 0.4  # kg
 def link_names(config: RobotConfig) -> list[str]:
     """Names of the moving links, one per joint: ``link1 .. linkN``."""
     return [f"link{i + 1}" for i in range(config.n_joints)]
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
-
-
-def _rpy_to_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def _matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
-    sp = max(-1.0, min(1.0, -R[2, 0]))
-    cp = math.hypot(R[0, 0], R[1, 0])
-    pitch = math.atan2(sp, cp)
-    if cp < 1e-12:
-        return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
-    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
 
 
 def _fmt(v: float) -> str:
@@ -94,7 +64,7 @@ class _Origin:
 
 
 def _origin(R: np.ndarray, t: np.ndarray) -> _Origin:
-    return _Origin(tuple(float(x) for x in t), _matrix_to_rpy(R))  # type: ignore[arg-type]
+    return _Origin(tuple(float(x) for x in t), matrix_to_rpy(R))  # type: ignore[arg-type]
 
 
 def _joint_origins(config: RobotConfig) -> tuple[list[_Origin], _Origin | None]:
@@ -102,15 +72,15 @@ def _joint_origins(config: RobotConfig) -> tuple[list[_Origin], _Origin | None]:
     out: list[_Origin] = []
     if config.convention is DHConvention.MODIFIED:
         for j in config.joints:
-            R = _rx(j.alpha) @ _rz(j.theta_offset)
+            R = rot_x(j.alpha) @ rot_z(j.theta_offset)
             t = np.array([j.a, -math.sin(j.alpha) * j.d, math.cos(j.alpha) * j.d])
             out.append(_origin(R, t))
         return out, None
     tail = _origin(np.eye(3), np.zeros(3))
     for j in config.joints:
         out.append(tail)
-        R = _rz(j.theta_offset) @ _rx(j.alpha)
-        t = _rz(j.theta_offset) @ np.array([j.a, 0.0, j.d])
+        R = rot_z(j.theta_offset) @ rot_x(j.alpha)
+        t = rot_z(j.theta_offset) @ np.array([j.a, 0.0, j.d])
         tail = _origin(R, t)
     return out, tail
 
@@ -156,7 +126,7 @@ def _link_xml(name: str, next_xyz: tuple[float, float, float] | None, inertial: 
 def robot_to_urdf(config: RobotConfig) -> str:
     """URDF text of the arm. Deterministic: the same config gives the same bytes."""
     origins, flange = _joint_origins(config)
-    tool = _origin(_rpy_to_matrix(config.tool.rpy), np.asarray(config.tool.xyz, dtype=float))
+    tool = _origin(rpy_to_matrix(config.tool.rpy), np.asarray(config.tool.xyz, dtype=float))
     names = [BASE_LINK] + link_names(config)
     # each link's segment runs to the origin of whatever hangs off it next
     next_xyz: list[tuple[float, float, float] | None] = [o.xyz for o in origins]

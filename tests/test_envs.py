@@ -433,7 +433,19 @@ def test_goal_env_trains_with_sb3_her_replay_buffer():
         learning_starts=120, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=0, verbose=0,
     )
     model.learn(160)
-    assert model.replay_buffer.size() > 0
+    rb = model.replay_buffer
+    assert rb.size() == 160 == model.num_timesteps  # one transition per step
+    batch = rb.sample(256)
+    # the stored rewards of relabelled samples are the env's compute_reward of their goals
+    want = env.unwrapped.compute_reward(batch.next_observations["achieved_goal"].numpy(),
+                                        batch.observations["desired_goal"].numpy(), {})
+    np.testing.assert_allclose(batch.rewards.numpy().ravel(), want, rtol=0, atol=1e-6)
+    stored = rb.observations["desired_goal"][:160, 0]
+    achieved = rb.next_observations["achieved_goal"][:160, 0]
+    dg = batch.observations["desired_goal"].numpy()
+    relabelled = ~(dg[:, None, :] == stored[None]).all(-1).any(-1)
+    assert relabelled.mean() > 0.5  # n_sampled_goal=4: 80% of the samples are virtual
+    assert (dg[relabelled][:, None, :] == achieved[None]).all(-1).any(-1).all()  # each a goal the arm reached
 
 
 def test_observation_and_action_map_export_to_onnx(tmp_path):

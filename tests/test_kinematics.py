@@ -21,6 +21,8 @@ from paper_closed_form import paper_fk
 CLOSED_FORM_TOL = 1e-12  # m and unitless rotation entries, float64 vs the paper's equations
 AUTOGRAD_TOL = 1e-10  # analytic Jacobian vs autograd, float64
 N_RANDOM = 10_000
+FD_STEP = 1e-6  # rad, central differences in float64
+FD_TOL = 1e-7  # their truncation (h^2) and rounding (eps / h) error on O(1) second derivatives
 
 
 @pytest.fixture(scope="module")
@@ -268,7 +270,17 @@ def test_jacobian_with_autograd_equals_without():
     qg = q.clone().requires_grad_(True)
     J_q = dhlearn.load_robot("paper6r").jacobian(qg)
     assert torch.allclose(J_q, J_plain, atol=1e-15)
-    assert torch.autograd.grad(J_q.square().sum(), qg)[0].abs().sum() > 0
+    # the gradient through the Jacobian (second derivatives of FK) against central differences
+    g = torch.autograd.grad(J_q.square().sum(), qg)[0]
+    fd = torch.zeros_like(g)
+    plain = dhlearn.load_robot("paper6r")
+    for k in range(q.shape[-1]):
+        dq = torch.zeros_like(q)
+        dq[:, k] = FD_STEP
+        with torch.no_grad():
+            fd[:, k] = (plain.jacobian(q + dq).square().sum((-1, -2)) - plain.jacobian(q - dq).square().sum((-1, -2))) / (2 * FD_STEP)
+    assert g.abs().max() > 0.1  # not a vanishing gradient
+    torch.testing.assert_close(g, fd, rtol=0, atol=FD_TOL)
 
 
 def test_fk_and_jacobian_export_to_onnx(tmp_path):
@@ -296,3 +308,23 @@ def test_fk_and_jacobian_export_to_onnx(tmp_path):
     assert np.abs(T - T_ref.numpy()).max() < 1e-5
     assert np.abs(J - J_ref.numpy()).max() < 1e-5
     assert np.abs(J_only - J_ref.numpy()).max() < 1e-5
+
+
+def test_numpy_rotations_match_the_torch_ones():
+    """dhlearn.rotations (numpy, torch-free: URDF, ROS) against dhlearn.kinematics (torch)."""
+    from dhlearn import rotations as npr
+    from dhlearn.kinematics import matrix_to_rpy, rpy_to_matrix
+
+    rng = np.random.default_rng(3)
+    rpy = rng.uniform([-np.pi, -np.pi / 2, -np.pi], [np.pi, np.pi / 2, np.pi], (200, 3))
+    R_t = rpy_to_matrix(torch.as_tensor(rpy)).numpy()
+    for k in range(len(rpy)):
+        R = npr.rpy_to_matrix(rpy[k])
+        assert np.abs(R - R_t[k]).max() < CLOSED_FORM_TOL
+        assert np.abs(np.array(npr.matrix_to_rpy(R)) - matrix_to_rpy(torch.as_tensor(R)).numpy()).max() < 1e-9
+        q = npr.matrix_to_quaternion(R)
+        assert abs(np.linalg.norm(q) - 1) < CLOSED_FORM_TOL
+        assert np.abs(npr.quaternion_to_matrix(q) - R).max() < CLOSED_FORM_TOL
+    a = 0.7
+    assert np.abs(npr.rot_x(a) - npr.rpy_to_matrix((a, 0, 0))).max() < CLOSED_FORM_TOL
+    assert np.abs(npr.rot_z(a) - npr.rpy_to_matrix((0, 0, a))).max() < CLOSED_FORM_TOL

@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import xml.etree.ElementTree as ET
 
+import numpy as np
 import pytest
 import torch
 
@@ -61,11 +62,38 @@ def test_urdf_limits_come_from_config():
         lim = j.find("limit")
         assert float(lim.get("lower")) == jc.lower and float(lim.get("upper")) == jc.upper
         assert float(lim.get("velocity")) == jc.velocity
-    for link in tree.iter("link"):
-        inertial = link.find("inertial")
-        if inertial is not None:
-            assert float(inertial.find("mass").get("value")) > 0
-            assert all(float(inertial.find("inertia").get(k)) > 0 for k in ("ixx", "iyy", "izz"))
+
+
+# the paper's arm: motors of 0.4 kg and 3 kg/m of link (dhlearn.urdf's model) over the links
+# d2 + a2 + d4 = 15 + 312 + 230 mm, written here from the DH table, not read from the module
+PAPER_TOTAL_MASS = 6 * 0.4 + 3.0 * (0.015 + 0.312 + 0.230)  # kg
+MASS_TOL = 1e-12
+
+
+def test_urdf_masses_follow_the_segment_lengths_of_the_fk():
+    """Each moving link's mass is its motor plus its segment, whose length is the distance from
+    its frame to the next one in the FK (to the tool point for the last); the inertia is a
+    physically valid tensor about the segment's middle."""
+    from dhlearn.urdf import _LINEAR_DENSITY, _MOTOR_MASS
+
+    robot = dhlearn.load_robot("paper6r")
+    T, frames = robot.fk(robot.home.double(), all_frames=True)
+    origins = torch.cat([frames[1:, :3, 3], T[None, :3, 3]])  # frames 1..n, then the tool point
+    lengths = (origins[1:] - origins[:-1]).norm(dim=-1).tolist()  # link i: frame i -> next
+    tree = ET.fromstring(robot.to_urdf())
+    links = {link.get("name"): link.find("inertial") for link in tree.iter("link")}
+    total = 0.0
+    for i, length in enumerate(lengths, start=1):
+        inertial = links[f"link{i}"]
+        m = float(inertial.find("mass").get("value"))
+        assert m == pytest.approx(_MOTOR_MASS + _LINEAR_DENSITY * length, abs=MASS_TOL), i
+        centre = [float(v) for v in inertial.find("origin").get("xyz").split()]
+        assert float(np.linalg.norm(centre)) == pytest.approx(length / 2, abs=MASS_TOL)
+        I = sorted(float(inertial.find("inertia").get(k)) for k in ("ixx", "iyy", "izz"))
+        assert I[0] > 0 and I[0] + I[1] >= I[2]  # the triangle inequality of principal moments
+        total += m
+    assert total == pytest.approx(PAPER_TOTAL_MASS, abs=1e-9)
+    assert links["base_link"] is None  # the base is bolted down (KDL rejects a root inertia)
 
 
 @pytest.mark.parametrize("dtype, tol", [(torch.float64, PK_TOL_F64), (torch.float32, PK_TOL_F32)])

@@ -35,6 +35,7 @@ from dhlearn.ros import require_ros
 from dhlearn.ros.core import COMMANDS, LEVEL_OK, LEVEL_WARN, BridgeCore, Diagnostics
 from dhlearn.ros.goals import GoalHandler
 from dhlearn.ros.validate import RejectedMessage, check_point_goal, check_pose_goal
+from dhlearn.rotations import matrix_to_quaternion, quaternion_to_matrix
 
 __all__ = ["RosBridge", "BASE_FRAME", "TOOL_FRAME", "DIAGNOSTIC_NAME"]
 
@@ -134,7 +135,6 @@ class RosBridge:
                                                   self.rospy.Duration(_TF_TIMEOUT))
         except (tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException) as e:
             raise RejectedMessage(f"cannot transform frame {frame!r} into {self.base_frame!r}: {e}") from None
-        from dhlearn.ros.validate import quaternion_to_matrix
 
         t, r = tr.transform.translation, tr.transform.rotation
         R = quaternion_to_matrix((r.x, r.y, r.z, r.w))
@@ -142,7 +142,7 @@ class RosBridge:
         if quat is None:
             return p, None
         Rg = R @ quaternion_to_matrix(quat)
-        return p, _matrix_to_quaternion(Rg)
+        return p, matrix_to_quaternion(Rg)
 
     def _on_point(self, msg) -> None:  # type: ignore[no-untyped-def]
         try:
@@ -188,22 +188,3 @@ class RosBridge:
         """Run the control loop in this thread until ROS shuts down; returns an exit code."""
         self.rospy.on_shutdown(self.core.stop)
         return self.core.run()
-
-
-def _matrix_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(3, 3) rotation -> unit quaternion ``(x, y, z, w)`` (Shepperd's method, stable)."""
-    m = R
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-    return float(x), float(y), float(z), float(w)

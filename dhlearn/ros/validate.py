@@ -16,6 +16,7 @@ import numpy as np
 
 from dhlearn.actuator import clamp_targets
 from dhlearn.config import RobotConfig, reach_bound
+from dhlearn.rotations import quaternion_to_matrix  # re-exported: the ROS goal checks use it
 
 __all__ = [
     "RejectedMessage",
@@ -128,16 +129,6 @@ def _position(config: RobotConfig, xyz: Sequence[float]) -> np.ndarray:
 def check_point_goal(config: RobotConfig, xyz: Sequence[float]) -> CartesianGoal:
     """A position goal (m, base frame): finite and within :func:`reach_bound`."""
     return CartesianGoal(_position(config, xyz))
-
-
-def quaternion_to_matrix(xyzw: Sequence[float]) -> np.ndarray:
-    """Unit quaternion ``(x, y, z, w)`` (ROS order) -> (3, 3) rotation matrix."""
-    x, y, z, w = (float(v) for v in xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def check_pose_goal(config: RobotConfig, xyz: Sequence[float], quat_xyzw: Sequence[float]) -> CartesianGoal:
