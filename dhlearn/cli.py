@@ -16,6 +16,7 @@ from typing import Sequence
 
 import dhlearn
 import dhlearn.commands
+from dhlearn.config import ConfigError
 
 __all__ = ["main", "build_parser"]
 
@@ -67,7 +68,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from dhlearn.config import ConfigError
 
     try:
         return int(args._run(args) or 0)

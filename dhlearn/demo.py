@@ -20,7 +20,11 @@ after it report their own missing inputs: nothing is faked.
 
 from __future__ import annotations
 
+import json
 import math
+import select
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +74,7 @@ class StepResult:
 
 def step_fk_check(cfg: DemoConfig) -> StepResult:
     """FK of dhlearn vs pytorch-kinematics on the generated URDF, float64 and float32."""
+    # lazy: pytorch-kinematics, torch, numpy only in the steps that use it (`dhlearn --help` imports this module)
     import pytorch_kinematics as pk
     import torch
 
@@ -113,6 +118,7 @@ def step_fk_check(cfg: DemoConfig) -> StepResult:
 
 def step_poses_png(cfg: DemoConfig) -> StepResult:
     """PNG of the arm in a few poses."""
+    # lazy: torch, numpy only in the steps that use it (`dhlearn --help` imports this module)
     import torch
 
     from dhlearn.robot import load_robot
@@ -136,6 +142,7 @@ def step_poses_png(cfg: DemoConfig) -> StepResult:
 
 def step_ik_query(cfg: DemoConfig) -> StepResult:
     """IK query: closed form (8 branches) and Levenberg-Marquardt for one tool pose; sets the reach goal."""
+    # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
     import torch
 
     from dhlearn.kinematics import pose_error
@@ -167,6 +174,7 @@ def step_ik_query(cfg: DemoConfig) -> StepResult:
         rows.append((f"IK {method}", "q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in res.q.tolist())
                      + f"] deg, error {pe:.1e} m / {re:.1e} rad, {wall * 1e3:.1f} ms {'OK' if good else 'FAIL'}"))
     try:
+        # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
         from dhlearn.ik import analytic_ik
 
         sols = analytic_ik(robot, T)
@@ -181,12 +189,11 @@ def step_ik_query(cfg: DemoConfig) -> StepResult:
 
 def step_export(cfg: DemoConfig) -> StepResult:
     """Export the shipped policy to ONNX (observation, scaling, clipping inside) + metadata."""
-    import json
-
     run = Path(cfg.run)
     if not (run / "model.zip").exists():
         raise DemoStepError(f"no shipped policy at {run}/model.zip: train it with "
                             "`dhlearn train configs/train/reach_ppo.yaml` (about 10 min)")
+    # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
     from dhlearn.policy.export import export_policy
 
     onnx_path, meta_path = export_policy(run, cfg.out / "policy")
@@ -206,10 +213,6 @@ def step_export(cfg: DemoConfig) -> StepResult:
 
 def _start_sim(robot: str):
     """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
-    import select
-    import subprocess
-    import sys
-
     proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--robot", robot, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     r, _, _ = select.select([proc.stdout], [], [], SIM_START_TIMEOUT)
@@ -223,6 +226,7 @@ def _start_sim(robot: str):
 
 def step_deploy(cfg: DemoConfig) -> StepResult:
     """Simulated microcontroller on a pty (subprocess) and the exported policy reaching the goal over the protocol."""
+    # lazy: numpy only in the steps that use it (`dhlearn --help` imports this module)
     import numpy as np
 
     from dhlearn.deploy import deploy
@@ -261,9 +265,11 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
 
 def step_reach_png(cfg: DemoConfig) -> StepResult:
     """PNGs of the deployed reach: the arm at start and end with the tool's path, and the distance over time."""
+    # lazy: matplotlib only in the steps that use it (`dhlearn --help` imports this module)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: matplotlib, numpy, torch only in the steps that use it (`dhlearn --help` imports this module)
     import matplotlib.pyplot as plt
     import numpy as np
     import torch

@@ -64,9 +64,9 @@ from dhlearn.protocol.messages import ErrorCode, JointState, McuState, StatusFla
 __all__ = ["deploy", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
 
 DEFAULT_TOL_M = 0.005  # m: success radius of the tool point
-# consecutive periods within the radius: 1 is the env's success (its episode ends there). The
-# shipped reach_ppo passes through the 5 mm ball but does not settle in it (its eval.json:
-# success 98%, still within 5 mm after 100 steps 33%), so demanding more would time out on it.
+# consecutive periods within the radius: 1 is the env's success (its episode ends there), so a
+# policy that passes through the ball without settling still succeeds; `dhlearn demo` asks for
+# 10 (the shipped policy settles: runs/reach_ppo/eval.json has its final distances).
 DEFAULT_HOLD_PERIODS = 1
 DEFAULT_TIMEOUT_S = 10.0  # s: give up on the goal after this
 DEFAULT_LINK_TIMEOUT_S = 0.3  # s: no answer within this = link lost

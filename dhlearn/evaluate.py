@@ -45,6 +45,7 @@ def evaluate_policy(
     Returns:
         a JSON-ready dict: success rates, distance statistics (m), episode lengths, timing.
     """
+    # lazy: torch; dhlearn.train imports this module (EVAL_SEED) to validate recipes without torch
     import torch
 
     from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask

@@ -63,6 +63,7 @@ def ik_teacher(task: Any) -> Callable[[Any], Any]:
     Raises:
         ValueError: the task's observation has no IK slices.
     """
+    # lazy: torch (heavy): dhlearn.train imports this module to validate recipes without it
     import torch
 
     if not task.ik_feature:
@@ -93,6 +94,7 @@ def pretrain_policy(model: Any, venv: Any, cfg: PretrainConfig, gamma: float, se
     Returns:
         a JSON-ready summary: samples, teacher success in the noisy rollouts, final losses, wall time.
     """
+    # lazy: torch, SB3 (heavy): dhlearn.train imports this module to validate recipes without it
     import torch
     from stable_baselines3.common.policies import ActorCriticPolicy
 

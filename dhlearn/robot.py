@@ -14,8 +14,12 @@ from torch import Tensor, nn
 
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
-from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
+from dhlearn.ik import solve
+from dhlearn.kinematics.dh import (
+    check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns,
+)
 from dhlearn.kinematics.rotations import make_pose
+from dhlearn.urdf import robot_to_urdf
 
 __all__ = ["Robot", "load_robot"]
 
@@ -128,8 +132,6 @@ class Robot(nn.Module):
         (``q`` (..., n) always within the limits, ``converged``, ``pos_err`` (m), ``rot_err``
         (rad), ``iterations``). ``method="lm"`` (default), ``"analytic"`` or ``"gradient"``;
         other keyword arguments go to the solver (see :mod:`dhlearn.ik`)."""
-        from dhlearn.ik import solve
-
         return solve(self, target, **kwargs)
 
     # ------------------------------------------------------------------ joint space
@@ -162,7 +164,6 @@ class Robot(nn.Module):
         """URDF text of this arm (see :mod:`dhlearn.urdf`)."""
         if any(isinstance(getattr(self, k), nn.Parameter) for k in ("alpha", "a", "d", "theta_offset")):
             raise RuntimeError("to_urdf() writes the config's DH table; write calibrated values to a config first")
-        from dhlearn.urdf import robot_to_urdf
 
         return robot_to_urdf(self.config)
 

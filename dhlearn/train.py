@@ -20,15 +20,23 @@ Heavy imports (torch, SB3, matplotlib) happen inside the functions that need the
 from __future__ import annotations
 
 import json
+import os
 import platform
+import random
+import shutil
 import time
 import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from dhlearn.config import ConfigError
-from dhlearn.pretrain import PretrainConfig
+import numpy as np
+
+from dhlearn.config import ConfigError, load_robot_config, read_yaml
+from dhlearn.evaluate import EVAL_SEED, evaluate_model
+from dhlearn.machine import cpu_model
+from dhlearn.pretrain import PretrainConfig, pretrain_policy
+from dhlearn.resources import shipped_dir
 from dhlearn.schema import parse, spec
 
 __all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "PPOOptions", "SACOptions",
@@ -102,6 +110,7 @@ class EnvConfig:
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (reward as a RewardWeights)."""
+        # lazy: torch (heavy): a recipe validates without it
         from dhlearn.reach.task import RewardWeights
 
         return {
@@ -147,8 +156,6 @@ class TrainConfig:
 
     @staticmethod
     def _validate(v: dict[str, Any], ctx: Any) -> None:
-        from dhlearn.evaluate import EVAL_SEED
-
         name = v["name"]
         if not name or any(c in name for c in "/\\") or name.startswith("."):
             ctx.fail("name", f"must be a plain directory name, got {name!r}")
@@ -174,6 +181,7 @@ class TrainConfig:
 def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
     """ConfigError at ``field_path`` when the arm (a RobotConfig) has no closed-form IK feature
     (``env.ik_feature: true``, or the ik teacher, which reads it)."""
+    # lazy: torch (heavy): a recipe validates without it
     from dhlearn.robot import Robot
     from dhlearn.reach.observation import ik_feature_available
 
@@ -190,8 +198,6 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
 def recipe_path(name_or_path: str | Path) -> Path:
     """A recipe file, or the name of a shipped recipe (``reach_ppo`` -> ``configs/train/reach_ppo.yaml``
     of the checkout, or the wheel's packaged copy)."""
-    from dhlearn.resources import shipped_dir
-
     p = Path(name_or_path)
     if p.exists() or p.suffix in (".yaml", ".yml") or len(p.parts) != 1:
         return p
@@ -201,13 +207,10 @@ def recipe_path(name_or_path: str | Path) -> Path:
 
 def load_train_config(path: str | Path) -> TrainConfig:
     """Read and validate a training recipe YAML (a path, or a shipped recipe's name). Raises :class:`ConfigError`."""
-    from dhlearn.config import read_yaml
-
     path = recipe_path(path)
     src = str(path)
     cfg = parse_train_config(read_yaml(path), src)
     # fail now, not after training, if the robot is unknown
-    from dhlearn.config import load_robot_config
 
     try:
         robot = load_robot_config(cfg.env.robot)
@@ -224,9 +227,7 @@ def load_train_config(path: str | Path) -> TrainConfig:
 
 
 def _seed_everything(seed: int) -> None:
-    import random
-
-    import numpy as np
+    # lazy: torch (heavy): a recipe validates without it
     import torch
 
     random.seed(seed)
@@ -235,6 +236,7 @@ def _seed_everything(seed: int) -> None:
 
 
 def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
+    # lazy: torch, SB3 (heavy): a recipe validates without it
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -270,6 +272,7 @@ def curve_title(cfg: TrainConfig, report: Mapping[str, Any]) -> str:
 
 def _plot_curve(points: list[dict[str, Any]], path: Path, title: str) -> None:
     """Learning curve PNG: success rates (left axis) and the held-out median final distance (right)."""
+    # lazy: matplotlib (heavy): a recipe validates without it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -314,12 +317,11 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         force: overwrite an existing run of the same name.
         config_text: the recipe text to copy (default: read ``cfg.source``).
     """
-    import numpy as np
+    # lazy: torch, SB3 (heavy): a recipe validates without it
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from dhlearn.evaluate import evaluate_model
     from dhlearn.reach.vec_env import ReachVecEnv
 
     run = Path(out_dir) / cfg.name
@@ -327,7 +329,6 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         raise FileExistsError(f"{run} already holds a trained model; pass force=True (--force) to overwrite")
     run.mkdir(parents=True, exist_ok=True)
     if force and (run / "tb").exists():  # SB3 numbers event dirs train_1, train_2, ...: start clean
-        import shutil
 
         shutil.rmtree(run / "tb")
     text = config_text if config_text is not None else Path(cfg.source).read_text()
@@ -382,8 +383,6 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     curve_point(model, 0, log=False)
     pretrain_report = None
     if cfg.pretrain.enabled:
-        from dhlearn.pretrain import pretrain_policy
-
         if not venv.task.ik_feature:
             raise ConfigError(cfg.source, "pretrain.teacher", "the ik teacher needs the observation's IK feature, "
                               f"which robot {cfg.env.robot!r} does not have")
@@ -412,8 +411,4 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
 
 
 def _machine() -> dict[str, Any]:
-    import os
-
-    from dhlearn.machine import cpu_model
-
     return {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version()}

@@ -40,9 +40,11 @@ def plot_poses(frames: np.ndarray, T_tools: np.ndarray, labels: Sequence[str], p
         reach: half-width of the plotted cube (m).
         extra: optional callable ``extra(ax)`` drawing more (goals, paths).
     """
+    # lazy: plotting (matplotlib)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: plotting (matplotlib)
     import matplotlib.pyplot as plt
 
     fig = plt.figure(figsize=(7, 6), dpi=110)

@@ -1,5 +1,6 @@
-"""The paper's closed-form forward kinematics of its 6R arm, transcribed as printed
-(SPEC section 1), in NumPy float64. An independent reference for the DH module."""
+"""The paper's closed-form forward kinematics of its 6R arm, transcribed as printed (Markova,
+Biryukova, Shidlovsky, "Modeling the robotic complex control system"), in NumPy float64. An
+independent reference for the DH module."""
 
 import numpy as np
 

@@ -85,7 +85,7 @@ def test_not_yaml_and_unknown_robot(tmp_path):
         load_robot_config("no_such_robot")
 
 
-# ----------------------------------------------------------------------------- bad files (issue 11 item 6)
+# ----------------------------------------------------------------------------- bad files
 
 PAPER = Path(__file__).resolve().parent.parent / "configs" / "robots" / "paper6r.yaml"
 

@@ -25,7 +25,7 @@ from dhlearn.protocol.messages import FaultFlags, McuState
 from policy_helpers import SHIPPED_RUNS, make_resolved_rate_run
 
 SHIPPED = SHIPPED_RUNS / "reach_ppo"
-TOL_REACH = 0.005  # m: the figure
+TOL_REACH = 0.005  # m: the deploy loop's success radius
 TOL_PARITY = 1e-4  # rad: deployed joint trajectory vs the env rollout of the same policy and goal
 HOLD_TOL = 1e-6  # rad: a holding arm does not move between two reads (float32 on the wire)
 

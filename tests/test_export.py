@@ -25,7 +25,7 @@ from dhlearn.policy.runtime import PolicyRuntime
 from policy_helpers import make_trained_run
 
 N_STATES = 1000
-TOL_TARGET = 1e-5  # rad: ONNX Runtime vs the torch policy (issue's figure)
+TOL_TARGET = 1e-5  # rad: ONNX Runtime vs the torch policy (the export check's bound)
 TOL_ACTION = 1e-5  # dimensionless
 TOL_TOOL = 1e-6  # m: float32 FK in the graph vs float64 FK
 

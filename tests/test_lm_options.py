@@ -1,4 +1,4 @@
-"""solve_lm's settings as one LMOptions object (issue 14 item 5); tests/test_ik.py covers the
+"""solve_lm's settings as one LMOptions object; tests/test_ik.py covers the
 solver itself and is unchanged by the split into named steps."""
 
 from __future__ import annotations

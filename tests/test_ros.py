@@ -1,4 +1,4 @@
-"""The ROS 1 bridge (issue 7).
+"""The ROS 1 bridge.
 
 Part 1 needs no ROS: the message checks and the bridge's control loop against the simulated
 firmware in-process (bad messages never reach it). Part 2 starts a real roscore on a free port,

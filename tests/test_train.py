@@ -204,7 +204,7 @@ def test_shipped_policy_reproduces_its_evaluation_report():
     cfg = load_train_config(SHIPPED_RUN / "config.yaml")
     rep = json.loads((SHIPPED_RUN / "eval.json").read_text())
     assert rep["n_goals"] == 1000 and rep["goal_seed"] == EVAL_SEED
-    assert rep["success_rate"] >= 0.99  # issue 4's target, within 5 mm
+    assert rep["success_rate"] >= 0.99  # the shipped policy's target (README), within 5 mm
     model = PPO.load(model_path, device="cpu")
     again = evaluate_model(model, cfg.env.task_kwargs(), n_goals=1000)
     assert again["success_rate"] == pytest.approx(rep["success_rate"], abs=RATE_TOL)

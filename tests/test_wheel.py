@@ -1,4 +1,4 @@
-"""The wheel works outside the checkout (issue 14 item 2), and its packaged data cannot drift.
+"""The wheel works outside the checkout, and its packaged data cannot drift.
 
 Builds the wheel from a copy of the tracked tree (``pip wheel --no-deps --no-build-isolation``:
 nothing is written into the checkout), installs it into a fresh venv whose only other packages

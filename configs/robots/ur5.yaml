@@ -1,6 +1,6 @@
 # A UR5-like arm (Universal Robots UR5, CB-series) in *standard* DH: the second arm of dhlearn.
 # It has no spherical wrist (wrist axes offset by d5, d6), so dhlearn's closed form does not
-# apply and IK goes through the gradient solver; it also exercises the standard convention.
+# apply and IK goes through the Levenberg-Marquardt solver (robot.ik); it also exercises the standard convention.
 # DH table: Universal Robots' published parameters for the UR5 (m, rad):
 #   a = (0, -0.425, -0.39225, 0, 0, 0), d = (0.089159, 0, 0, 0.10915, 0.09465, 0.0823),
 #   alpha = (pi/2, 0, 0, pi/2, -pi/2, 0).

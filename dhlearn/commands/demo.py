@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dhlearn.demo import DemoConfig, run_demo
+
 NAME = "demo"
 HELP = "run the main job: the whole chain on the paper's arm"
 DESCRIPTION = """\
@@ -36,8 +38,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dhlearn.demo import DemoConfig, run_demo
-
     cfg = DemoConfig(robot=args.robot, out=args.out, n_check=args.n_check, seed=args.seed, steps=args.steps)
     if args.run is not None:
         cfg.run = args.run

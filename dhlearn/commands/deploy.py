@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
 import sys
+from pathlib import Path
 
 NAME = "deploy"
 HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch)"
@@ -42,8 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import signal
-
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.deploy import EXIT_CODES, DeployError, deploy
 
     def _term(signum, frame):  # type: ignore[no-untyped-def]
@@ -54,8 +57,6 @@ def run(args: argparse.Namespace) -> int:
     # -INT) must still reach the loop, which then disables the arm before exiting
     signal.signal(signal.SIGINT, signal.default_int_handler)
     if args.realtime:
-        import os
-
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
         except (PermissionError, AttributeError, OSError) as e:
@@ -69,9 +70,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
         return EXIT_CODES["refused"]
     if args.json:
-        import json
-        from pathlib import Path
-
         Path(args.json).write_text(json.dumps(res.to_dict()) + "\n")
     stream = sys.stdout if res.ok else sys.stderr
     print(res.summary(), file=stream)

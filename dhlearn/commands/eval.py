@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 NAME = "eval"
 HELP = "evaluate a trained run on held-out goals (success rate, final-distance statistics)"
@@ -25,10 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-    from pathlib import Path
-
     run_dir = Path(args.run)
     cfg_path, model_path = run_dir / "config.yaml", run_dir / "model.zip"
     for p in (cfg_path, model_path):
@@ -39,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
         print("dhlearn eval: --goals must be >= 1", file=sys.stderr)
         return 2
 
+    # lazy: torch, numpy stays out of `dhlearn --help`
     import torch
 
     from dhlearn.evaluate import EVAL_SEED, evaluate_model
@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(cfg_path)
     torch.set_num_threads(cfg.torch_threads)
+    # lazy: SB3 stays out of `dhlearn --help`
     from stable_baselines3 import PPO, SAC
 
     model = {"ppo": PPO, "sac": SAC}[cfg.algo].load(model_path, device="cpu")

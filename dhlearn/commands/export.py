@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 NAME = "export"
@@ -30,8 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
+    # lazy: torch stays out of `dhlearn --help`
     from dhlearn.policy.export import export_policy
 
     if args.check_states < 1:

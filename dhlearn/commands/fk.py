@@ -31,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: torch stays out of `dhlearn --help`
     import torch
 
     from dhlearn.kinematics import matrix_to_rpy

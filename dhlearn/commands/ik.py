@@ -7,7 +7,7 @@ import json
 import math
 
 NAME = "ik"
-HELP = "joint angles for a tool position / pose (gradient IK, or every closed-form branch)"
+HELP = "joint angles for a tool position / pose (Levenberg-Marquardt, or every closed-form branch)"
 DESCRIPTION = """\
 Inverse kinematics: joint angles that put the tool at a position (and orientation).
 
@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
     """Every distinct solution (analytic branches where they exist, else many LM seeds)."""
+    # lazy: torch stays out of `dhlearn --help`
     from dhlearn.ik import analytic_ik, solve_lm
     from dhlearn.ik.analytic import paper6r_geometry
 
@@ -74,6 +75,7 @@ def _solutions(robot, target, is_pose: bool, args) -> list[dict]:
 
 
 def _describe(robot, q, target, is_pose: bool, source: str, branch=None) -> dict:
+    # lazy: torch stays out of `dhlearn --help`
     from dhlearn.ik.lm import _errors
 
     T = robot.fk(q)
@@ -91,6 +93,7 @@ def _describe(robot, q, target, is_pose: bool, source: str, branch=None) -> dict
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: torch stays out of `dhlearn --help`
     import torch
 
     from dhlearn.kinematics import make_pose
@@ -149,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _best(robot, target, is_pose: bool, args) -> dict:
+    # lazy: torch stays out of `dhlearn --help`
     from dhlearn.ik import solve_lm
 
     res = solve_lm(robot, target, pos_tol=args.pos_tol, rot_tol=args.rot_tol, seed=args.seed)

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
+
+from dhlearn.config import load_robot_config
+from dhlearn.protocol.messages import FaultFlags, StatusFlags
 
 NAME = "mcu"
 HELP = "talk to the microcontroller by hand: status, enable, disable, move, estop, clear, gripper"
@@ -56,7 +60,6 @@ def _flags(value, enum_cls) -> str:  # type: ignore[no-untyped-def]
 
 
 def _print_state(st) -> None:  # type: ignore[no-untyped-def]
-    from dhlearn.protocol.messages import FaultFlags, StatusFlags
 
     q = ", ".join(f"{v:+.4f}" for v in st.positions)
     qdeg = ", ".join(f"{math.degrees(v):+.2f}" for v in st.positions)
@@ -70,7 +73,6 @@ def _print_state(st) -> None:  # type: ignore[no-untyped-def]
 
 
 def _heartbeat_for(mcu, seconds: float) -> None:  # type: ignore[no-untyped-def]
-    import time
 
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -80,11 +82,9 @@ def _heartbeat_for(mcu, seconds: float) -> None:  # type: ignore[no-untyped-def]
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
-
+    # lazy: numpy stays out of `dhlearn --help`
     import numpy as np
 
-    from dhlearn.config import load_robot_config
     from dhlearn.protocol.client import HandshakeError, McuClient, McuError
 
     cfg = load_robot_config(args.robot)

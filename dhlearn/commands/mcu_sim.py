@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import time
+
+from dhlearn.config import load_robot_config
 
 NAME = "mcu-sim"
 HELP = "run the simulated microcontroller on a pty (path printed on line 1) or a TCP port"
@@ -33,9 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
-
-    from dhlearn.config import load_robot_config
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
     from dhlearn.mcu.transport import serve_pty, serve_tcp
 

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
+import time
+
+from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.ros import RosUnavailable, require_ros
 
 NAME = "ros-bridge"
 HELP = "ROS 1 node: /joint_states from the MCU, joint targets and Cartesian goals to it (docs/ros.md)"
@@ -48,9 +53,6 @@ def _bool(text: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dhlearn.config import ConfigError, load_robot_config
-    from dhlearn.ros import RosUnavailable, require_ros
-
     def fail(msg: str, code: int = 1) -> int:
         print(f"dhlearn ros-bridge: {msg}", file=sys.stderr)
         return code
@@ -69,12 +71,14 @@ def run(args: argparse.Namespace) -> int:
     if args.goal_mode == "policy" and not args.policy:
         return fail("--goal-mode policy needs --policy FILE", 2)
 
+    # lazy: ROS stays out of `dhlearn --help`
     import rosgraph
     import rospy
 
     if not rosgraph.is_master_online():
         return fail(f"no ROS master at {rosgraph.get_master_uri()} (start roscore, or set ROS_MASTER_URI)")
 
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.protocol.client import McuClient, McuError
     from dhlearn.ros.bridge import RosBridge
     from dhlearn.ros.goals import IkGoalHandler, PolicyGoalHandler, load_policy
@@ -85,11 +89,12 @@ def run(args: argparse.Namespace) -> int:
         except Exception as e:  # noqa: BLE001 - any loader failure is reported, nothing moves
             return fail(f"cannot load policy {args.policy!r}: {e}", 2)
     else:
+        # lazy: torch stays out of `dhlearn --help`
         from dhlearn.robot import Robot
 
         handler = IkGoalHandler(Robot(cfg))
-    import time
 
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.protocol.client import McuLinkError
 
     deadline = time.monotonic() + max(args.connect_timeout, 0.0)
@@ -102,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
                 return fail(str(e))
             time.sleep(0.2)
     try:
+        # lazy: numpy stays out of `dhlearn --help`
         from dhlearn.protocol.client import McuTimeoutError
 
         while True:  # a simulator or a board still booting may miss the first HELLO
@@ -116,8 +122,6 @@ def run(args: argparse.Namespace) -> int:
                       f"{info.n_joints} joints, state stream {info.state_rate_hz} Hz, watchdog {info.watchdog_ms} ms")
         bridge = RosBridge(client, cfg, handler, rate_hz=args.rate)
         if args.enable:
-            import threading
-
             def _enable() -> None:
                 ok, msg = bridge.core.request("enable", timeout=5.0)
                 (rospy.loginfo if ok else rospy.logerr)(f"--enable: {msg}")

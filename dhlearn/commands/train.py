@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 NAME = "train"
 HELP = "train a reach policy (PPO/SAC) from a recipe into runs/<name>/"
@@ -24,10 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-    from pathlib import Path
-
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.train import load_train_config, train
 
     cfg = load_train_config(args.config)

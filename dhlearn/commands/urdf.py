@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from dhlearn.config import load_robot_config
+
 NAME = "urdf"
 HELP = "write the URDF generated from a robot config"
 DESCRIPTION = """\
@@ -24,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dhlearn.config import load_robot_config
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.urdf import robot_to_urdf
 
     text = robot_to_urdf(load_robot_config(args.robot))

@@ -1,6 +1,6 @@
 """Closed-form inverse kinematics of the paper's 6R arm: all 8 branches, batched.
 
-The arm (modified DH, SPEC section 1) is PUMA-like: joint 1 turns the column, joints 2 and 3
+The arm (modified DH, the paper's table in configs/robots/paper6r.yaml) is PUMA-like: joint 1 turns the column, joints 2 and 3
 are parallel (upper arm ``a2`` and forearm ``d4``), the shoulder is offset by ``d2`` along
 z_2, and joints 4, 5, 6 meet in one point (spherical wrist). So the wrist centre fixes
 theta_1..theta_3 and the orientation fixes theta_4..theta_6. From the paper's closed-form FK,
@@ -31,6 +31,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from dhlearn.convention import DHConvention
 from dhlearn.ik.lm import check_target
 
 __all__ = ["AnalyticSolutions", "analytic_ik", "wrist_centre_ik", "wrist_centre_branches", "WristGeometry", "paper6r_geometry", "N_BRANCHES"]
@@ -72,13 +73,11 @@ def paper6r_geometry(robot) -> tuple[float, float, float, tuple[float, ...]]:
     The structure (modified DH): alpha = (0, -90, 0, -90, 90, -90) deg, a = (0, 0, a2, 0, 0, 0),
     d = (0, d2, 0, d4, 0, 0); theta offsets are free.
     """
-    from dhlearn.convention import DHConvention
-
     cfg = robot.config
     if cfg.convention is not DHConvention.MODIFIED or cfg.n_joints != 6:
         raise ValueError(
             f"analytic IK needs the paper's 6R structure (modified DH, 6 joints); {cfg.name} is "
-            f"{cfg.convention.value} with {cfg.n_joints} joints: use robot.ik (gradient IK)"
+            f"{cfg.convention.value} with {cfg.n_joints} joints: use robot.ik (Levenberg-Marquardt)"
         )
     # float32 buffers hold -pi/2 only to about 4e-8: compare at the buffers' own precision
     tol = max(_GEOMETRY_TOL, 8.0 * torch.finfo(robot.alpha.dtype).eps)
@@ -93,7 +92,7 @@ def paper6r_geometry(robot) -> tuple[float, float, float, tuple[float, ...]]:
     if not ok:
         raise ValueError(
             f"analytic IK needs the paper's DH structure (alpha 0,-90,0,-90,90,-90 deg; only a2, d2, d4 "
-            f"nonzero); {cfg.name} differs: use robot.ik (gradient IK)"
+            f"nonzero); {cfg.name} differs: use robot.ik (Levenberg-Marquardt)"
         )
     off = tuple(float(v) for v in robot.theta_offset.detach().tolist())
     return d[1], a[2], d[3], off

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from dhlearn.ik.result import IKResult
+from dhlearn.kinematics import rotation_log
 
 __all__ = ["solve_lm", "LMOptions", "check_target", "flatten_target", "DEFAULT_POS_TOL", "DEFAULT_ROT_TOL"]
 
@@ -103,8 +104,6 @@ def _wrap_into(q: Tensor, lo: Tensor) -> Tensor:
 def _rot_log(R: Tensor) -> Tensor:
     """SO(3) log (..., 3, 3) -> (..., 3): the cheap formula, with the exact log map
     (:func:`dhlearn.kinematics.rotation_log`) where the angle is near pi."""
-    from dhlearn.kinematics import rotation_log
-
     v = 0.5 * torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
     s = torch.linalg.vector_norm(v, dim=-1)

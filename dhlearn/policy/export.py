@@ -35,15 +35,24 @@ from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 import time
 import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.distributions import DiagGaussianDistribution, StateDependentNoiseDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
+import dhlearn
 from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for, parse_metadata
+from dhlearn.reach.task import ReachTask
+from dhlearn.train import load_train_config
 
 __all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
 
@@ -68,10 +77,6 @@ def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = N
 
 def _policy_kind(policy: Any) -> str:
     """``"sac"`` or ``"actor_critic"`` (PPO, A2C); TypeError for what cannot be exported."""
-    from stable_baselines3.common.distributions import DiagGaussianDistribution, StateDependentNoiseDistribution
-    from stable_baselines3.common.policies import ActorCriticPolicy
-    from stable_baselines3.sac.policies import SACPolicy
-
     if isinstance(policy, SACPolicy):
         return "sac"
     if isinstance(policy, ActorCriticPolicy):
@@ -149,9 +154,6 @@ class ExportedReachPolicy(nn.Module):
 def _load_vecnormalize(path: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
-    import pickle
-
-    import numpy as np
 
     with path.open("rb") as f:
         vn = pickle.load(f)  # a VecNormalize saved with .save(): its state without the venv
@@ -167,9 +169,6 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
 
     Raises ``FileNotFoundError`` with a clear message when the run or its model is missing.
     """
-    from dhlearn.train import load_train_config
-    from dhlearn.reach.task import ReachTask
-
     run = Path(run_dir)
     if not run.is_dir():
         raise FileNotFoundError(f"no training run at {run} (expected a folder runs/<name>/ with model.zip and config.yaml)")
@@ -177,10 +176,7 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
         if not (run / f).exists():
             raise FileNotFoundError(f"{run} has no {f}: not a finished training run (dhlearn train writes it)")
     cfg = load_train_config(run / "config.yaml")
-    if cfg.algo == "ppo":
-        from stable_baselines3 import PPO as Algo
-    else:
-        from stable_baselines3 import SAC as Algo
+    Algo = PPO if cfg.algo == "ppo" else SAC
     model = Algo.load(run / "model.zip", device="cpu")
     task_kwargs = cfg.env.task_kwargs()
     task = ReachTask(**task_kwargs)
@@ -229,10 +225,8 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
     Returns:
         ``(onnx_path, meta_path)``.
     """
-    import numpy as np
+    # lazy: ONNX Runtime (heavy) only for the export's check
     import onnxruntime as ort
-
-    import dhlearn
 
     run = Path(run_dir)
     loaded = load_run(run)

@@ -52,6 +52,7 @@ class PolicyRuntime:
 
     def __init__(self, onnx_path: str | Path, meta_path: str | Path | None = None, *, threads: int = 1,
                  verify_hash: bool = True) -> None:
+        # lazy: ONNX Runtime (heavy); policy.json is read without it
         import onnxruntime as ort
 
         self.path = Path(onnx_path)

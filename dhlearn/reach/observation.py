@@ -61,6 +61,7 @@ from torch import Tensor, nn
 
 from dhlearn.actuator import clamp_targets
 from dhlearn.config import reach_bound
+from dhlearn.ik.analytic import WristGeometry, wrist_centre_branches
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
@@ -117,8 +118,6 @@ def obs_dim(n_joints: int, ik_feature: bool = False) -> int:
 
 def ik_feature_available(robot: Robot) -> str | None:
     """None if the IK feature works for this arm, else the reason it does not."""
-    from dhlearn.ik.analytic import WristGeometry
-
     try:
         WristGeometry.of(robot)
     except ValueError as e:
@@ -201,8 +200,6 @@ class ReachObservation(nn.Module):
         self.register_buffer("half_range", ((hi - lo) / 2).clamp(min=1e-9))
         self.register_buffer("step", step.to(torch.float64))
         if self.ik_feature:
-            from dhlearn.ik.analytic import WristGeometry
-
             self._wrist = WristGeometry.of(robot)  # fixed at construction, like the limits above
             self.register_buffer("ik_bounds", self._wrist.row_bounds())  # (3, 8, 1)
             self._v_ik = tuple(float(v) for v in robot.velocity_limit.tolist()[:IK_JOINTS])  # rad/s
@@ -216,8 +213,6 @@ class ReachObservation(nn.Module):
             ``(q_ik (B, 3) rad, ok (B, 1))``: joints 1..3 of that branch, and 1.0 where one
             exists (else 0.0, and q_ik is a meaningless angle set, finite for a finite goal). dtype of q.
         """
-        from dhlearn.ik.analytic import wrist_centre_branches
-
         x, out_of, reach = wrist_centre_branches(self._wrist, goal, self.ik_bounds.to(q))  # (8, B) rows
         # travel time of each row's joint (s), then of branch (s, e): its slowest joint
         v1, v2, v3 = self._v_ik

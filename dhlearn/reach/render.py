@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dhlearn.config import reach_bound
 from dhlearn.robot import Robot
 
 __all__ = ["render_arm"]
@@ -16,10 +17,9 @@ def render_arm(robot: Robot, q: torch.Tensor, goal: torch.Tensor | None = None, 
     Links join the DH frame origins (base to last frame) and the tool point; the goal is a red
     dot. The axes span the arm's reach, so frames of one episode line up.
     """
+    # lazy: plotting (matplotlib), only when a frame is rendered
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-
-    from dhlearn.config import reach_bound
 
     with torch.no_grad():
         T, frames = robot.fk(q.reshape(1, -1), all_frames=True)  # type: ignore[misc]

@@ -26,6 +26,7 @@ success is never worse than lingering):
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -34,8 +35,8 @@ from torch import Tensor
 
 from dhlearn.actuator import track_targets
 from dhlearn.config import RobotConfig, load_robot_config
-from dhlearn.robot import Robot
 from dhlearn.reach.observation import ActionToTargets, ReachObservation, obs_dim
+from dhlearn.robot import Robot
 
 __all__ = ["sum_terms", "RewardWeights", "ReachTask", "StepResult", "REWARD_TERMS", "MAX_EPISODE_STEPS", "SUCCESS_THRESHOLD"]
 
@@ -75,8 +76,6 @@ class StepResult:
 
 def _as_robot(robot: str | RobotConfig | Robot) -> Robot:
     if isinstance(robot, Robot):
-        import copy
-
         return copy.deepcopy(robot)  # the task casts its robot's dtype: never the caller's module
     if isinstance(robot, RobotConfig):
         return Robot(robot)

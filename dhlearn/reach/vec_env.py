@@ -25,10 +25,11 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from dhlearn.config import RobotConfig
-from dhlearn.robot import Robot
 from dhlearn.reach.inputs import check_actions
 from dhlearn.reach.observation import observation_bounds
+from dhlearn.reach.render import render_arm
 from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
+from dhlearn.robot import Robot
 
 __all__ = ["ReachVecEnv"]
 
@@ -203,14 +204,12 @@ class ReachVecEnv(VecEnv):
     def get_images(self) -> Sequence[np.ndarray | None]:
         if self.render_mode != "rgb_array":
             return [None] * self.num_envs
-        from dhlearn.reach.render import render_arm
 
         return [render_arm(self.task.robot, self.q[i], self.goal[i]) for i in range(self.num_envs)]
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from dhlearn.reach.render import render_arm
 
         return render_arm(self.task.robot, self.q[0], self.goal[0])
 

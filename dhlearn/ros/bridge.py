@@ -58,6 +58,7 @@ class RosBridge:
     def __init__(self, client: McuClient, config: RobotConfig, goal_handler: GoalHandler, *,
                  base_frame: str = BASE_FRAME, rate_hz: float | None = None) -> None:
         require_ros()
+        # lazy: ROS (optional), only on a ROS host
         import rospy
         import tf2_ros
         from diagnostic_msgs.msg import DiagnosticArray
@@ -99,6 +100,7 @@ class RosBridge:
         self._pub_js.publish(m)
 
     def _publish_diag(self, d: Diagnostics) -> None:
+        # lazy: ROS (optional), only on a ROS host
         from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
         arr = self._DiagnosticArray()
@@ -128,6 +130,7 @@ class RosBridge:
         frame = header.frame_id.lstrip("/")
         if frame in ("", self.base_frame):
             return xyz, quat
+        # lazy: ROS (optional), only on a ROS host
         import tf2_ros
 
         try:
@@ -175,6 +178,7 @@ class RosBridge:
         threading.Thread(target=self.core.request, args=(kind,), daemon=True).start()
 
     def _service(self, kind: str) -> Callable:  # type: ignore[type-arg]
+        # lazy: ROS (optional), only on a ROS host
         from std_srvs.srv import TriggerResponse
 
         def handle(_req):  # type: ignore[no-untyped-def]

@@ -15,10 +15,12 @@ tick (closed loop), for exported RL policies; :func:`load_policy` is the hook th
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Callable, Protocol
 
 import numpy as np
 
+from dhlearn.policy import PolicyRuntime
 from dhlearn.ros.validate import CartesianGoal, RejectedMessage
 
 __all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyFn", "load_policy", "IK_GOAL_TOL"]
@@ -41,7 +43,7 @@ class GoalHandler(Protocol):
 
 
 class IkGoalHandler:
-    """Reach goals with the project's gradient IK (warm-started at the current joints).
+    """Reach goals with the project's Levenberg-Marquardt IK (warm-started at the current joints).
 
     Args:
         robot: a :class:`dhlearn.robot.Robot` (float64 buffers); its ``ik`` method is used when
@@ -61,18 +63,18 @@ class IkGoalHandler:
     def _solve(self, target, q0):  # type: ignore[no-untyped-def]
         ik = getattr(self.robot, "ik", None)
         if ik is not None:
-            import inspect
-
             try:
                 takes_q0 = "q0" in inspect.signature(ik).parameters
             except (TypeError, ValueError):
                 takes_q0 = False
             return ik(target, q0=q0) if takes_q0 else ik(target)
+        # lazy: torch, only for IK goals (the bridge is torch-free otherwise)
         from dhlearn.ik import solve_lm
 
         return solve_lm(self.robot, target, q0=q0)
 
     def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
+        # lazy: torch, only for IK goals (the bridge is torch-free otherwise)
         import torch
 
         if goal.rotation is None:
@@ -172,19 +174,10 @@ def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-
         mod_name, _, attr = spec.partition(":")
         obj = getattr(importlib.import_module(mod_name), attr)
         try:
-            import inspect
-
             n_params = len(inspect.signature(obj).parameters)
         except (TypeError, ValueError):
             n_params = 2
         return obj if n_params == 2 else obj()
-    try:
-        from dhlearn.policy import PolicyRuntime
-    except ImportError:
-        raise RuntimeError(
-            f"cannot load policy {spec!r}: this checkout has no dhlearn.policy runtime; pass --policy "
-            "module:factory for a Python policy, or use --goal-mode ik"
-        ) from None
     rt = PolicyRuntime(spec)
     if config is not None:
         meta = rt.meta
