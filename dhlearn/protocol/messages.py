@@ -301,14 +301,14 @@ class JointState:
     @property
     def q(self):  # type: ignore[no-untyped-def]
         """positions as a float64 NumPy array: (n,) rad."""
-        import numpy as np  # lazy: the message structs (and the C header made from them) need no numpy
+        import numpy as np  # lazy: the message structs themselves need no numpy
 
         return np.asarray(self.positions, dtype=np.float64)
 
     @property
     def qd(self):  # type: ignore[no-untyped-def]
         """velocities as a float64 NumPy array: (n,) rad/s."""
-        import numpy as np  # lazy: the message structs (and the C header made from them) need no numpy
+        import numpy as np  # lazy: the message structs themselves need no numpy
 
         return np.asarray(self.velocities, dtype=np.float64)
 
