@@ -289,12 +289,17 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(source, "<file>", f"not a UTF-8 text file (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
     if "\x00" in text:
         raise ConfigError(source, "<file>", f"not a text file (NUL byte at offset {text.index(chr(0))})")
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    loader = yaml.SafeLoader(text)
+    try:  # parse once: the node tree for the duplicate check, then the data from the same nodes
+        node = loader.get_single_node()
+        if node is None:
+            return None
         _duplicate_keys(node, "", source)
-        return yaml.safe_load(text)
+        return loader.construct_document(node)
     except yaml.YAMLError as e:
         raise ConfigError(source, "<yaml>", f"not valid YAML: {_yaml_problem(e)}") from None
+    finally:
+        loader.dispose()
 
 
 def load_robot_config(name_or_path: str | Path = "paper6r") -> RobotConfig:

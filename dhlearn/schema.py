@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import types
 import typing
@@ -70,6 +71,13 @@ def join_path(path: str, key: str | int) -> str:
 def _what(tp: Any) -> str:
     names = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
     return names.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+@functools.lru_cache(maxsize=None)
+def _fields(cls: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
+    """The file fields of a config class with their resolved type hints (resolved once)."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f, hints[f.name]) for f in dataclasses.fields(cls) if f.init and f.metadata.get("in_file", True))
 
 
 def _is_union(origin: Any) -> bool:
@@ -156,17 +164,16 @@ class _Walker:
     def dataclass(self, cls: Any, data: Any, path: str) -> Any:
         if not isinstance(data, Mapping):
             raise self.fail(path, f"expected a mapping, got {type(data).__name__}")
-        hints = typing.get_type_hints(cls)
-        fields = [f for f in dataclasses.fields(cls) if f.init and f.metadata.get("in_file", True)]
-        allowed = sorted(f.name for f in fields)
+        fields = _fields(cls)
+        allowed = sorted(f.name for f, _ in fields)
         for key in data:
             if key not in allowed:
                 raise self.fail(join_path(path, str(key)), f"unknown field (allowed: {', '.join(allowed)})")
         values: dict[str, Any] = {}
-        for f in fields:
+        for f, hint in fields:
             where = join_path(path, f.name)
             if f.name in data:
-                values[f.name] = self.convert(hints[f.name], data[f.name], where)
+                values[f.name] = self.convert(hint, data[f.name], where)
                 self.bounds(f.metadata, values[f.name], where)
             elif f.metadata.get("derive") is not None:
                 values[f.name] = f.metadata["derive"](values)
