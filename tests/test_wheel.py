@@ -38,7 +38,8 @@ res = robot.ik(T)
 err = (robot.fk(res.q) - T).abs().max().item()
 print(json.dumps({"file": dhlearn.__file__, "site": sysconfig.get_paths()["purelib"], "robots": str(shipped_dir("robots")),
                   "ik_ok": bool(res.converged.all()), "ik_err": err, "n": robot.n_joints,
-                  "recipe": __import__("dhlearn.train", fromlist=["x"]).load_train_config("reach_ppo").name}))
+                  "recipe": __import__("dhlearn.train", fromlist=["x"]).load_train_config("reach_ppo").name,
+                  "fastkin": __import__("dhlearn.kinematics.fast", fromlist=["x"]).available()}))
 """
 
 
@@ -77,6 +78,7 @@ def test_packaged_data_equals_the_top_level_files(wheel):
         packaged = {n: z.read(n) for n in z.namelist() if n.startswith("dhlearn/_data/")}
         names = z.namelist()
     assert packaged.keys() == expected.keys()
+    assert any(n.startswith("dhlearn/_fastkin") and n.endswith(".so") for n in names)  # setup.py's C core
     drifted = [n for n in expected if packaged[n] != expected[n]]
     assert not drifted, f"packaged copies differ from the top-level files: {drifted}"
     assert not any(n.startswith(("tests/", "benchmarks/", "_build_data")) for n in names)
@@ -130,6 +132,7 @@ def test_wheel_works_from_any_folder(wheel, tmp_path):
     assert Path(out["file"]).is_relative_to(site) and not Path(out["file"]).is_relative_to(ROOT), out
     assert Path(out["robots"]).is_relative_to(site / "dhlearn" / "_data"), out
     assert out["n"] == 6 and out["ik_ok"] and out["ik_err"] < 1e-9 and out["recipe"] == "reach_ppo"
+    assert out["fastkin"], "the wheel was built without its C core (setup.py's dhlearn._fastkin)"
     demo = subprocess.run([str(venv / "bin" / "dhlearn"), "demo", "--steps", "fk-check", "ik-query", "export",
                            "--n-check", "500", "--out", str(work / "demo")], cwd=work, env=env, capture_output=True,
                           text=True, timeout=400)
