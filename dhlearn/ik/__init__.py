@@ -14,7 +14,7 @@ from torch import Tensor
 
 from dhlearn.ik.analytic import N_BRANCHES, AnalyticSolutions, analytic_ik, wrist_centre_ik
 from dhlearn.ik.gradient import pose_loss, solve_gradient
-from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, check_target, solve_lm
+from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, LMOptions, check_target, solve_lm
 from dhlearn.ik.result import IKResult
 from dhlearn.ik.select import solve_analytic
 
@@ -22,6 +22,7 @@ __all__ = [
     "IKResult",
     "solve",
     "solve_lm",
+    "LMOptions",
     "solve_gradient",
     "solve_analytic",
     "pose_loss",
