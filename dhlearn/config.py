@@ -289,7 +289,8 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(source, "<file>", f"not a UTF-8 text file (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
     if "\x00" in text:
         raise ConfigError(source, "<file>", f"not a text file (NUL byte at offset {text.index(chr(0))})")
-    loader = yaml.SafeLoader(text)
+    # libyaml's parser where PyYAML has it (several times faster), the same safe constructors
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)(text)
     try:  # parse once: the node tree for the duplicate check, then the data from the same nodes
         node = loader.get_single_node()
         if node is None:

@@ -12,7 +12,6 @@ original byte for byte, so the two cannot drift.
 
 from __future__ import annotations
 
-import importlib.resources
 from pathlib import Path
 
 __all__ = ["SHIPPED", "CHECKOUT", "DATA_PACKAGE_DIR", "shipped_dir", "packaged_dir", "checkout_dir"]
@@ -39,6 +38,8 @@ def checkout_dir(name: str) -> Path | None:
 
 def packaged_dir(name: str) -> Path | None:
     """The packaged copy of ``name`` inside the installed package, or None (a checkout has none)."""
+    import importlib.resources  # lazy: only an installed wheel needs it, and it costs a few ms at import
+
     root = importlib.resources.files("dhlearn").joinpath(DATA_PACKAGE_DIR, *name.split("/"))
     # pip installs wheels unzipped: the traversable is a real folder
     return Path(str(root)) if root.is_dir() else None
