@@ -44,8 +44,13 @@ print(json.dumps({"file": dhlearn.__file__, "site": sysconfig.get_paths()["purel
 
 
 def _tracked_copy(dst: Path) -> None:
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
-                           capture_output=True).stdout.decode().split("\0")
+    """The files git tracks (and untracked ones it does not ignore): no build outputs, no venv."""
+    r = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, capture_output=True)
+    if r.returncode != 0:  # not a git checkout (an unpacked sdist): the tree without build outputs
+        shutil.copytree(ROOT, dst, ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.so", "*.egg-info",
+                                                                  "__pycache__", "tb", "out"))
+        return
+    files = r.stdout.decode().split("\0")
     for rel in filter(None, files):
         src = ROOT / rel
         if src.is_file():
