@@ -129,7 +129,8 @@ class RobotConfig:
     tool: ToolConfig = spec(default_factory=ToolConfig)
     control: ControlConfig = spec(default_factory=ControlConfig)
     gripper: GripperConfig = spec(default_factory=GripperConfig)
-    calibration: dict[str, Any] | None = spec(None, doc="free-form: nominal file, date, residuals")
+    # free-form; out of the hash (a dict has none), so a calibrated config stays hashable
+    calibration: dict[str, Any] | None = spec(None, hash=False, doc="free-form: nominal file, date, residuals")
     source: str = spec("<memory>", in_file=False)
 
     @staticmethod

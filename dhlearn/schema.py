@@ -45,7 +45,7 @@ class ConfigError(ValueError):
 def spec(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
          gt: float | None = None, ge: float | None = None, lt: float | None = None, le: float | None = None,
          nonempty: bool = False, derive: Callable[[dict[str, Any]], Any] | None = None,
-         in_file: bool = True, doc: str = "") -> Any:
+         in_file: bool = True, hash: bool | None = None, doc: str = "") -> Any:
     """A dataclass field with its default and its bounds (``dataclasses.field`` plus metadata).
 
     Args:
@@ -54,11 +54,12 @@ def spec(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclass
         derive: when the file omits the field, its value is ``derive(values so far)`` (fields are
             converted in order); the dataclass itself then still requires it.
         in_file: False for a field set by the loader, never read from a file (``source``).
+        hash: False leaves the field out of the instance's hash (a mapping, which has none).
         doc: what the field means, with its unit.
     """
     meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "nonempty": nonempty, "derive": derive,
             "in_file": in_file, "doc": doc}
-    return dataclasses.field(default=default, default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, default_factory=default_factory, hash=hash, metadata=meta)
 
 
 def join_path(path: str, key: str | int) -> str:

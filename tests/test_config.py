@@ -200,6 +200,7 @@ def test_calibration_section_round_trips_and_leaves_nominal_hash(tmp_path, paper
                                "residuals": {"rms_mm": 0.12, "max_mm": 0.4, "poses": 200}}
     assert RobotConfig.from_dict(cal.to_dict()) == dataclasses.replace(cal, source="<memory>")
     assert cal.config_hash() != nominal.config_hash() and cal.limits_hash() == nominal.limits_hash()
+    assert hash(cal) == hash(dataclasses.replace(cal, calibration=None)) and len({cal, nominal}) == 2  # hashable
     p.write_text(PAPER.read_text() + "\ncalibration: 3\n")
     with pytest.raises(ConfigError, match="calibration: expected a mapping"):
         load_robot_config(p)

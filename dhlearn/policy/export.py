@@ -50,6 +50,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 import dhlearn
+from dhlearn.calibrate.geometry import geometry_hash
 from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for, parse_metadata
 from dhlearn.reach.task import ReachTask
 from dhlearn.train import load_train_config
@@ -270,6 +271,7 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         },
         "robot": {
             "name": rc.name, "source": str(rc.source), "config_hash": rc.config_hash(),
+            "geometry_hash": geometry_hash(rc),  # DH table + tool the policy was trained on (deploy compares)
             "limits_hash": int(rc.limits_hash()), "limits_hash_hex": f"0x{rc.limits_hash():08x}",
             "n_joints": rc.n_joints, "joint_names": list(rc.joint_names),
             "lower": list(rc.lower), "upper": list(rc.upper), "velocity": list(rc.velocity),

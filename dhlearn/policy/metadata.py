@@ -48,6 +48,7 @@ class RobotSection:
     name: str = spec(nonempty=True)
     source: str = spec("", doc="the robot YAML it was exported from")
     config_hash: str = spec(nonempty=True, doc="RobotConfig.config_hash()")
+    geometry_hash: str | None = spec(None, doc="dhlearn.calibrate.geometry.geometry_hash(): DH table + tool")
     limits_hash: int = spec(ge=0, le=0xFFFFFFFF, doc="RobotConfig.limits_hash(), uint32")
     limits_hash_hex: str = spec("", doc="the same, for people")
     n_joints: int = spec(ge=1)
@@ -162,6 +163,12 @@ class PolicyMetadata:
     @property
     def config_hash(self) -> str:
         return self.robot.config_hash
+
+    @property
+    def geometry_hash(self) -> str | None:
+        """SHA-256 of the DH table and tool the policy was trained on
+        (:func:`dhlearn.calibrate.geometry.geometry_hash`); None for policies exported before it."""
+        return self.robot.geometry_hash
 
     def limits_hash(self) -> int:
         """The robot's ``limits_hash()`` at export time (uint32), checked in the MCU handshake."""
