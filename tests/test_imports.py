@@ -62,7 +62,8 @@ def test_every_function_level_import_says_why():
                 if not isinstance(node, (ast.Import, ast.ImportFrom)):
                     continue
                 k = node.lineno - 1
-                while k > 0 and (lines[k - 1].strip().startswith(("import ", "from ")) or not lines[k - 1].strip()):
+                while k > 0 and (lines[k - 1].strip().startswith(("import ", "from ", "global ", "nonlocal "))
+                                 or not lines[k - 1].strip()):
                     k -= 1  # up to the first line of the block of imports
                 said = "#" in lines[node.lineno - 1] or (k > 0 and lines[k - 1].strip().startswith("#"))
                 if not said:

@@ -51,8 +51,6 @@ import torch
 from torch import Tensor
 
 from dhlearn.convention import DHConvention
-from dhlearn.ik.lm import LMOptions
-from dhlearn.ik.result import IKResult
 
 __all__ = ["available", "disabled", "try_fk", "try_jacobian", "try_fk_and_jacobian", "try_ik",
            "MAX_FK_BATCH", "MAX_IK_BATCH", "MAX_JOINTS"]
@@ -67,8 +65,7 @@ _ENV_SWITCH = "DHLEARN_FASTKIN"  # "0": always use the torch kernels
 _ext = None  # the extension module once imported; False when it is not importable
 _off = 0  # nesting depth of disabled()
 _NP = {torch.float64: np.float64, torch.float32: np.float32}
-_LM_FIELDS = frozenset(f.name for f in dataclasses.fields(LMOptions))  # defaults: LMOptions
-_IK_KEYS = _LM_FIELDS | {"q0", "seed", "generator", "dtype", "method"}
+_IK_CALL_KEYS = frozenset({"q0", "options", "seed", "generator", "dtype", "method"})  # besides LMOptions' fields
 _SEED_MAX = 2 ** 63 - 1
 
 
@@ -208,6 +205,19 @@ def try_fk_and_jacobian(robot, q: Tensor) -> Optional[tuple[Tensor, Tensor]]:
     return _kin(robot, q, True, True)  # type: ignore[return-value]
 
 
+_IK = None  # (IKResult, LMOptions, LMOptions(), keywords try_ik takes), read once from dhlearn.ik
+
+
+def _load_ik() -> None:
+    # on first use, not at import: dhlearn.robot imports this module, and most robots never solve IK
+    global _IK
+    from dhlearn.ik.lm import LMOptions
+    from dhlearn.ik.result import IKResult
+
+    keys = _IK_CALL_KEYS | {f.name for f in dataclasses.fields(LMOptions)}
+    _IK = (IKResult, LMOptions, LMOptions(), keys)
+
+
 def try_ik(robot, target: Tensor, kwargs: dict):
     """:func:`dhlearn.ik.lm.solve_lm` (same keywords) through the C core, or None where it does
     not apply (other method, options it does not know, a dtype other than the target's, q0 that
@@ -216,8 +226,11 @@ def try_ik(robot, target: Tensor, kwargs: dict):
     Raises:
         ValueError: NaN or infinite targets, poses that are not rigid (as :func:`check_target`).
     """
-    if kwargs.get("method", "lm") != "lm" or not _IK_KEYS.issuperset(kwargs):
-        return None
+    if _IK is None:
+        _load_ik()
+    IKResult, LMOptions, default_options, keys = _IK
+    if kwargs.get("method", "lm") != "lm" or not keys.issuperset(kwargs):
+        return None  # another solver, or a keyword the torch path will refuse
     if type(target) is not Tensor or target.dim() == 0:
         return None
     is_pose = target.dim() >= 2 and tuple(target.shape[-2:]) == (4, 4)
@@ -267,7 +280,12 @@ def try_ik(robot, target: Tensor, kwargs: dict):
             f"{not_rigid} are not"
         )
     get = kwargs.get
-    o = dataclasses.replace(LMOptions(), **{k: v for k, v in kwargs.items() if k in _LM_FIELDS})  # checks them
+    options = get("options")
+    if options is not None and type(options) is not LMOptions:
+        return None
+    settings = {k: v for k, v in kwargs.items() if k not in _IK_CALL_KEYS}
+    # the torch solver's settings object: one place for the defaults and their validation
+    o = (options or default_options) if not settings else dataclasses.replace(options or default_options, **settings)
     generator, seed = get("generator"), get("seed", 0)
     if generator is not None:
         seed = int(torch.randint(0, _SEED_MAX, (), generator=generator))
@@ -275,8 +293,8 @@ def try_ik(robot, target: Tensor, kwargs: dict):
         seed = int(torch.randint(0, _SEED_MAX, ()))  # the documented "None: torch's global generator"
     opts = (float(o.pos_tol), float(o.rot_tol), float(o.rot_weight), float(o.lambda_scale),
             float(o.damping_floor(torch.float64)),  # the core computes in float64
-            int(o.max_seeds), int(o.max_iter), bool(o.early_reseed), int(o.refine_iters),
-            bool(o.polish), target.dtype is torch.float32)
+            int(o.max_seeds), int(o.max_iter), bool(o.early_reseed), int(o.refine_iters), bool(o.polish),
+            target.dtype is torch.float32)
     q = np.empty((G, n), np.float64)
     conv = np.empty(G, np.bool_)
     pe, re = np.empty(G, np.float64), np.empty(G, np.float64)
