@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
 import sys
+from pathlib import Path
+from dhlearn.config import load_robot_config
+from dhlearn.policy.metadata import PolicyError, load_metadata
 
 NAME = "deploy"
 HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch)"
@@ -47,8 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import signal
-
+    # lazy: numpy stays out of `dhlearn --help`
     from dhlearn.deploy import EXIT_CODES, DeployError, deploy
 
     def _term(signum, frame):  # type: ignore[no-untyped-def]
@@ -59,17 +64,14 @@ def run(args: argparse.Namespace) -> int:
     # -INT) must still reach the loop, which then disables the arm before exiting
     signal.signal(signal.SIGINT, signal.default_int_handler)
     if args.realtime:
-        import os
-
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
         except (PermissionError, AttributeError, OSError) as e:
             print(f"dhlearn deploy: cannot switch to SCHED_FIFO ({e}); run as root or drop --realtime", file=sys.stderr)
             return EXIT_CODES["refused"]
     if args.robot is not None:
-        from dhlearn.config import load_robot_config
+        # lazy: numpy stays out of `dhlearn --help`
         from dhlearn.deploy import check_geometry
-        from dhlearn.policy.metadata import PolicyError, load_metadata
 
         try:
             warning = check_geometry(load_metadata(args.policy), load_robot_config(args.robot), strict=args.strict)
@@ -97,9 +99,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
         return EXIT_CODES["refused"]
     if args.json:
-        import json
-        from pathlib import Path
-
         Path(args.json).write_text(json.dumps(res.to_dict()) + "\n")
     stream = sys.stdout if res.ok else sys.stderr
     print(res.summary(), file=stream)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import time
+
+from dhlearn.config import ConfigError, load_robot_config
 
 NAME = "mcu-sim"
 HELP = "run the simulated microcontroller on a pty (path printed on line 1) or a TCP port"
@@ -52,8 +55,6 @@ def is_loopback(host: str) -> bool:
 
 def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ignore[no-untyped-def]
     """The firmware the simulator runs (one place to extend: other settings, another true robot)."""
-    import time
-
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
 
     settings = FirmwareSettings(
@@ -63,7 +64,6 @@ def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ig
 
 
 def run(args: argparse.Namespace) -> int:
-    from dhlearn.config import ConfigError, load_robot_config
     from dhlearn.mcu.transport import serve_pty, serve_tcp
     from dhlearn.protocol.signing import KeyError_, load_key
 
