@@ -10,8 +10,11 @@ job="${1:-demo}"; shift || true
 
 # check_urdf for the URDF tests; ROS 1 (Debian 12's packages, built for Python 3.11) for the
 # optional ROS bridge and its test. The venv must stay on Python 3.11 to match Debian's rospy.
+# The C firmware (firmware/, docs/firmware.md): the Cortex-M cross compiler and its C library,
+# QEMU for the emulated board, gdb-multiarch to debug it.
 APT_PACKAGES=(
     liburdfdom-tools
+    gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm gdb-multiarch
     ros-core python3-rospy python3-roslaunch ros-robot-state-publisher python3-tf2-ros
     python3-sensor-msgs python3-trajectory-msgs python3-geometry-msgs python3-std-msgs
     python3-std-srvs python3-diagnostic-msgs

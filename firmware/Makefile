@@ -1,0 +1,68 @@
+# dhlearn MCU firmware. One command builds the QEMU image and reports its flash and RAM use:
+#   make -C firmware                 # build/mps2_an386/dhl_fw.elf (QEMU -M mps2-an386)
+#   make -C firmware host            # the core on the host under ASan + UBSan: build/host/*
+#   make -C firmware check           # host unit tests + a short fuzz run
+#   make -C firmware O=/tmp/fw ...   # build somewhere else (the tests do)
+# Toolchain: gcc-arm-none-eabi + libnewlib-arm-none-eabi (scripts/setup.sh installs them).
+
+O ?= build
+PYTHON ?= python3
+CROSS ?= arm-none-eabi-
+HOSTCC ?= gcc
+
+ROOT := $(abspath $(CURDIR)/..)
+GEN := generated
+CORE_SRC := core/dhl_cobs.c core/dhl_crc32.c core/dhl_frame.c core/dhl_actuator.c core/dhl_mcu.c
+WARN := -std=c11 -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wformat=2 -Wundef -Wstrict-prototypes
+
+# The robot header comes from the protocol schema's generator (firmware/generated/); until it
+# exists, a stand-in written from the same YAML by dhlearn's config loader.
+ifeq ($(wildcard $(GEN)/dhl_robot.h),)
+ROBOT_H := $(O)/standin/dhl_robot.h
+ROBOT_INC := -I$(O)/standin
+else
+ROBOT_H := $(GEN)/dhl_robot.h
+ROBOT_INC :=
+endif
+INC := -Icore -Iboard -I$(GEN) $(ROBOT_INC)
+
+# ------------------------------------------------------------------ MPS2 AN386 (QEMU)
+AN386 := $(O)/mps2_an386
+AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c
+CPU := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
+ARM_CFLAGS := $(WARN) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
+ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections \
+               -Wl,-Map=$(AN386)/dhl_fw.map -Wl,--print-memory-usage
+
+.PHONY: all host check size clean
+all: $(AN386)/dhl_fw.elf size
+
+$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h) $(ROBOT_H) board/mps2_an386/link.ld Makefile
+	@mkdir -p $(AN386)
+	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
+
+size: $(AN386)/dhl_fw.elf
+	@$(CROSS)size $< | awk 'NR==1{print} NR==2{print; printf "flash %d B (text+data), RAM %d B (data+bss, stack included)\n", $$1+$$2, $$2+$$3}'
+
+$(O)/standin/dhl_robot.h: $(ROOT)/configs/robots/paper6r.yaml tools/standin_robot_h.py
+	@mkdir -p $(O)/standin
+	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PYTHON) firmware/tools/standin_robot_h.py $(abspath $@)
+
+# ------------------------------------------------------------------ host build of the core
+HOST := $(O)/host
+SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
+HOST_CFLAGS := $(WARN) -O1 -g $(SAN) $(INC)
+HOST_BINS := $(HOST)/dhl_test $(HOST)/dhl_fuzz $(HOST)/dhl_driver
+
+host: $(HOST_BINS)
+
+$(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) $(ROBOT_H) Makefile
+	@mkdir -p $(HOST)
+	$(HOSTCC) $(HOST_CFLAGS) -Ihost $< $(CORE_SRC) core/dhl_config.c -lm -o $@
+
+check: host
+	$(HOST)/dhl_test
+	$(HOST)/dhl_fuzz 20000 1
+
+clean:
+	rm -rf $(O)
