@@ -16,6 +16,7 @@ SIGINT or SIGTERM. Line 1 of stdout is the port to give the client: the pty path
 examples:
   dhlearn mcu-sim                       # pty; then: dhlearn mcu status --port /dev/pts/N
   dhlearn mcu-sim --tcp 5760            # then: dhlearn mcu status --port socket://127.0.0.1:5760
+  dhlearn mcu-sim --firmware qemu       # the C firmware (firmware/) under QEMU mps2-an386, on a pty
 """
 
 
@@ -30,6 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--watchdog-periods", type=int, default=5, metavar="N",
                    help="watchdog: N control periods without a valid command (default 5)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr at exit")
+    p.add_argument("--firmware", choices=("python", "qemu"), default="python",
+                   help="python: the simulator dhlearn.mcu.firmware (default); qemu: the C firmware under QEMU "
+                        "(pty only; built with make -C firmware if --elf is not given; the robot and rates are "
+                        "those compiled in)")
+    p.add_argument("--elf", metavar="PATH", help="with --firmware qemu: the firmware image to run")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
     from dhlearn.mcu.transport import serve_pty, serve_tcp
 
+    if args.firmware == "qemu":
+        from dhlearn.mcu.qemu import run_cli
+
+        return run_cli(args)
     cfg = load_robot_config(args.robot)
     try:
         settings = FirmwareSettings(

@@ -74,6 +74,10 @@ __attribute__((section(".noinit"))) static uint32_t boot_magic;
 
 void UART0RX_Handler(void)
 {
+    /* clear first, then empty the data register: a byte that lands after the loop raises the
+     * interrupt again. (The other order loses it for good: RXFULL stays set, QEMU passes no
+     * more input, and nothing ever interrupts again.) */
+    UART_INTCLEAR = UART_INT_RX;
     while (UART_STATE & UART_STATE_RXFULL) {
         uint8_t b = (uint8_t)UART_DATA;
         uint32_t h = rx_head;
@@ -84,7 +88,6 @@ void UART0RX_Handler(void)
             rx_overruns++; /* the frame it belonged to fails its CRC and is dropped */
         }
     }
-    UART_INTCLEAR = UART_INT_RX;
 }
 
 void SysTick_Handler(void) {}
