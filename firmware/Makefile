@@ -6,57 +6,55 @@
 # Toolchain: gcc-arm-none-eabi + libnewlib-arm-none-eabi (scripts/setup.sh installs them).
 
 O ?= build
-PYTHON ?= python3
 CROSS ?= arm-none-eabi-
 HOSTCC ?= gcc
 
-ROOT := $(abspath $(CURDIR)/..)
 GEN := generated
-CORE_SRC := core/dhl_cobs.c core/dhl_crc32.c core/dhl_frame.c core/dhl_actuator.c core/dhl_mcu.c
+CORE_SRC := core/dhl_cobs.c core/dhl_crc32.c core/dhl_frame.c core/dhl_actuator.c core/dhl_sha256.c core/dhl_mcu.c
 WARN := -std=c11 -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wformat=2 -Wundef -Wstrict-prototypes
 
-# The robot header comes from the protocol schema's generator (firmware/generated/); until it
-# exists, a stand-in written from the same YAML by dhlearn's config loader.
-ifeq ($(wildcard $(GEN)/dhl_robot.h),)
-ROBOT_H := $(O)/standin/dhl_robot.h
-ROBOT_INC := -I$(O)/standin
-else
-ROBOT_H := $(GEN)/dhl_robot.h
-ROBOT_INC :=
+# generated/ comes from the protocol schema (python -m dhlearn.protocol.codegen): message
+# layouts (dhl_protocol.h) and the robot's limits, rates and limits hash (dhl_robot.h).
+GEN_H := $(GEN)/dhl_protocol.h $(GEN)/dhl_robot.h
+INC := -Icore -Iboard -I$(GEN)
+# Signing: make KEY=path/to/keyfile (hex, as docs/protocol.md 9) compiles the key in (never commit it).
+ifneq ($(KEY),)
+KEY_H := $(O)/key/dhl_key.h
+KEY_DEF := -DDHL_KEY_HEADER='"$(abspath $(KEY_H))"'
 endif
-INC := -Icore -Iboard -I$(GEN) $(ROBOT_INC)
 
 # ------------------------------------------------------------------ MPS2 AN386 (QEMU)
 AN386 := $(O)/mps2_an386
 AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c
 CPU := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
-ARM_CFLAGS := $(WARN) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
+ARM_CFLAGS := $(WARN) $(KEY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
 ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections \
                -Wl,-Map=$(AN386)/dhl_fw.map -Wl,--print-memory-usage
 
 .PHONY: all host check size clean
 all: $(AN386)/dhl_fw.elf size
 
-$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h) $(ROBOT_H) board/mps2_an386/link.ld Makefile
+$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h) $(GEN_H) $(KEY_H) board/mps2_an386/link.ld Makefile
 	@mkdir -p $(AN386)
 	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
 
 size: $(AN386)/dhl_fw.elf
 	@$(CROSS)size $< | awk 'NR==1{print} NR==2{print; printf "flash %d B (text+data), RAM %d B (data+bss, stack included)\n", $$1+$$2, $$2+$$3}'
 
-$(O)/standin/dhl_robot.h: $(ROOT)/configs/robots/paper6r.yaml tools/standin_robot_h.py
-	@mkdir -p $(O)/standin
-	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PYTHON) firmware/tools/standin_robot_h.py $(abspath $@)
+$(KEY_H): $(KEY)
+	@mkdir -p $(dir $@)
+	@k=$$(tr -d ' \n\r\t' < $(KEY)); case "$$k" in *[!0-9a-fA-F]*|"") echo "$(KEY): not hex" >&2; exit 1;; esac; \
+	  printf '#define DHL_KEY_BYTES {%s}\n' "$$(echo $$k | sed 's/../0x&,/g')" > $@
 
 # ------------------------------------------------------------------ host build of the core
 HOST := $(O)/host
 SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
-HOST_CFLAGS := $(WARN) -O1 -g $(SAN) $(INC)
+HOST_CFLAGS := $(WARN) $(KEY_DEF) -O1 -g $(SAN) $(INC)
 HOST_BINS := $(HOST)/dhl_test $(HOST)/dhl_fuzz $(HOST)/dhl_driver
 
 host: $(HOST_BINS)
 
-$(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) $(ROBOT_H) Makefile
+$(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) $(GEN_H) $(KEY_H) Makefile
 	@mkdir -p $(HOST)
 	$(HOSTCC) $(HOST_CFLAGS) -Ihost $< $(CORE_SRC) core/dhl_config.c -lm -o $@
 

@@ -15,10 +15,16 @@ static int send_to_uart(void *ctx, const uint8_t *p, size_t n)
     return board_uart_send(p, n);
 }
 
+static uint32_t entropy(void *ctx)
+{
+    (void)ctx;
+    return board_entropy();
+}
+
 int main(void)
 {
     board_init();
-    dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0);
+    dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0, entropy, 0);
     for (;;) {
         uint8_t buf[64];
         size_t n = 0;

@@ -11,7 +11,9 @@
 
 #include <stdint.h>
 
-#define DHL_AXES_MAX 29 /* the most joints a JOINT_STATE can carry (docs/protocol.md 4) */
+#include "dhl_protocol.h"
+
+#define DHL_AXES_MAX DHL_MAX_JOINTS /* the most joints a JOINT_STATE can carry */
 
 typedef struct {
     uint8_t n;

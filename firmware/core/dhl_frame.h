@@ -1,8 +1,11 @@
-/* Frames (docs/protocol.md section 2): body = version, msg_type, seq (u16 LE), length, payload,
- * CRC-32 (LE) over header and payload; on the wire COBS(body) then 0x00.
+/* Frames (docs/protocol.md section 2): body = version, msg_type, seq (u16), length, payload,
+ * [signature: u48 timestamp, MAC], CRC-32 over everything before it; on the wire COBS(body) 0x00.
+ * Bounds, offsets and message layouts come from generated/dhl_protocol.h (the schema).
  *
  * The receiver is a byte-at-a-time state machine with one bounded buffer of DHL_MAX_ENCODED
- * bytes: it never needs more, whatever arrives (section 2.4). */
+ * bytes: it never needs more, whatever arrives (section 2.4). It checks COBS, the minimum size
+ * and the CRC, in that order, *before* the length field, so that the e-stop rule can hold: a
+ * CRC-good block whose type byte is ESTOP stops the arm whatever else it says. */
 #ifndef DHL_FRAME_H
 #define DHL_FRAME_H
 
@@ -10,20 +13,26 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "dhl_bounds.h"
+#include "dhl_protocol.h"
 
 typedef struct {
+    const uint8_t *body;     /* the whole body; valid until the next push */
+    size_t n;                /* body bytes, >= DHL_MIN_ESTOP_BODY */
     uint8_t version;
     uint8_t msg_type;
-    uint16_t seq;
-    uint8_t length;          /* payload bytes */
-    const uint8_t *payload;  /* points into the decoder's body buffer: valid until the next push */
-    const uint8_t *body;     /* the whole body (header + payload + CRC), DHL_HEADER_LEN + length + DHL_CRC_LEN bytes */
+    uint16_t seq;            /* 0 for a body shorter than DHL_MIN_BODY (a short ESTOP) */
+    uint8_t length;          /* payload bytes (0 unless layout_ok) */
+    const uint8_t *payload;
+    bool layout_ok;          /* the size is 9 + L (unsigned) or 9 + L + SIG_LEN (signed, v2 only) */
+    bool is_signed;
+    uint64_t timestamp;      /* signed frames: u48, 10 us units */
+    const uint8_t *mac;      /* signed frames: DHL_MAC_LEN bytes */
+    size_t signed_len;       /* signed frames: bytes the MAC covers (header | payload | timestamp) */
 } dhl_frame_t;
 
 /* Drop counters of docs/protocol.md 2.4; rx_dropped in JOINT_STATE is their sum. */
 typedef struct {
-    uint32_t frames_ok;
+    uint32_t frames_ok;      /* CRC-good blocks */
     uint32_t cobs_errors;
     uint32_t length_errors;
     uint32_t crc_errors;
@@ -40,13 +49,15 @@ typedef struct {
 
 void dhl_decoder_init(dhl_decoder_t *d);
 
-/* Feed one received byte. Returns true when it completed a valid frame (COBS, length and CRC
- * good), described by *f; false otherwise (nothing yet, or a block dropped and counted). */
+/* Feed one received byte. Returns true when it completed a CRC-good block of at least
+ * DHL_MIN_ESTOP_BODY bytes, described by *f; false otherwise (nothing yet, or a block dropped
+ * and counted). A CRC-good non-ESTOP body shorter than DHL_MIN_BODY is dropped here (length). */
 bool dhl_decoder_push(dhl_decoder_t *d, uint8_t byte, dhl_frame_t *f);
 
 uint32_t dhl_rx_dropped(const dhl_rx_stats_t *s);
 
-/* Body of a frame into out (cap >= DHL_HEADER_LEN + len + DHL_CRC_LEN); returns its length or 0. */
+/* Body of an unsigned frame into out (cap >= DHL_HEADER_LEN + len + DHL_CRC_LEN); returns its
+ * length or 0. */
 size_t dhl_body_encode(uint8_t version, uint8_t msg_type, uint16_t seq, const uint8_t *payload, size_t len,
                        uint8_t *out, size_t cap);
 
@@ -55,18 +66,7 @@ size_t dhl_body_encode(uint8_t version, uint8_t msg_type, uint16_t seq, const ui
 size_t dhl_frame_encode(uint8_t version, uint8_t msg_type, uint16_t seq, const uint8_t *payload, size_t len,
                         uint8_t *out, size_t cap);
 
-/* Little-endian field access (the wire is LE whatever the core's byte order). */
-static inline uint16_t dhl_get_u16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
-static inline uint32_t dhl_get_u32(const uint8_t *p)
-{
-    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
-}
-static inline void dhl_put_u16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
-static inline void dhl_put_u32(uint8_t *p, uint32_t v)
-{
-    p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); p[2] = (uint8_t)(v >> 16); p[3] = (uint8_t)(v >> 24);
-}
-float dhl_get_f32(const uint8_t *p);
-void dhl_put_f32(uint8_t *p, float v);
+/* COBS + delimiter of a ready body (e.g. one a test signed). */
+size_t dhl_wire_from_body(const uint8_t *body, size_t n, uint8_t *out, size_t cap);
 
 #endif

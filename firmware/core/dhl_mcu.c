@@ -3,23 +3,17 @@
 #include <math.h>
 #include <string.h>
 
-#include "dhl_msg.h"
+#include "dhl_sha256.h"
 
-_Static_assert(DHL_LEN_JOINT_STATE(DHL_MAX_JOINTS) <= DHL_MAX_PAYLOAD, "the largest JOINT_STATE fits a frame");
+_Static_assert(DHL_JOINT_STATE_MAX_LEN <= DHL_MAX_PAYLOAD, "the largest JOINT_STATE fits a frame");
 
-static const uint16_t SEQ_NONE = 0xFFFF; /* last_target_seq / last_rx_seq before any */
+#define SEQ_NONE 0xFFFFu /* last_rx_seq before any frame */
 
 /* ------------------------------------------------------------------ time and motion */
 
-static uint64_t tick_at(const dhl_mcu_t *m, uint64_t t_us)
-{
-    /* servo tick k happens at t0 + k * period */
-    return (t_us - m->t0_us) / m->servo_period_us;
-}
-
 static void advance(dhl_mcu_t *m, uint64_t t_us)
 {
-    uint64_t k = tick_at(m, t_us);
+    uint64_t k = (t_us - m->t0_us) / m->servo_period_us; /* servo tick k happens at t0 + k * period */
     dhl_axes_advance(&m->joints, k);
     dhl_axes_advance(&m->grip, k);
 }
@@ -30,7 +24,38 @@ static void hold(dhl_mcu_t *m)
     dhl_axes_hold(&m->grip);
 }
 
-static void feed_watchdog(dhl_mcu_t *m) { m->wd_deadline_us = m->now_us + m->cfg->watchdog_us; }
+static void feed_watchdog(dhl_mcu_t *m)
+{
+    m->wd_deadline_us = m->now_us + (uint64_t)m->cfg->watchdog_ms * 1000u;
+    m->counters.applied++;
+}
+
+/* ------------------------------------------------------------------ sessions (docs/protocol.md 5) */
+
+static void end_session(dhl_mcu_t *m)
+{
+    if (m->state == DHL_STATE_ENABLED) {
+        hold(m);
+        m->state = DHL_STATE_DISABLED;
+    }
+    if (m->session)
+        m->counters.sessions_ended++;
+    m->session = 0;
+    m->wd_deadline_us = UINT64_MAX;
+}
+
+static void open_session(dhl_mcu_t *m)
+{
+    uint32_t sid;
+    do /* never 0 (no session), never the previous id */
+        sid = m->entropy(m->entropy_ctx);
+    while (sid == 0 || sid == m->prev_session);
+    m->session = m->prev_session = sid;
+    m->counter = 0;
+    m->last_target_counter = 0;
+    m->counters.sessions_opened++;
+    feed_watchdog(m);
+}
 
 /* ------------------------------------------------------------------ sending */
 
@@ -45,115 +70,108 @@ static void send_msg(dhl_mcu_t *m, uint8_t type, const uint8_t *payload, size_t 
         m->counters.tx_dropped++; /* the host sees a sequence gap */
 }
 
-static void send_ack(dhl_mcu_t *m, const dhl_frame_t *f)
+static void send_ack(dhl_mcu_t *m, const dhl_frame_t *f, uint32_t counter)
 {
-    uint8_t p[DHL_LEN_ACK];
-    dhl_put_u16(p, f->seq);
-    p[2] = f->msg_type;
-    p[3] = (uint8_t)m->state;
-    send_msg(m, DHL_MSG_ACK, p, sizeof p);
+    uint8_t p[DHL_ACK_LEN];
+    dhl_ack_t a = {.seq = f->seq, .msg_type = f->msg_type, .state = m->state, .counter = counter};
+    send_msg(m, DHL_MSG_ACK, p, dhl_ack_pack(&a, p));
 }
 
 static void send_nack(dhl_mcu_t *m, const dhl_frame_t *f, uint8_t code, uint8_t detail)
 {
-    uint8_t p[DHL_LEN_NACK];
+    uint8_t p[DHL_NACK_LEN];
+    dhl_nack_t a = {.seq = f->seq, .msg_type = f->msg_type, .code = code, .detail = detail};
     m->counters.rx_rejected++;
-    dhl_put_u16(p, f->seq);
-    p[2] = f->msg_type;
-    p[3] = code;
-    p[4] = detail;
-    p[5] = 0;
-    send_msg(m, DHL_MSG_NACK, p, sizeof p);
+    send_msg(m, DHL_MSG_NACK, p, dhl_nack_pack(&a, p));
 }
 
 uint8_t dhl_mcu_status(const dhl_mcu_t *m)
 {
     uint8_t s = 0;
-    if (m->handshaken)
-        s |= DHL_STATUS_HANDSHAKEN;
+    if (m->session)
+        s |= DHL_STATUS_SESSION;
     if (dhl_axes_moving(&m->joints))
         s |= DHL_STATUS_MOVING;
     if (dhl_axes_moving(&m->grip))
         s |= DHL_STATUS_GRIPPER_MOVING;
     if (m->clamped)
         s |= DHL_STATUS_TARGET_CLAMPED;
+    if (m->cfg->key_len)
+        s |= DHL_STATUS_SIGNING;
     return s;
 }
 
 static void send_joint_state(dhl_mcu_t *m)
 {
-    uint8_t p[DHL_LEN_JOINT_STATE(DHL_MAX_JOINTS)];
-    uint8_t n = m->cfg->n_joints;
-    dhl_put_u32(p, (uint32_t)(m->now_us - m->t0_us));
-    dhl_put_u16(p + 4, m->last_target_seq);
-    dhl_put_u16(p + 6, m->last_rx_seq);
-    dhl_put_u16(p + 8, m->faults);
-    dhl_put_u16(p + 10, (uint16_t)dhl_rx_dropped(&m->dec.stats));
-    p[12] = (uint8_t)m->state;
-    p[13] = dhl_mcu_status(m);
-    p[14] = n;
-    p[15] = 0;
-    dhl_put_f32(p + 16, m->grip.q[0]);
-    for (uint8_t i = 0; i < n; i++) {
-        dhl_put_f32(p + 20 + 4 * i, m->joints.q[i]);
-        dhl_put_f32(p + 20 + 4 * n + 4 * i, m->joints.qd[i]);
+    static dhl_joint_state_t js; /* static: 250 bytes off the stack; the core is single-threaded */
+    uint8_t p[DHL_JOINT_STATE_MAX_LEN];
+    js.t_us = (uint32_t)(m->now_us - m->t0_us);
+    js.last_target_counter = m->last_target_counter;
+    js.last_rx_seq = m->last_rx_seq;
+    js.faults = m->faults;
+    js.rx_dropped = (uint16_t)dhl_rx_dropped(&m->dec.stats);
+    js.state = m->state;
+    js.status = dhl_mcu_status(m);
+    js.n = m->cfg->n_joints;
+    js.gripper = m->grip.q[0];
+    for (uint8_t i = 0; i < js.n; i++) {
+        js.positions[i] = m->joints.q[i];
+        js.velocities[i] = m->joints.qd[i];
     }
-    send_msg(m, DHL_MSG_JOINT_STATE, p, DHL_LEN_JOINT_STATE(n));
+    send_msg(m, DHL_MSG_JOINT_STATE, p, dhl_joint_state_pack(&js, p));
 }
 
 static void send_info(dhl_mcu_t *m, uint8_t hello_ok)
 {
     const dhl_config_t *c = m->cfg;
-    uint8_t p[DHL_LEN_INFO];
-    uint32_t wd_ms = (c->watchdog_us + 500u) / 1000u;
-    p[0] = DHL_PROTOCOL_VERSION;
-    p[1] = c->fw_version[0];
-    p[2] = c->fw_version[1];
-    p[3] = c->fw_version[2];
-    p[4] = c->n_joints;
-    p[5] = hello_ok;
-    dhl_put_u16(p + 6, DHL_MAX_FRAME);
-    dhl_put_u32(p + 8, c->limits_hash);
-    dhl_put_u16(p + 12, c->servo_rate_hz);
-    dhl_put_u16(p + 14, c->state_rate_hz);
-    dhl_put_u16(p + 16, (uint16_t)(wd_ms > 0xFFFFu ? 0xFFFFu : wd_ms));
-    dhl_put_u16(p + 18, 0);
-    send_msg(m, DHL_MSG_INFO, p, sizeof p);
+    uint8_t p[DHL_INFO_LEN];
+    dhl_info_t i = {
+        .protocol_version = DHL_PROTOCOL_VERSION, .fw_major = c->fw_version[0], .fw_minor = c->fw_version[1],
+        .fw_patch = c->fw_version[2], .n_joints = c->n_joints, .hello_ok = hello_ok, .max_frame = DHL_MAX_FRAME,
+        .limits_hash = c->limits_hash, .servo_rate_hz = c->servo_rate_hz, .state_rate_hz = c->state_rate_hz,
+        .watchdog_ms = c->watchdog_ms, .flags = c->key_len ? DHL_INFO_SIGNING_REQUIRED : 0,
+        .session_id = hello_ok ? m->session : 0,
+    };
+    send_msg(m, DHL_MSG_INFO, p, dhl_info_pack(&i, p));
 }
 
-/* ------------------------------------------------------------------ commands */
+/* ------------------------------------------------------------------ commands (docs/protocol.md 6) */
+
+static void estop(dhl_mcu_t *m, const dhl_frame_t *f)
+{
+    hold(m);
+    m->state = DHL_STATE_ESTOP;
+    m->faults |= DHL_FAULT_ESTOP;
+    m->counters.estops++;
+    m->counters.applied++;
+    send_ack(m, f, 0);
+}
 
 static uint8_t motion_refusal(const dhl_mcu_t *m)
 {
     switch (m->state) {
-    case DHL_ESTOP: return DHL_ERR_ESTOPPED;
-    case DHL_FAULT: return DHL_ERR_FAULT_LATCHED;
-    case DHL_DISABLED: return DHL_ERR_NOT_ENABLED;
+    case DHL_STATE_ESTOP: return DHL_ERR_ESTOPPED;
+    case DHL_STATE_FAULT: return DHL_ERR_FAULT_LATCHED;
+    case DHL_STATE_DISABLED: return DHL_ERR_NOT_ENABLED;
     default: return 0;
     }
 }
 
-static void on_targets(dhl_mcu_t *m, const dhl_frame_t *f)
+static void on_targets(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_joint_targets_t *t)
 {
     const dhl_config_t *c = m->cfg;
     uint8_t n = c->n_joints;
-    if (f->length < 2 || f->length != DHL_LEN_SET_JOINT_TARGETS(f->payload[1])) {
-        send_nack(m, f, DHL_ERR_BAD_LENGTH, 0);
-        return;
-    }
-    if (f->payload[1] != n) {
+    if (t->n != n) {
         send_nack(m, f, DHL_ERR_WRONG_JOINT_COUNT, n);
         return;
     }
-    float q[DHL_MAX_JOINTS];
-    for (uint8_t i = 0; i < n; i++) {
-        /* the order of docs/protocol.md 5.3: all values finite and in range, then the state */
-        q[i] = dhl_get_f32(f->payload + 2 + 4 * i);
-        if (!isfinite(q[i])) {
+    for (uint8_t i = 0; i < n; i++) { /* every value finite and in range, then the state */
+        float v = t->positions[i];
+        if (!isfinite(v)) {
             send_nack(m, f, DHL_ERR_NOT_FINITE, i);
             return;
         }
-        if (q[i] < c->lower[i] - c->range_tol || q[i] > c->upper[i] + c->range_tol) {
+        if (v < c->lower[i] - c->range_tol || v > c->upper[i] + c->range_tol) {
             send_nack(m, f, DHL_ERR_OUT_OF_RANGE, i);
             return;
         }
@@ -163,37 +181,31 @@ static void on_targets(dhl_mcu_t *m, const dhl_frame_t *f)
         send_nack(m, f, refusal, 0);
         return;
     }
-    uint16_t ahead = (uint16_t)(f->seq - m->last_target_seq);
-    if (m->target_seq_valid && !(ahead > 0 && ahead < 0x8000u)) {
-        send_nack(m, f, DHL_ERR_STALE_SEQ, 0); /* a duplicate or older target never moves the arm */
-        return;
-    }
+    float q[DHL_MAX_JOINTS];
     bool clamped = false;
     for (uint8_t i = 0; i < n; i++) {
-        float v = dhl_clampf(q[i], c->lower[i], c->upper[i]);
-        clamped |= v != q[i];
-        q[i] = v;
+        q[i] = dhl_clampf(t->positions[i], c->lower[i], c->upper[i]);
+        clamped |= q[i] != t->positions[i];
     }
     m->clamped = clamped;
     dhl_axes_set_target(&m->joints, q);
-    m->last_target_seq = f->seq;
-    m->target_seq_valid = true;
+    m->last_target_counter = t->counter;
     m->counters.targets_applied++;
     feed_watchdog(m);
     send_joint_state(m);
-    if (f->payload[0] & DHL_FLAG_ACK_REQUESTED)
-        send_ack(m, f);
+    if (t->flags & DHL_TARGET_ACK_REQUESTED)
+        send_ack(m, f, t->counter);
 }
 
-static void on_gripper(dhl_mcu_t *m, const dhl_frame_t *f)
+static void on_gripper(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_gripper_t *g)
 {
     const dhl_config_t *c = m->cfg;
-    float g = dhl_get_f32(f->payload + 1);
-    if (!isfinite(g)) {
+    float v = g->opening;
+    if (!isfinite(v)) {
         send_nack(m, f, DHL_ERR_NOT_FINITE, 0);
         return;
     }
-    if (g < -c->grip_tol || g > c->grip_max + c->grip_tol) {
+    if (v < -c->grip_tol || v > c->grip_max + c->grip_tol) {
         send_nack(m, f, DHL_ERR_OUT_OF_RANGE, 0);
         return;
     }
@@ -202,25 +214,84 @@ static void on_gripper(dhl_mcu_t *m, const dhl_frame_t *f)
         send_nack(m, f, refusal, 0);
         return;
     }
-    g = dhl_clampf(g, 0.0f, c->grip_max);
-    dhl_axes_set_target(&m->grip, &g);
+    v = dhl_clampf(v, 0.0f, c->grip_max);
+    dhl_axes_set_target(&m->grip, &v);
     m->counters.gripper_applied++;
     feed_watchdog(m);
-    send_ack(m, f);
+    send_ack(m, f, g->counter);
 }
 
-static int expected_length(uint8_t type)
+static uint8_t signature_refusal(dhl_mcu_t *m, const dhl_frame_t *f)
 {
-    switch (type) {
-    case DHL_MSG_HELLO: return DHL_LEN_HELLO;
-    case DHL_MSG_HEARTBEAT: case DHL_MSG_ENABLE: case DHL_MSG_DISABLE: case DHL_MSG_ESTOP:
-    case DHL_MSG_CLEAR: case DHL_MSG_GET_STATE: return 0;
-    case DHL_MSG_SET_GRIPPER: return DHL_LEN_SET_GRIPPER;
-    case DHL_MSG_SET_JOINT_TARGETS: return -1; /* depends on n: checked by its handler */
-    default: return -2;
+    const dhl_config_t *c = m->cfg;
+    if (!c->key_len)
+        return f->is_signed ? DHL_ERR_SIGNATURE_UNEXPECTED : 0;
+    if (!f->is_signed)
+        return DHL_ERR_UNSIGNED;
+    uint8_t mac[DHL_SHA256_LEN];
+    dhl_hmac_sha256(c->key, c->key_len, f->body, f->signed_len, mac);
+    if (!dhl_ct_equal(mac, f->mac, DHL_MAC_LEN))
+        return DHL_ERR_BAD_SIGNATURE;
+    if (m->have_timestamp && f->timestamp <= m->last_timestamp)
+        return DHL_ERR_STALE_TIMESTAMP;
+    m->last_timestamp = f->timestamp;
+    m->have_timestamp = true;
+    return 0;
+}
+
+/* One decoded payload of any host type; the session prefix is at the same place in all of them. */
+typedef union {
+    dhl_hello_t hello;
+    dhl_heartbeat_t heartbeat;
+    dhl_enable_t enable;
+    dhl_disable_t disable;
+    dhl_clear_t clear;
+    dhl_get_state_t get_state;
+    dhl_end_session_t end_session;
+    dhl_set_joint_targets_t targets;
+    dhl_set_gripper_t gripper;
+} host_msg_t;
+
+/* Unpacks f's payload; returns 0 or the NACK code. *session_cmd: whether it carries the prefix. */
+static uint8_t unpack(const dhl_frame_t *f, host_msg_t *u, bool *session_cmd, uint32_t *sid, uint32_t *ctr,
+                      uint8_t *detail)
+{
+    const uint8_t *p = f->payload;
+    size_t n = f->length;
+    uint8_t err;
+    *session_cmd = true;
+    switch (f->msg_type) {
+    case DHL_MSG_HELLO: *session_cmd = false; return dhl_hello_unpack(&u->hello, p, n, detail);
+    case DHL_MSG_GET_STATE: *session_cmd = false; return dhl_get_state_unpack(&u->get_state, p, n, detail);
+    case DHL_MSG_HEARTBEAT: err = dhl_heartbeat_unpack(&u->heartbeat, p, n, detail);
+        *sid = u->heartbeat.session_id; *ctr = u->heartbeat.counter; return err;
+    case DHL_MSG_ENABLE: err = dhl_enable_unpack(&u->enable, p, n, detail);
+        *sid = u->enable.session_id; *ctr = u->enable.counter; return err;
+    case DHL_MSG_DISABLE: err = dhl_disable_unpack(&u->disable, p, n, detail);
+        *sid = u->disable.session_id; *ctr = u->disable.counter; return err;
+    case DHL_MSG_CLEAR: err = dhl_clear_unpack(&u->clear, p, n, detail);
+        *sid = u->clear.session_id; *ctr = u->clear.counter; return err;
+    case DHL_MSG_END_SESSION: err = dhl_end_session_unpack(&u->end_session, p, n, detail);
+        *sid = u->end_session.session_id; *ctr = u->end_session.counter; return err;
+    case DHL_MSG_SET_JOINT_TARGETS: err = dhl_set_joint_targets_unpack(&u->targets, p, n, detail);
+        *sid = u->targets.session_id; *ctr = u->targets.counter; return err;
+    case DHL_MSG_SET_GRIPPER: err = dhl_set_gripper_unpack(&u->gripper, p, n, detail);
+        *sid = u->gripper.session_id; *ctr = u->gripper.counter; return err;
+    default: return DHL_ERR_UNKNOWN_TYPE;
     }
 }
 
+static bool known_host_type(uint8_t t)
+{
+    switch (t) {
+    case DHL_MSG_HELLO: case DHL_MSG_HEARTBEAT: case DHL_MSG_ENABLE: case DHL_MSG_DISABLE:
+    case DHL_MSG_ESTOP: case DHL_MSG_CLEAR: case DHL_MSG_GET_STATE: case DHL_MSG_END_SESSION:
+    case DHL_MSG_SET_JOINT_TARGETS: case DHL_MSG_SET_GRIPPER: return true;
+    default: return false;
+    }
+}
+
+/* docs/protocol.md 2.4 from step 5 on (the decoder did COBS, size and CRC) */
 static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
 {
     m->counters.rx_frames++;
@@ -229,22 +300,54 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
     m->have_host_seq = true;
     m->host_seq = f->seq;
     m->last_rx_seq = f->seq;
+    if (f->msg_type == DHL_MSG_ESTOP) { /* the e-stop rule: CRC good is all it needs */
+        estop(m, f);
+        return;
+    }
     if (f->version != DHL_PROTOCOL_VERSION) {
         send_nack(m, f, DHL_ERR_VERSION_MISMATCH, DHL_PROTOCOL_VERSION);
         return;
     }
-    int want = f->msg_type >= 0x80 ? -2 : expected_length(f->msg_type);
-    if (want == -2) {
-        send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
-        return;
-    }
-    if (want >= 0 && f->length != want) {
+    if (!f->layout_ok) {
         send_nack(m, f, DHL_ERR_BAD_LENGTH, 0);
         return;
     }
+    if (!known_host_type(f->msg_type)) { /* includes every MCU -> host type (>= 0x80) */
+        send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
+        return;
+    }
+    uint8_t code = signature_refusal(m, f);
+    if (code) {
+        send_nack(m, f, code, 0);
+        return;
+    }
+    host_msg_t u;
+    bool session_cmd;
+    uint32_t sid = 0, ctr = 0;
+    uint8_t detail = 0;
+    code = unpack(f, &u, &session_cmd, &sid, &ctr, &detail);
+    if (code) {
+        send_nack(m, f, code, detail);
+        return;
+    }
+    if (session_cmd) { /* 5.2 */
+        if (!m->session) {
+            send_nack(m, f, DHL_ERR_NO_SESSION, 0);
+            return;
+        }
+        if (sid != m->session) {
+            send_nack(m, f, DHL_ERR_BAD_SESSION, 0);
+            return;
+        }
+        if (ctr <= m->counter) {
+            send_nack(m, f, DHL_ERR_STALE_COUNTER, 0);
+            return;
+        }
+        m->counter = ctr; /* used even if the command is refused below */
+    }
     switch (f->msg_type) {
     case DHL_MSG_SET_JOINT_TARGETS:
-        on_targets(m, f);
+        on_targets(m, f, &u.targets);
         break;
     case DHL_MSG_HEARTBEAT:
         feed_watchdog(m);
@@ -253,60 +356,53 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
         send_joint_state(m);
         break;
     case DHL_MSG_HELLO: {
-        bool ok = dhl_get_u32(f->payload) == m->cfg->limits_hash && f->payload[4] == m->cfg->n_joints;
-        m->handshaken = ok;
-        m->target_seq_valid = false; /* a new host session starts here */
-        if (!ok && m->state == DHL_ENABLED) {
-            hold(m); /* a host that disagrees on the limits may not drive the arm */
-            m->state = DHL_DISABLED;
-        }
+        end_session(m); /* a new HELLO always ends the open session, arm held */
+        bool ok = u.hello.limits_hash == m->cfg->limits_hash && u.hello.n_joints == m->cfg->n_joints;
+        if (ok)
+            open_session(m);
         send_info(m, ok);
         break;
     }
     case DHL_MSG_ENABLE:
-        if (m->state == DHL_ESTOP) {
+        if (m->state == DHL_STATE_ESTOP) {
             send_nack(m, f, DHL_ERR_ESTOPPED, 0);
-        } else if (m->state == DHL_FAULT) {
+        } else if (m->state == DHL_STATE_FAULT) {
             send_nack(m, f, DHL_ERR_FAULT_LATCHED, 0);
-        } else if (!m->handshaken) {
-            send_nack(m, f, DHL_ERR_NOT_HANDSHAKEN, 0);
         } else {
-            if (m->state != DHL_ENABLED) {
+            if (m->state != DHL_STATE_ENABLED) {
                 hold(m); /* start from where the arm is, never from a stale target */
                 m->clamped = false;
-                m->state = DHL_ENABLED;
+                m->state = DHL_STATE_ENABLED;
             }
-            m->target_seq_valid = false;
             feed_watchdog(m);
-            send_ack(m, f);
+            send_ack(m, f, ctr);
         }
         break;
     case DHL_MSG_DISABLE:
-        if (m->state == DHL_ENABLED) {
+        if (m->state == DHL_STATE_ENABLED) {
             hold(m);
-            m->state = DHL_DISABLED;
+            m->state = DHL_STATE_DISABLED;
         }
-        send_ack(m, f);
-        break;
-    case DHL_MSG_ESTOP:
-        hold(m);
-        m->state = DHL_ESTOP;
-        m->faults |= DHL_FAULT_ESTOP;
-        m->counters.estops++;
-        send_ack(m, f);
+        feed_watchdog(m);
+        send_ack(m, f, ctr);
         break;
     case DHL_MSG_CLEAR:
         m->faults = 0;
-        if (m->state == DHL_FAULT || m->state == DHL_ESTOP) {
+        if (m->state == DHL_STATE_FAULT || m->state == DHL_STATE_ESTOP) {
             hold(m);
-            m->state = DHL_DISABLED;
+            m->state = DHL_STATE_DISABLED;
         }
-        send_ack(m, f);
+        feed_watchdog(m);
+        send_ack(m, f, ctr);
+        break;
+    case DHL_MSG_END_SESSION:
+        end_session(m);
+        send_ack(m, f, ctr);
         break;
     case DHL_MSG_SET_GRIPPER:
-        on_gripper(m, f);
+        on_gripper(m, f, &u.gripper);
         break;
-    default:
+    default: /* unreachable: known_host_type and unpack agree */
         send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
         break;
     }
@@ -314,12 +410,15 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
 
 /* ------------------------------------------------------------------ the step */
 
-void dhl_mcu_init(dhl_mcu_t *m, const dhl_config_t *cfg, uint64_t now_us, dhl_send_fn send, void *send_ctx)
+void dhl_mcu_init(dhl_mcu_t *m, const dhl_config_t *cfg, uint64_t now_us, dhl_send_fn send, void *send_ctx,
+                  dhl_entropy_fn entropy, void *entropy_ctx)
 {
     memset(m, 0, sizeof *m);
     m->cfg = cfg;
     m->send = send;
     m->send_ctx = send_ctx;
+    m->entropy = entropy;
+    m->entropy_ctx = entropy_ctx;
     dhl_decoder_init(&m->dec);
     m->servo_period_us = 1000000u / cfg->servo_rate_hz;
     float dt = (float)m->servo_period_us * 1e-6f;
@@ -328,23 +427,15 @@ void dhl_mcu_init(dhl_mcu_t *m, const dhl_config_t *cfg, uint64_t now_us, dhl_se
     float closed = 0.0f; /* boots closed */
     dhl_axes_init(&m->grip, 1, m->grip_v, dt, &closed, 0);
     m->t0_us = m->now_us = now_us;
-    m->state = DHL_DISABLED;
-    m->last_target_seq = m->last_rx_seq = SEQ_NONE;
+    m->state = DHL_STATE_DISABLED;
+    m->last_rx_seq = SEQ_NONE;
+    m->wd_deadline_us = UINT64_MAX;
     m->next_state_us = cfg->state_rate_hz ? now_us + 1000000u / cfg->state_rate_hz : UINT64_MAX;
 }
 
 uint64_t dhl_mcu_next_deadline(const dhl_mcu_t *m)
 {
-    uint64_t wd = m->state == DHL_ENABLED ? m->wd_deadline_us : UINT64_MAX;
-    return wd < m->next_state_us ? wd : m->next_state_us;
-}
-
-void dhl_mcu_backstop(dhl_mcu_t *m)
-{
-    hold(m);
-    m->state = DHL_FAULT;
-    m->faults |= DHL_FAULT_WATCHDOG;
-    m->counters.watchdog_trips++;
+    return m->wd_deadline_us < m->next_state_us ? m->wd_deadline_us : m->next_state_us;
 }
 
 void dhl_mcu_step(dhl_mcu_t *m, const uint8_t *data, size_t n, uint64_t now_us)
@@ -352,10 +443,15 @@ void dhl_mcu_step(dhl_mcu_t *m, const uint8_t *data, size_t n, uint64_t now_us)
     if (now_us < m->now_us)
         now_us = m->now_us; /* the clock never runs backwards */
     m->now_us = now_us;
-    if (m->state == DHL_ENABLED && now_us >= m->wd_deadline_us) {
-        /* hold where the arm was at the deadline, even if this check runs late */
-        advance(m, m->wd_deadline_us);
-        dhl_mcu_backstop(m);
+    if (m->session && now_us >= m->wd_deadline_us) { /* 5.3 */
+        advance(m, m->wd_deadline_us); /* hold where the arm was at the deadline, even if seen late */
+        if (m->state == DHL_STATE_ENABLED) {
+            hold(m);
+            m->state = DHL_STATE_FAULT;
+            m->faults |= DHL_FAULT_WATCHDOG;
+            m->counters.watchdog_trips++;
+        }
+        end_session(m);
     }
     advance(m, now_us);
     for (size_t i = 0; i < n; i++) {
@@ -370,4 +466,10 @@ void dhl_mcu_step(dhl_mcu_t *m, const uint8_t *data, size_t n, uint64_t now_us)
         if (m->next_state_us <= now_us) /* late by more than a period: skip, do not burst */
             m->next_state_us = now_us + period;
     }
+}
+
+void dhl_mcu_link_lost(dhl_mcu_t *m, uint64_t now_us)
+{
+    dhl_mcu_step(m, NULL, 0, now_us);
+    end_session(m);
 }

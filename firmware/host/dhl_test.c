@@ -12,7 +12,7 @@
 #include "dhl_frame.h"
 #include "dhl_host.h"
 #include "dhl_mcu.h"
-#include "dhl_msg.h"
+#include "dhl_sha256.h"
 
 static int failures, checks;
 
@@ -27,7 +27,7 @@ static int failures, checks;
 
 static void test_crc(void)
 {
-    CHECK(dhl_crc32((const uint8_t *)"123456789", 9) == DHL_CRC32_CHECK);
+    CHECK(dhl_crc32((const uint8_t *)"123456789", 9) == DHL_CRC32_CHECK); /* from the schema */
     CHECK(dhl_crc32(NULL, 0) == 0);
 }
 
@@ -75,7 +75,10 @@ static void test_cobs(void)
     CHECK(dhl_cobs_decode(enc, m, dec, 9, &k) != 0);
 }
 
-/* docs/protocol.md 2.6, worked examples */
+/* docs/protocol.md v2 2.6, the worked example (HELLO); the others are the v1 spec's frames, kept
+ * because the framing (COBS, CRC, header) is unchanged and they exercise every byte value case */
+static const uint8_t HELLO2_BODY[] = {0x02, 0x01, 0x00, 0x00, 0x05, 0xcb, 0xd6, 0x8e, 0x13, 0x06, 0x19, 0xd0, 0x14, 0x5e};
+static const uint8_t HELLO2_WIRE[] = {0x03, 0x02, 0x01, 0x01, 0x0b, 0x05, 0xcb, 0xd6, 0x8e, 0x13, 0x06, 0x19, 0xd0, 0x14, 0x5e, 0x00};
 static const uint8_t HELLO_BODY[] = {0x01, 0x01, 0x00, 0x00, 0x05, 0xcb, 0xd6, 0x8e, 0x13, 0x06, 0x1a, 0x6b, 0x23, 0xb5};
 static const uint8_t HELLO_WIRE[] = {0x03, 0x01, 0x01, 0x01, 0x0b, 0x05, 0xcb, 0xd6, 0x8e, 0x13, 0x06, 0x1a, 0x6b, 0x23, 0xb5, 0x00};
 static const uint8_t TARGETS_WIRE[] = {
@@ -88,6 +91,10 @@ static void test_worked_examples(void)
 {
     uint8_t out[DHL_MAX_FRAME], body[DHL_MAX_BODY];
     const uint8_t hello[] = {0xcb, 0xd6, 0x8e, 0x13, 0x06};
+    CHECK(dhl_body_encode(2, 0x01, 0, hello, 5, body, sizeof body) == sizeof HELLO2_BODY);
+    CHECK(memcmp(body, HELLO2_BODY, sizeof HELLO2_BODY) == 0);
+    CHECK(dhl_frame_encode(2, 0x01, 0, hello, 5, out, sizeof out) == sizeof HELLO2_WIRE);
+    CHECK(memcmp(out, HELLO2_WIRE, sizeof HELLO2_WIRE) == 0);
     CHECK(dhl_body_encode(1, 0x01, 0, hello, 5, body, sizeof body) == sizeof HELLO_BODY);
     CHECK(memcmp(body, HELLO_BODY, sizeof HELLO_BODY) == 0);
     CHECK(dhl_frame_encode(1, 0x01, 0, hello, 5, out, sizeof out) == sizeof HELLO_WIRE);
@@ -131,7 +138,7 @@ static void test_decoder_bounds(void)
     CHECK(!dhl_decoder_push(&d, 0x00, &f));
     int got = 0;
     for (size_t i = 0; i < sizeof HELLO_WIRE; i++) got += dhl_decoder_push(&d, HELLO_WIRE[i], &f);
-    CHECK(got == 1 && d.stats.frames_ok == 1);
+    CHECK(got == 1 && d.stats.frames_ok == 1 && f.layout_ok && !f.is_signed);
     /* a flipped bit is a CRC error, a truncated frame a length error; both dropped, counted */
     uint8_t w[sizeof HELLO_WIRE];
     memcpy(w, HELLO_WIRE, sizeof w);
@@ -142,19 +149,36 @@ static void test_decoder_bounds(void)
     const uint8_t shortf[] = {0x03, 0x01, 0x01, 0x00};
     for (size_t i = 0; i < sizeof shortf; i++) got += dhl_decoder_push(&d, shortf[i], &f);
     CHECK(got == 0 && d.stats.length_errors == 1);
-    /* the largest valid frame decodes; empty blocks are ignored and not counted */
-    uint8_t payload[DHL_MAX_PAYLOAD], out[DHL_MAX_FRAME];
-    for (int i = 0; i < DHL_MAX_PAYLOAD; i++) payload[i] = (uint8_t)(i + 1);
-    size_t n = dhl_frame_encode(1, 0x7E, 9, payload, DHL_MAX_PAYLOAD, out, sizeof out);
+    /* a 6-byte body (version, ESTOP, CRC) is honoured; the same with another type is dropped */
+    uint8_t b6[6] = {0x07, DHL_MSG_ESTOP}, w6[16];
+    dhl_put_u32(b6 + 2, dhl_crc32(b6, 2));
+    size_t n6 = dhl_wire_from_body(b6, 6, w6, sizeof w6);
+    for (size_t i = 0; i < n6; i++) got += dhl_decoder_push(&d, w6[i], &f);
+    CHECK(got == 1 && f.msg_type == DHL_MSG_ESTOP && !f.layout_ok && f.seq == 0);
+    got = 0;
+    b6[1] = DHL_MSG_HELLO;
+    dhl_put_u32(b6 + 2, dhl_crc32(b6, 2));
+    n6 = dhl_wire_from_body(b6, 6, w6, sizeof w6);
+    for (size_t i = 0; i < n6; i++) got += dhl_decoder_push(&d, w6[i], &f);
+    CHECK(got == 0 && d.stats.length_errors == 2);
+    /* the largest frame (signed, full payload) decodes; empty blocks are ignored, not counted */
+    uint8_t body[DHL_MAX_BODY], out[DHL_MAX_FRAME];
+    body[0] = DHL_PROTOCOL_VERSION;
+    body[1] = 0x7E;
+    dhl_put_u16(body + 2, 9);
+    body[4] = DHL_MAX_PAYLOAD;
+    for (size_t i = DHL_HEADER_LEN; i < DHL_MAX_BODY - DHL_CRC_LEN; i++) body[i] = (uint8_t)(i % 255u + 1u);
+    dhl_put_u32(body + DHL_MAX_BODY - DHL_CRC_LEN, dhl_crc32(body, DHL_MAX_BODY - DHL_CRC_LEN));
+    CHECK(dhl_wire_from_body(body, DHL_MAX_BODY, out, DHL_MAX_FRAME - 1) == 0);
+    size_t n = dhl_wire_from_body(body, DHL_MAX_BODY, out, sizeof out);
     CHECK(n == DHL_MAX_FRAME);
-    CHECK(dhl_frame_encode(1, 0x7E, 9, payload, DHL_MAX_PAYLOAD, out, DHL_MAX_FRAME - 1) == 0);
-    n = dhl_frame_encode(1, 0x7E, 9, payload, DHL_MAX_PAYLOAD, out, sizeof out); /* the failed call wrote partway */
     got = 0;
     for (int i = 0; i < 3; i++) got += dhl_decoder_push(&d, 0, &f);
     for (size_t i = 0; i < n; i++) got += dhl_decoder_push(&d, out[i], &f);
+    CHECK(f.is_signed && f.signed_len == DHL_MAX_BODY - DHL_CRC_LEN - DHL_MAC_LEN);
     CHECK(got == 1);
     CHECK(f.length == DHL_MAX_PAYLOAD);
-    CHECK(dhl_rx_dropped(&d.stats) == 3);
+    CHECK(dhl_rx_dropped(&d.stats) == 4);
 }
 
 static void test_actuator(void)
@@ -183,30 +207,42 @@ static void step(dhl_mcu_t *m, host_sink_t *s, uint64_t t, const uint8_t *p, siz
     dhl_mcu_step(m, p, n, t);
 }
 
+static uint32_t fixed_entropy(void *ctx)
+{
+    uint32_t *x = (uint32_t *)ctx;
+    return *x = *x * 1664525u + 1013904223u;
+}
+
 static void test_core_basics(void)
 {
     static dhl_mcu_t m;
     static host_sink_t s;
+    uint32_t seed = 1;
     const dhl_config_t *c = &dhl_board_config;
-    dhl_mcu_init(&m, c, 1000, host_sink_send, &s);
-    CHECK(m.state == DHL_DISABLED);
+    dhl_mcu_init(&m, c, 1000, host_sink_send, &s, fixed_entropy, &seed);
+    CHECK(m.state == DHL_STATE_DISABLED && m.session == 0);
     for (uint8_t i = 0; i < c->n_joints; i++) CHECK(m.joints.q[i] == c->home[i]);
-    /* the worked example's HELLO is answered with one INFO saying hello_ok */
-    step(&m, &s, 2000, HELLO_WIRE, sizeof HELLO_WIRE);
+    /* the worked example's HELLO opens a session: one INFO with hello_ok and a non-zero id */
+    step(&m, &s, 2000, HELLO2_WIRE, sizeof HELLO2_WIRE);
     dhl_decoder_t d;
     dhl_frame_t f;
     dhl_decoder_init(&d);
     int infos = 0;
     for (size_t i = 0; i < s.n; i++)
         if (dhl_decoder_push(&d, s.buf[i], &f) && f.msg_type == DHL_MSG_INFO) {
+            dhl_info_t info;
+            uint8_t detail;
             infos++;
-            CHECK(f.payload[5] == 1 && dhl_get_u32(f.payload + 8) == c->limits_hash);
+            CHECK(dhl_info_unpack(&info, f.payload, f.length, &detail) == 0);
+            CHECK(info.hello_ok == 1 && info.limits_hash == c->limits_hash && info.session_id == m.session);
+            CHECK(info.session_id != 0 && info.protocol_version == DHL_PROTOCOL_VERSION);
         }
-    CHECK(infos == 1 && m.handshaken);
-    /* targets while DISABLED are refused and move nothing */
-    step(&m, &s, 3000, TARGETS_WIRE, sizeof TARGETS_WIRE);
-    CHECK(m.counters.targets_applied == 0 && m.counters.rx_rejected == 1);
-    /* the state stream: one JOINT_STATE per 1 / state_rate_hz */
+    CHECK(infos == 1 && m.session != 0);
+    /* the v1 HELLO is refused with VERSION_MISMATCH and ends nothing */
+    uint32_t sid = m.session;
+    step(&m, &s, 2500, HELLO_WIRE, sizeof HELLO_WIRE);
+    CHECK(m.session == sid && m.counters.rx_rejected == 1);
+    /* the state stream: one JOINT_STATE per 1 / state_rate_hz (the session's watchdog ends it) */
     int states = 0;
     for (uint64_t t = 3000; t < 3000 + 1000000; t += 1000) {
         step(&m, &s, t, NULL, 0);
@@ -214,6 +250,39 @@ static void test_core_basics(void)
         for (size_t i = 0; i < s.n; i++) states += dhl_decoder_push(&d, s.buf[i], &f);
     }
     CHECK(states == c->state_rate_hz || states == c->state_rate_hz + 1);
+    CHECK(m.session == 0 && m.counters.sessions_ended == 1 && m.state == DHL_STATE_DISABLED);
+}
+
+static void hex(const char *h, uint8_t *out, size_t n)
+{
+    for (size_t i = 0; i < n; i++) {
+        unsigned v;
+        sscanf(h + 2 * i, "%2x", &v);
+        out[i] = (uint8_t)v;
+    }
+}
+
+static void test_sha256(void)
+{
+    /* FIPS 180-2 example and RFC 4231 test case 2 */
+    uint8_t out[32], want[32];
+    dhl_sha256_t s;
+    dhl_sha256_init(&s);
+    dhl_sha256_update(&s, (const uint8_t *)"abc", 3);
+    dhl_sha256_final(&s, out);
+    hex("ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad", want, 32);
+    CHECK(memcmp(out, want, 32) == 0);
+    dhl_hmac_sha256((const uint8_t *)"Jefe", 4, (const uint8_t *)"what do ya want for nothing?", 28, out);
+    hex("5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843", want, 32);
+    CHECK(memcmp(out, want, 32) == 0);
+    /* RFC 4231 case 6: a 131-byte key (hashed first) */
+    uint8_t key[131];
+    memset(key, 0xaa, sizeof key);
+    const char *msg = "Test Using Larger Than Block-Size Key - Hash Key First";
+    dhl_hmac_sha256(key, sizeof key, (const uint8_t *)msg, strlen(msg), out);
+    hex("60e431591ee0b67f0d8a26aacbf5b77f8e0bc6213728c5140546040f0ee37f54", want, 32);
+    CHECK(memcmp(out, want, 32) == 0);
+    CHECK(dhl_ct_equal(out, want, 32) && !dhl_ct_equal(out, key, 8));
 }
 
 int main(void)
@@ -224,6 +293,7 @@ int main(void)
     test_decoder_bounds();
     test_actuator();
     test_core_basics();
+    test_sha256();
     printf("%d checks, %d failures\n", checks, failures);
     return failures != 0;
 }
