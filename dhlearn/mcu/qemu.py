@@ -213,31 +213,47 @@ class QemuFirmware:
 
     def _ping(self, deadline: float) -> None:
         """GET_STATE until a JOINT_STATE echoes the ping's seq (or a NACK names it); then drop
-        whatever else arrived, so that the first client sees only fresh frames."""
-        from dhlearn.protocol.framing import FrameDecoder
-        from dhlearn.protocol.messages import GetState, JointState, MessageError, Nack, decode_message, encode_message
+        whatever else arrived, so that the first client sees only fresh frames. Built on the
+        generated schema layer (GET_STATE needs no session)."""
+        from dhlearn.protocol import cobs
+        from dhlearn.protocol._generated import PROTOCOL_VERSION, JointState, MsgType, Nack
+        from dhlearn.protocol.crc import crc32
 
         assert self.fd is not None
-        dec = FrameDecoder()
+        buf = bytearray()
         seq = 0x4000  # far from a host's usual start, and harmless: GET_STATE changes nothing
         while time.monotonic() < deadline:
             if not self.running:
                 raise QemuError(f"QEMU exited ({self.proc.poll() if self.proc else '?'}): " + " | ".join(self.log))
             seq = (seq + 1) & 0xFFFF
-            self._write_all(b"\x00" + encode_message(GetState(), seq))
+            head = bytes([PROTOCOL_VERSION, MsgType.GET_STATE, seq & 0xFF, seq >> 8, 0])
+            self._write_all(b"\x00" + cobs.encode(head + crc32(head).to_bytes(4, "little")) + b"\x00")
             until = time.monotonic() + _PING_EVERY
             while (left := until - time.monotonic()) > 0:
-                r, _, _ = select.select([self.fd], [], [], left)
-                if not r:
+                if not select.select([self.fd], [], [], left)[0]:
                     continue
-                for f in dec.feed(self._read()):
+                buf += self._read()
+                *blocks, rest = bytes(buf).split(b"\x00")
+                buf = bytearray(rest)
+                for block in blocks:
                     try:
-                        msg = decode_message(f)
-                    except MessageError:
+                        body = cobs.decode(block)
+                    except cobs.CobsError:
                         continue
-                    if (isinstance(msg, JointState) and msg.last_rx_seq == seq) or (isinstance(msg, Nack) and msg.seq == seq):
-                        self._drain()
-                        return
+                    if len(body) < 9 or crc32(body[:-4]) != int.from_bytes(body[-4:], "little"):
+                        continue
+                    payload = body[5:-4]
+                    try:
+                        if body[1] == MsgType.JOINT_STATE and JointState.unpack(payload).last_rx_seq == seq:
+                            break
+                        if body[1] == MsgType.NACK and Nack.unpack(payload).seq == seq:
+                            break
+                    except Exception:  # another layout (another version): not our answer
+                        continue
+                else:
+                    continue
+                self._drain()
+                return
         raise QemuError(f"the firmware in QEMU did not answer within {self.start_timeout:g} s")
 
     def _drain(self, span: float = 0.03) -> None:

@@ -1,0 +1,424 @@
+"""The C firmware (firmware/): built with one command, its core tested on the host under ASan +
+UBSan, and the image run under QEMU mps2-an386.
+
+- ``make -C firmware O=<tmp> all host`` builds the Cortex-M4F image (flash/RAM reported) and
+  the host programs; the tests only write into temporary folders.
+- host: the C unit tests (COBS, CRC check value, the spec's worked examples byte for byte,
+  decoder bounds, actuator, SHA-256/HMAC test vectors), the shared vectors of
+  tests/vectors/protocol_v2.json through the C decoder and the generated C pack/unpack, and a
+  fuzz of 1,000,000 random and structure-aware frames with a live session (0 applied by the
+  attacker, no sanitizer report);
+- QEMU: the firmware image boots, opens a session, moves at the velocity limit, trips its
+  session watchdog at 250 ms on its own clock, e-stops on a foreign-version frame; and
+  ``dhlearn mcu-sim --firmware qemu`` prints a pty, answers there and stops QEMU on SIGINT and
+  when it is killed.
+
+The QEMU tests need gcc-arm-none-eabi and qemu-system-arm (scripts/setup.sh installs them); they
+are skipped, with that reason, only where those are absent. Budget: about 30 s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import select
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conformance import spec_codec as spec
+from dhlearn.config import load_robot_config
+
+ROOT = Path(__file__).resolve().parents[1]
+FIRMWARE = ROOT / "firmware"
+VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
+CFG = load_robot_config("paper6r")
+FUZZ_FRAMES = 1_000_000  # the issue's figure; about 5 s under the sanitizers
+F32 = 1e-6  # rad: float32 on the MCU and on the wire
+WATCHDOG_S = 0.250  # paper6r: 5 control periods of 50 ms
+SERVO_S = 1e-3
+STREAM_S = 0.01  # the 100 Hz state stream: the resolution of "when did the fault show up"
+QEMU_START_TIMEOUT = 30.0  # s: QEMU start and the first answered ping on a loaded machine
+
+HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
+HAVE_QEMU = shutil.which("qemu-system-arm") is not None
+needs_arm = pytest.mark.skipif(not HAVE_ARM, reason="gcc-arm-none-eabi not installed (bash scripts/setup.sh none)")
+needs_qemu = pytest.mark.skipif(not (HAVE_ARM and HAVE_QEMU),
+                                reason="gcc-arm-none-eabi or qemu-system-arm not installed (bash scripts/setup.sh none)")
+
+
+def _make(out: Path, *targets: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["make", "-C", str(FIRMWARE), f"O={out}", *targets], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.fixture(scope="module")
+def host_build(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("fw_host")
+    r = _make(out, "host")
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out / "host"
+
+
+@pytest.fixture(scope="module")
+def arm_build(tmp_path_factory) -> tuple[Path, str]:
+    if not HAVE_ARM:
+        pytest.skip("gcc-arm-none-eabi not installed (bash scripts/setup.sh none)")
+    out = tmp_path_factory.mktemp("fw_arm")
+    r = _make(out, "all")
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out / "mps2_an386" / "dhl_fw.elf", r.stdout
+
+
+class Driver:
+    """The host build of the core on stdin/stdout (firmware/host/dhl_driver.c)."""
+
+    def __init__(self, exe: Path, seed: int = 1) -> None:
+        self.p = subprocess.Popen([str(exe), str(seed)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def cmd(self, line: str) -> str:
+        assert self.p.stdin is not None and self.p.stdout is not None
+        self.p.stdin.write(line + "\n")
+        self.p.stdin.flush()
+        return self.p.stdout.readline().strip()
+
+    def step(self, t_us: int, data: bytes = b"") -> list[spec.Reply]:
+        out = self.cmd(f"T {t_us} {data.hex() or '-'}")
+        assert out.startswith("O "), out
+        return spec.Stream().feed(b"" if out == "O -" else bytes.fromhex(out[2:]))
+
+    def state(self) -> dict:
+        f = self.cmd("Q").split()
+        assert f[0] == "S", f
+        keys = ("state", "faults", "targets_applied", "applied", "rx_dropped", "session")
+        d = dict(zip(keys, map(int, f[1:7])))
+        d["q"] = [float(v) for v in f[7:]]
+        return d
+
+    def close(self) -> None:
+        assert self.p.stdin is not None
+        self.p.stdin.close()
+        rc = self.p.wait(timeout=10)
+        assert rc == 0, f"driver exited {rc} (a sanitizer report?)"
+
+
+# ----------------------------------------------------------------------------- build
+
+
+@needs_arm
+def test_firmware_builds_with_one_command_and_reports_its_size(arm_build):
+    elf, log = arm_build
+    assert elf.is_file()
+    m = re.search(r"flash (\d+) B \(text\+data\), RAM (\d+) B", log)
+    assert m, log
+    flash, ram = int(m.group(1)), int(m.group(2))
+    # an STM32F405 has 1 MiB of flash and 192 KiB of RAM; the firmware should fit the smallest F4
+    assert 1000 < flash < 64 * 1024 and 1000 < ram < 64 * 1024, (flash, ram)
+    # a Cortex-M4F image with the FPU used (hard-float ABI), no heap
+    info = subprocess.run(["arm-none-eabi-readelf", "-A", str(elf)], capture_output=True, text=True).stdout
+    assert "VFPv4" in info or "FPv4" in info, info
+    syms = subprocess.run(["arm-none-eabi-nm", str(elf)], capture_output=True, text=True).stdout
+    assert not re.search(r"\b(malloc|_sbrk|free)\b", syms), "no dynamic allocation"
+
+
+# ----------------------------------------------------------------------------- host build
+
+
+def test_host_unit_tests_under_sanitizers(host_build):
+    r = subprocess.run([str(host_build / "dhl_test")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and ", 0 failures" in r.stdout, r.stdout + r.stderr
+    assert int(r.stdout.split()[-4]) > 1000  # it ran its checks
+
+
+def test_shared_vectors_through_the_c_decoder_and_generated_pack(host_build):
+    key = VECTORS["test_key_hex"]
+    d = Driver(host_build / "dhl_driver")
+    try:
+        for v in VECTORS["frames"]:
+            out = d.cmd(f"V {key} {v['wire_hex']}").split()
+            assert out[:2] == ["V", "1"], (v["name"], out)
+            version, msg_type, seq, layout_ok, signed, mac_ok, body, rewire, repacked = out[2:]
+            assert (int(version), int(msg_type), int(seq)) == (v["version"], v["msg_type"], v["seq"]), v["name"]
+            assert body == v["body_hex"] and rewire == v["wire_hex"], v["name"]  # COBS both ways, byte for byte
+            assert layout_ok == "1" and signed == str(int(v["signed"])), v["name"]
+            b = bytes.fromhex(v["body_hex"])
+            payload = b[5:5 + b[4]]
+            assert repacked == (payload.hex() or "-"), v["name"]  # generated C unpack then pack: same bytes
+            if v["signed"]:
+                assert mac_ok == "1", v["name"]
+                bad = bytearray(b)
+                bad[5] ^= 1  # a payload bit flipped, CRC fixed: the MAC must fail
+                bad[-4:] = struct.pack("<I", __import__("zlib").crc32(bytes(bad[:-4])))
+                assert d.cmd(f"V {key} {spec.wire(bytes(bad)).hex()}").split()[7] == "0", v["name"]
+    finally:
+        d.close()
+
+
+@pytest.mark.parametrize("v", VECTORS["raw_frames"], ids=lambda v: v["name"])
+def test_raw_vectors_behave_as_the_spec_says(host_build, v):
+    d = Driver(host_build / "dhl_driver")
+    try:
+        d.step(0)
+        replies = d.step(1000, bytes.fromhex(v["wire_hex"]))
+        st = d.state()
+        if v["expect"] == "estop":
+            assert st["state"] == spec.ESTOP_STATE and st["faults"] & spec.FAULT_ESTOP
+            assert [r.msg_type for r in replies] == [spec.ACK]
+        elif v["expect"] == "nack_version_mismatch":
+            assert [(r.msg_type, r.fields["code"], r.fields["detail"]) for r in replies] == [(spec.NACK, spec.VERSION_MISMATCH, 2)]
+            assert st["session"] == 0 and st["state"] == spec.DISABLED
+        elif v["expect"] == "drop":
+            assert replies == [] and st["rx_dropped"] == 1
+        else:
+            pytest.fail(f"unknown expectation {v['expect']!r}")
+    finally:
+        d.close()
+
+
+def _codes(replies: list) -> list[int]:
+    """The NACK codes among replies (the state stream may come with them)."""
+    return [r.fields["code"] for r in replies if r.msg_type == spec.NACK]
+
+
+def _session(d: Driver, t: int) -> int:
+    (info,) = [r for r in d.step(t, spec.frame(spec.HELLO, 0, spec.p_hello(CFG.limits_hash(), CFG.n_joints)))
+               if r.msg_type == spec.INFO]
+    assert info.fields["hello_ok"] == 1 and info.fields["session_id"] != 0
+    return info.fields["session_id"]
+
+
+def test_host_core_session_motion_and_watchdog(host_build):
+    """The state machine on an exact clock: targets move at v_max (float32), the watchdog holds
+    at its deadline, replays of the session's own frames and other sessions' are refused."""
+    d = Driver(host_build / "dhl_driver")
+    try:
+        t = 1000
+        d.step(t)
+        sid = _session(d, t)
+        assert _codes(d.step(t, spec.frame(spec.ENABLE, 1, spec.p_session(sid + 1, 1)))) == [spec.BAD_SESSION]
+        (ack,) = d.step(t, spec.frame(spec.ENABLE, 2, spec.p_session(sid, 1)))
+        assert ack.msg_type == spec.ACK and ack.fields["state"] == spec.ENABLED
+        home = np.asarray(CFG.home)
+        goal = home + np.array([1.0, 0, 0, 0, 0, -1.5])  # still moving when the watchdog trips
+        tgt = spec.frame(spec.SET_JOINT_TARGETS, 3, spec.p_targets(sid, 2, goal))
+        (js,) = d.step(t, tgt)
+        assert js.msg_type == spec.JOINT_STATE and js.fields["last_target_counter"] == 2
+        t += 100_000  # 100 servo ticks
+        d.step(t)
+        q = np.asarray(d.state()["q"])
+        vmax = np.asarray(CFG.velocity)
+        expect = home + np.clip(goal - home, -vmax * 0.1, vmax * 0.1)
+        assert np.max(np.abs(q - expect)) < F32
+        # the same frame again (a replay within the session) is stale and moves nothing
+        assert _codes(d.step(t, tgt)) == [spec.STALE_COUNTER]
+        # the watchdog: nothing for 250 ms after the last feed -> FAULT, held where the arm was at the deadline
+        t_last = t
+        assert d.step(t_last, spec.frame(spec.HEARTBEAT, 4, spec.p_session(sid, 3))) == []
+        d.step(t_last + 249_000)
+        assert d.state()["state"] == spec.ENABLED
+        d.step(t_last + 400_000)
+        st = d.state()
+        assert st["state"] == spec.FAULT and st["faults"] & spec.FAULT_WATCHDOG and st["session"] == 0
+        held = home + np.clip(goal - home, -vmax * 0.35, vmax * 0.35)  # 100 ms + 250 ms of motion
+        assert np.max(np.abs(np.asarray(st["q"]) - held)) < F32
+        # the whole recorded session, written back after the fault: nothing applies
+        n_applied = st["targets_applied"]
+        for seq, frame in enumerate([spec.frame(spec.CLEAR, 5, spec.p_session(sid, 4)), tgt,
+                                     spec.frame(spec.ENABLE, 6, spec.p_session(sid, 5))]):
+            assert _codes(d.step(t_last + 500_000 + seq, frame)) == [spec.NO_SESSION]
+        assert d.state()["targets_applied"] == n_applied and d.state()["state"] == spec.FAULT
+    finally:
+        d.close()
+
+
+def test_fuzz_a_million_frames_applies_nothing_outside_the_session(host_build):
+    r = subprocess.run([str(host_build / "dhl_fuzz"), str(FUZZ_FRAMES), "2026"], capture_output=True, text=True,
+                       timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    m = re.search(r"fuzz: (\d+) attacker frames .*?(\d+) reached the state machine.*?, (\d+) violations.*?"
+                  r"(\d+) targets applied", r.stdout)
+    assert m, r.stdout
+    frames, reached, violations, legit = map(int, m.groups())
+    assert frames == FUZZ_FRAMES and violations == 0
+    assert reached > FUZZ_FRAMES // 2  # structure-aware: most frames pass the CRC and reach the session checks
+    assert legit > 10_000  # the legitimate session kept working between the attacks
+    assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr
+
+
+# ----------------------------------------------------------------------------- QEMU
+
+
+class QemuLink:
+    """The raw pty of a QemuFirmware (opened once by it) with the spec's own codec."""
+
+    def __init__(self, q) -> None:  # type: ignore[no-untyped-def]
+        self.q = q
+        self.stream = spec.Stream()
+        self.seq = 0
+
+    def send(self, msg_type: int, payload: bytes = b"", **kw) -> None:  # type: ignore[no-untyped-def]
+        self.q._write_all(spec.frame(msg_type, self.seq, payload, **kw))
+        self.seq += 1
+
+    def wait(self, pred, timeout: float = 2.0):  # type: ignore[no-untyped-def]
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if select.select([self.q.fd], [], [], 0.05)[0]:
+                for r in self.stream.feed(self.q._read()):
+                    if pred(r):
+                        return r
+        raise AssertionError("no matching frame from the firmware")
+
+
+@pytest.fixture(scope="module")
+def qemu(arm_build):
+    if not HAVE_QEMU:
+        pytest.skip("qemu-system-arm not installed (bash scripts/setup.sh none)")
+    from dhlearn.mcu.qemu import QemuFirmware
+
+    q = QemuFirmware(arm_build[0], start_timeout=QEMU_START_TIMEOUT)
+    try:
+        q.start()
+        yield QemuLink(q)
+    finally:
+        q.close()
+        assert not q.running
+
+
+@needs_qemu
+def test_qemu_session_motion_watchdog_and_estop(qemu):
+    link = qemu
+    link.send(spec.HELLO, spec.p_hello(CFG.limits_hash(), CFG.n_joints))
+    info = link.wait(lambda r: r.msg_type == spec.INFO)
+    assert info.fields["hello_ok"] == 1 and info.fields["session_id"] != 0 and info.version == 2
+    assert info.fields["watchdog_ms"] == round(WATCHDOG_S * 1000) and info.fields["limits_hash"] == CFG.limits_hash()
+    sid = info.fields["session_id"]
+    link.send(spec.ENABLE, spec.p_session(sid, 1))
+    assert link.wait(lambda r: r.msg_type in (spec.ACK, spec.NACK)).msg_type == spec.ACK
+    home = np.asarray(CFG.home)
+    goal = home + np.array([2.0, 0, 0, 0, 0, 0])  # 1.3 s of motion at 1.5 rad/s
+    link.send(spec.SET_JOINT_TARGETS, spec.p_targets(sid, 2, goal))
+    first = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["last_target_counter"] == 2)
+    # keep the session alive for 0.2 s, then sample: j1 moved at 1.5 rad/s on the MCU's own clock
+    for c in range(3, 7):
+        time.sleep(0.04)
+        link.send(spec.HEARTBEAT, spec.p_session(sid, c))
+    st = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["t_us"] > first.fields["t_us"] + 100_000)
+    dt = (st.fields["t_us"] - first.fields["t_us"]) * 1e-6
+    q1 = st.fields["positions"][0]
+    # between two ticks of the MCU clock: within one servo tick of v_max * elapsed
+    assert abs(q1 - (first.fields["positions"][0] + CFG.velocity[0] * dt)) <= CFG.velocity[0] * SERVO_S + F32, (q1, dt)
+    # stop feeding: FAULT 250 ms after the last feed, on the MCU's clock. The last feed is a
+    # target, whose JOINT_STATE reply carries the MCU time at which it was accepted
+    link.send(spec.SET_JOINT_TARGETS, spec.p_targets(sid, 7, goal))
+    fed = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["last_target_counter"] == 7)
+    fault = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["state"] == spec.FAULT, timeout=3)
+    gap = (fault.fields["t_us"] - fed.fields["t_us"]) * 1e-6
+    assert WATCHDOG_S <= gap <= WATCHDOG_S + STREAM_S + SERVO_S, gap  # seen in the next stream frame
+    assert fault.fields["faults"] & spec.FAULT_WATCHDOG and not fault.fields["status"] & spec.ST_SESSION
+    # a foreign tool's e-stop (version 7, a stray payload byte) is honoured
+    link.q._write_all(spec.wire(spec.body(spec.ESTOP, 99, b"\x01", version=7)))
+    st = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["state"] == spec.ESTOP_STATE)
+    assert st.fields["faults"] & spec.FAULT_ESTOP
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _start_cli(elf: Path) -> tuple[subprocess.Popen, str, int]:
+    p = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--elf", str(elf)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    port = p.stdout.readline().strip()  # type: ignore[union-attr]
+    assert port.startswith("/dev/pts/"), (port, p.stderr.read() if p.poll() is not None else "")  # type: ignore[union-attr]
+    qemus = [c for c in _children(p.pid) if "qemu" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+    assert len(qemus) == 1
+    return p, port, qemus[0]
+
+
+def _hello_over(port: str) -> dict:
+    """Open the relay pty like any client would (open, write, read, close)."""
+    import tty
+
+    fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        tty.setraw(fd)
+        os.write(fd, b"\x00" + spec.frame(spec.HELLO, 0, spec.p_hello(CFG.limits_hash(), CFG.n_joints)))
+        stream, end = spec.Stream(), time.monotonic() + 5
+        while time.monotonic() < end:
+            if select.select([fd], [], [], 0.05)[0]:
+                for r in stream.feed(os.read(fd, 4096)):
+                    if r.msg_type == spec.INFO:
+                        return r.fields
+        raise AssertionError(f"no INFO on {port}")
+    finally:
+        os.close(fd)
+
+
+@needs_qemu
+def test_mcu_sim_firmware_qemu_prints_a_pty_and_stops_qemu(arm_build):
+    elf = arm_build[0]
+    p, port, qpid = _start_cli(elf)
+    try:
+        for _ in range(2):  # the relay pty can be opened and closed at will (QEMU's stays open)
+            assert _hello_over(port)["hello_ok"] == 1
+        p.send_signal(signal.SIGINT)  # Ctrl-C
+        assert p.wait(timeout=15) == 0
+        assert "QEMU stopped" in p.stderr.read()  # type: ignore[union-attr]
+        deadline = time.monotonic() + 5
+        while _alive(qpid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(qpid), "QEMU left running after Ctrl-C"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    # killed outright (no finally runs): QEMU goes with it (PR_SET_PDEATHSIG)
+    p, port, qpid = _start_cli(elf)
+    p.kill()
+    p.wait()
+    deadline = time.monotonic() + 5
+    while _alive(qpid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = _alive(qpid)
+    if alive:
+        os.kill(qpid, signal.SIGKILL)
+    assert not alive, "QEMU outlived a killed mcu-sim"
+
+
+def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--tcp", "0"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "pty only" in r.stderr and r.stdout == ""
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--rate", "50"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "compiled into the firmware" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--elf",
+                        str(tmp_path / "nosuch.elf")], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 1 and "nosuch.elf" in r.stderr and r.stdout == ""
