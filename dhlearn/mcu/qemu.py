@@ -342,6 +342,10 @@ def run_cli(args) -> int:  # type: ignore[no-untyped-def]
     if args.tcp is not None:
         print("dhlearn mcu-sim: --firmware qemu serves a pty only (drop --tcp)", file=sys.stderr)
         return 2
+    if getattr(args, "key", None) is not None:
+        print("dhlearn mcu-sim: the C firmware's signing key is compiled in (make -C firmware KEY=FILE, then "
+              "--elf); drop --key", file=sys.stderr)
+        return 2
     for name, default in compiled_in.items():
         if getattr(args, name) != default:
             print(f"dhlearn mcu-sim: --{name.replace('_', '-')} is compiled into the firmware (firmware/generated/"
