@@ -422,3 +422,53 @@ def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--elf",
                         str(tmp_path / "nosuch.elf")], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1 and "nosuch.elf" in r.stderr and r.stdout == ""
+
+
+# ----------------------------------------------------------------------------- deploy end to end
+
+TOL_REACH = 0.005  # m: the issue's figure
+TOL_PARITY = 1e-4  # rad: QEMU trajectory vs the Python simulator's and the env's (float32 on the MCU)
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory):
+    from dhlearn.policy.export import export_policy
+    from policy_helpers import SHIPPED_RUNS
+
+    run = SHIPPED_RUNS / "reach_ppo"
+    assert (run / "model.zip").exists(), f"no shipped policy at {run}"  # shipped: its absence is a failure
+    return run, export_policy(run, tmp_path_factory.mktemp("shipped"), check_states=100)[0]
+
+
+def _deploy(onnx_path: Path, port: str, goal, out: Path) -> dict:
+    from test_deploy import _deploy_proc
+
+    proc = _deploy_proc(onnx_path, port, goal, out, "--timeout", "8")
+    stdout, stderr = proc.communicate(timeout=90)
+    assert proc.returncode == 0, stdout + stderr
+    return json.loads(out.read_text())
+
+
+@needs_qemu
+def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp_path):
+    """The shipped policy reaches its goal through the C firmware, on the same trajectory as
+    through the Python simulator and as the env's rollout (within 1e-4 rad)."""
+    from conformance.impl_qemu import QemuMcu
+    from test_deploy import Sim, _env_rollout, _goal
+
+    run, onnx_path = shipped
+    goal = _goal(7)
+    with QemuMcu(arm_build[0]) as mcu:
+        res_fw = _deploy(onnx_path, mcu.port, goal, tmp_path / "qemu.json")
+    sim = Sim()
+    try:
+        res_py = _deploy(onnx_path, sim.port, goal, tmp_path / "sim.json")
+    finally:
+        sim.stop()
+    assert res_fw["outcome"] == "success" and res_fw["error_m"] < TOL_REACH, res_fw["message"]
+    q_fw, q_py = np.asarray(res_fw["q"]), np.asarray(res_py["q"])
+    ref = _env_rollout(run, goal, res_fw["steps"])
+    assert q_fw.shape == ref.shape and res_fw["steps"] >= 5
+    assert np.max(np.abs(q_fw - ref)) < TOL_PARITY
+    n = min(len(q_fw), len(q_py))
+    assert np.max(np.abs(q_fw[:n] - q_py[:n])) < TOL_PARITY
