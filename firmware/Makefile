@@ -1,5 +1,6 @@
 # dhlearn MCU firmware. One command builds the QEMU image and reports its flash and RAM use:
-#   make -C firmware                 # build/mps2_an386/dhl_fw.elf (QEMU -M mps2-an386)
+#   make -C firmware                 # build/mps2_an386/dhl_fw.elf (QEMU -M mps2-an386) and
+#                                    # build/stm32f4/dhl_fw.elf (STM32F405/F407; make stm32f4 adds .bin)
 #   make -C firmware host            # the core on the host under ASan + UBSan: build/host/*
 #   make -C firmware check           # host unit tests + a short fuzz run
 #   make -C firmware O=/tmp/fw ...   # build somewhere else (the tests do)
@@ -31,14 +32,30 @@ ARM_CFLAGS := $(WARN) $(KEY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sectio
 ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections \
                -Wl,-Map=$(AN386)/dhl_fw.map -Wl,--print-memory-usage
 
-.PHONY: all host check size clean
-all: $(AN386)/dhl_fw.elf size
+# ------------------------------------------------------------------ STM32F405/F407 (real boards; QEMU netduinoplus2)
+F4 := $(O)/stm32f4
+F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c
+F4_CFLAGS := $(WARN) $(KEY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC)
+F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -Wl,-Map=$(F4)/dhl_fw.map
+
+.PHONY: all host check size clean stm32f4
+all: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf size
+
+stm32f4: $(F4)/dhl_fw.elf $(F4)/dhl_fw.bin
+
+$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h) $(GEN_H) $(KEY_H) board/stm32f4/link.ld Makefile
+	@mkdir -p $(F4)
+	$(CROSS)gcc $(F4_CFLAGS) $(F4_SRC) $(F4_LDFLAGS) -o $@
+
+$(F4)/dhl_fw.bin: $(F4)/dhl_fw.elf
+	$(CROSS)objcopy -O binary $< $@
 
 $(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h) $(GEN_H) $(KEY_H) board/mps2_an386/link.ld Makefile
 	@mkdir -p $(AN386)
 	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
 
-size: $(AN386)/dhl_fw.elf
+size: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf
+	@$(CROSS)size $(F4)/dhl_fw.elf | awk 'NR==2{printf "stm32f4: flash %d B, RAM %d B\n", $$1+$$2, $$2+$$3}'
 	@$(CROSS)size $< | awk 'NR==1{print} NR==2{print; printf "flash %d B (text+data), RAM %d B (data+bss, stack included)\n", $$1+$$2, $$2+$$3}'
 
 $(KEY_H): $(KEY)

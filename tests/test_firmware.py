@@ -472,3 +472,24 @@ def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp
     assert np.max(np.abs(q_fw - ref)) < TOL_PARITY
     n = min(len(q_fw), len(q_py))
     assert np.max(np.abs(q_fw[:n] - q_py[:n])) < TOL_PARITY
+
+
+@needs_qemu
+def test_stm32f4_image_runs_in_qemu_netduinoplus2(arm_build):
+    """The STM32F4 board file (the path to real hardware) runs the same core: a session opens and
+    its clock (TIM2 at 1 MHz) keeps wall time."""
+    from dhlearn.mcu.qemu import QemuFirmware
+
+    elf = arm_build[0].parents[1] / "stm32f4" / "dhl_fw.elf"
+    with QemuFirmware(elf, start_timeout=QEMU_START_TIMEOUT, machine="netduinoplus2") as q:
+        link = QemuLink(q)
+        link.send(spec.HELLO, spec.p_hello(CFG.limits_hash(), CFG.n_joints))
+        info = link.wait(lambda r: r.msg_type == spec.INFO)
+        assert info.fields["hello_ok"] == 1 and info.fields["session_id"] != 0
+        a = link.wait(lambda r: r.msg_type == spec.JOINT_STATE)
+        t_a = time.monotonic()
+        time.sleep(0.5)
+        b = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["t_us"] > a.fields["t_us"] + 450_000)
+        t_b = time.monotonic()
+        mcu_s = (b.fields["t_us"] - a.fields["t_us"]) * 1e-6
+        assert abs(mcu_s - (t_b - t_a)) < 0.05 + 0.2 * (t_b - t_a), (mcu_s, t_b - t_a)  # loose: host scheduling

@@ -110,10 +110,14 @@ class QemuFirmware:
         start_timeout: seconds for QEMU to print its pty and the firmware to answer a ping.
         extra_args: more QEMU arguments (e.g. ``("-gdb", "tcp::3333", "-S")`` to debug; then
             the ping waits for the debugger's ``continue``).
+        machine: the QEMU board: ``mps2-an386`` (default) or ``netduinoplus2`` for the STM32F4
+            image (``firmware/build/stm32f4/dhl_fw.elf``; QEMU has no watchdog model there).
     """
 
-    def __init__(self, elf: Path | str, *, start_timeout: float = 20.0, extra_args: tuple[str, ...] = ()) -> None:
+    def __init__(self, elf: Path | str, *, start_timeout: float = 20.0, extra_args: tuple[str, ...] = (),
+                 machine: str = QEMU_MACHINE) -> None:
         self.elf = Path(elf)
+        self.machine = machine
         self.start_timeout = float(start_timeout)
         self.extra_args = tuple(extra_args)
         self.proc: subprocess.Popen[bytes] | None = None
@@ -135,7 +139,7 @@ class QemuFirmware:
             raise QemuError(f"no firmware image at {self.elf} (build it: make -C firmware)")
         if shutil.which(QEMU_BINARY) is None:
             raise QemuError(f"{QEMU_BINARY} not found (bash scripts/setup.sh none installs it)")
-        cmd = [QEMU_BINARY, "-M", QEMU_MACHINE, "-display", "none", "-monitor", "none", "-serial", "pty",
+        cmd = [QEMU_BINARY, "-M", self.machine, "-display", "none", "-monitor", "none", "-serial", "pty",
                "-kernel", str(self.elf), *self.extra_args]
         t0 = time.monotonic()
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
