@@ -493,3 +493,102 @@ def test_stm32f4_image_runs_in_qemu_netduinoplus2(arm_build):
         t_b = time.monotonic()
         mcu_s = (b.fields["t_us"] - a.fields["t_us"]) * 1e-6
         assert abs(mcu_s - (t_b - t_a)) < 0.05 + 0.2 * (t_b - t_a), (mcu_s, t_b - t_a)  # loose: host scheduling
+
+
+# ----------------------------------------------------------------------------- the C core vs the Python simulator
+
+
+class _Lcg:
+    """The host driver's session-id generator (Knuth's MMIX LCG), as the Python firmware's entropy."""
+
+    def __init__(self, seed: int) -> None:
+        self.x = seed
+
+    def __call__(self, k: int) -> bytes:
+        assert k == 4
+        self.x = (self.x * 6364136223846793005 + 1442695040888963407) % 2**64
+        return (self.x >> 32).to_bytes(4, "little")
+
+
+def _traffic(rng: np.random.Generator, steps: int):  # type: ignore[no-untyped-def]
+    """(t_us, bytes) pairs: a host that opens sessions (reading the id from the replies is not
+    needed: the generator knows it), commands, pauses past the watchdog, plus malformed frames."""
+    lcg = _Lcg(7)
+    sid, ctr, seq, t = 0, 0, 0, 0
+    home = np.asarray(CFG.home)
+    lo, hi = np.asarray(CFG.lower), np.asarray(CFG.upper)
+    for _ in range(steps):
+        t += int(rng.integers(1, 40_000)) if rng.random() < 0.97 else int(rng.integers(200_000, 400_000))
+        k = rng.random()
+        if k < 0.03 or sid == 0:
+            data = spec.frame(spec.HELLO, seq, spec.p_hello(CFG.limits_hash(), CFG.n_joints))
+            sid, ctr = int.from_bytes(lcg(4), "little"), 0
+        elif k < 0.45:
+            ctr += 1
+            q = home + rng.normal(0, 0.5, 6) if rng.random() < 0.9 else rng.uniform(lo - 0.02, hi + 0.02)
+            data = spec.frame(spec.SET_JOINT_TARGETS, seq, spec.p_targets(sid, ctr, np.float32(q), int(rng.integers(0, 2))))
+        elif k < 0.75:
+            ctr += 1
+            typ = [spec.ENABLE, spec.HEARTBEAT, spec.DISABLE, spec.CLEAR, spec.END_SESSION][
+                int(rng.choice(5, p=[0.4, 0.2, 0.1, 0.25, 0.05]))]
+            data = spec.frame(typ, seq, spec.p_session(sid if rng.random() < 0.95 else sid ^ 1, ctr - int(rng.random() < 0.05)))
+        elif k < 0.8:
+            ctr += 1
+            data = spec.frame(spec.SET_GRIPPER, seq, spec.p_gripper(sid, ctr, float(rng.uniform(-0.01, 0.09))))
+        elif k < 0.85:
+            data = spec.frame(spec.GET_STATE, seq)
+        elif k < 0.865:
+            data = spec.wire(spec.body(spec.ESTOP, seq, bytes(int(rng.integers(0, 3))), version=int(rng.integers(1, 4))))
+        else:  # malformed: bit flips with and without the CRC fixed, stray bytes, a v1 frame
+            b = bytearray(spec.body(int(rng.integers(0, 0x20)), seq, rng.bytes(int(rng.integers(0, 30)))))
+            b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
+            if rng.random() < 0.5:
+                b[-4:] = spec.crc(bytes(b[:-4]))
+            data = spec.wire(bytes(b)) if rng.random() < 0.8 else rng.bytes(int(rng.integers(1, 40)))
+        seq += 1
+        yield t, data
+
+
+def _same_reply(a: spec.Reply, b: spec.Reply) -> bool:
+    if (a.msg_type, a.version, a.seq) != (b.msg_type, b.version, b.seq):
+        return False
+    for key, va in a.fields.items():
+        vb = b.fields[key]
+        if key == "t_us":
+            if abs(va - vb) > 1:  # us: the simulator's clock is a float in seconds
+                return False
+        elif key == "positions" or key == "gripper":
+            if np.max(np.abs(np.asarray(va) - np.asarray(vb))) > F32:
+                return False
+        elif key == "velocities":
+            if np.max(np.abs(np.asarray(va) - np.asarray(vb))) > 1e-3:  # rad/s: a float32 difference over 1 ms
+                return False
+        elif va != vb:
+            return False
+    return True
+
+
+def test_c_core_answers_like_the_python_simulator(host_build):
+    """Differential: the same bytes at the same times into the C core (host build) and into
+    dhlearn.mcu.firmware.Firmware (the executable specification), with the same session-id
+    source: every reply equal (integers exactly, float32 values within 1e-6), step by step."""
+    from dhlearn.mcu.firmware import Firmware
+
+    sim = Firmware(CFG, now=0.0, entropy=_Lcg(7))
+    d = Driver(host_build / "dhl_driver", seed=7)
+    rng = np.random.default_rng(12)
+    kinds: dict[int, int] = {}
+    try:
+        d.step(0)
+        for t, data in _traffic(rng, 3000):
+            c = d.step(t, data)
+            p = spec.Stream().feed(sim.step(data, t * 1e-6))
+            assert len(c) == len(p) and all(_same_reply(x, y) for x, y in zip(c, p)), (t, data.hex(), c, p)
+            for r in c:
+                kinds[r.msg_type] = kinds.get(r.msg_type, 0) + 1
+        st = d.state()
+        assert st["targets_applied"] == sim.counters.targets_applied > 50
+        assert st["state"] == int(sim.state) and np.max(np.abs(np.asarray(st["q"]) - sim.q)) < F32
+    finally:
+        d.close()
+    assert all(kinds.get(k, 0) > 10 for k in (spec.INFO, spec.JOINT_STATE, spec.ACK, spec.NACK)), kinds
