@@ -7,8 +7,9 @@ Steps, in order (each a function of a :class:`DemoConfig` returning rows for the
 3. ``ik-query``: a tool pose (FK of ``DemoConfig.ik_q``) solved in closed form (8 branches) and by
    Levenberg-Marquardt (``robot.ik``); its position becomes the reach goal;
 4. ``export``: the shipped policy (``runs/reach_ppo``) to ``<out>/policy/policy.onnx`` + json;
-5. ``deploy``: the simulated microcontroller (``dhlearn mcu-sim``) started as a subprocess on a
-   pty, and the exported policy driving the arm to the goal over the protocol
+5. ``deploy``: the microcontroller (``dhlearn mcu-sim``: the C firmware under QEMU where its
+   toolchain is installed, else the Python simulator; ``DemoConfig.firmware``) started as a
+   subprocess on a pty, and the exported policy driving the arm to the goal over the protocol
    (:func:`dhlearn.deploy.deploy`);
 6. ``reach-png``: the arm at the start and the end of the reach, the tool's path, the goal, and
    the distance over time.
@@ -55,6 +56,7 @@ class DemoConfig:
     run: Path = SHIPPED_RUN  # the training run exported and deployed
     ik_q: tuple[float, ...] = DEMO_IK_Q
     deploy_timeout: float = 10.0  # s
+    firmware: str = "auto"  # the deploy step's MCU: "python" (mcu-sim), "qemu" (the C firmware), "auto"
     context: dict[str, Any] = field(default_factory=dict)  # results passed between steps
 
 
@@ -202,13 +204,24 @@ def step_export(cfg: DemoConfig) -> StepResult:
     return StepResult("export", d["q_target_next"] < 1e-5, rows, [onnx_path, meta_path])
 
 
-def _start_sim(robot: str):
+def _firmware_choice(cfg: DemoConfig) -> str:
+    """"auto": the C firmware under QEMU where its toolchain is installed and the robot is the one
+    compiled in (paper6r), else the Python simulator."""
+    if cfg.firmware != "auto":
+        return cfg.firmware
+    from dhlearn.mcu.qemu import toolchain_missing
+
+    return "qemu" if cfg.robot == "paper6r" and not toolchain_missing() else "python"
+
+
+def _start_sim(robot: str, firmware: str = "python"):
     """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
     import select
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--robot", robot, "--quiet"],
+    extra = ["--firmware", "qemu"] if firmware == "qemu" else ["--robot", robot]
+    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", *extra, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     r, _, _ = select.select([proc.stdout], [], [], SIM_START_TIMEOUT)
     line = proc.stdout.readline().strip() if r else ""  # type: ignore[union-attr]
@@ -230,7 +243,8 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
     if "policy" not in cfg.context:
         raise DemoStepError("no exported policy: the export step did not run or failed")
     goal = cfg.context["goal"]
-    proc, port = _start_sim(cfg.robot)
+    firmware = _firmware_choice(cfg)
+    proc, port = _start_sim(cfg.robot, firmware)
     try:
         res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL,
                      hold_periods=HOLD_PERIODS)
@@ -243,7 +257,8 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
     cfg.context["deploy"] = res
     lat = res.latency_s
     rows = [
-        ("microcontroller", f"mcu-sim on {port}: firmware {res.mcu.get('fw_version')}, limits hash "
+        ("microcontroller", f"{'C firmware under QEMU' if firmware == 'qemu' else 'mcu-sim'} on {port}: "
+                            f"firmware {res.mcu.get('fw_version')}, limits hash "
                             f"{res.mcu.get('limits_hash')} (matches the policy), watchdog {res.mcu.get('watchdog_ms')} ms"),
         ("outcome", res.message),
         ("final tool error", f"{res.error_m * 1e3:.2f} mm (goal within {REACH_TOL * 1e3:g} mm)"),

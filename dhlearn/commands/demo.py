@@ -33,12 +33,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", nargs="+", default=[], help="run only these steps (default: all, in order)")
     p.add_argument("--run", type=Path, default=None, help="training run to export and deploy (default: the shipped runs/reach_ppo)")
+    p.add_argument("--firmware", choices=("auto", "python", "qemu"), default="auto",
+                   help="the deploy step's microcontroller: the C firmware under QEMU (qemu), the Python "
+                        "simulator (python), or qemu where its toolchain is installed (auto, the default)")
 
 
 def run(args: argparse.Namespace) -> int:
     from dhlearn.demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(robot=args.robot, out=args.out, n_check=args.n_check, seed=args.seed, steps=args.steps)
+    cfg = DemoConfig(robot=args.robot, out=args.out, n_check=args.n_check, seed=args.seed, steps=args.steps,
+                     firmware=args.firmware)
     if args.run is not None:
         cfg.run = args.run
     ok = run_demo(cfg)
