@@ -476,8 +476,10 @@ def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp
 
 @needs_qemu
 def test_stm32f4_image_runs_in_qemu_netduinoplus2(arm_build):
-    """The STM32F4 board file (the path to real hardware) runs the same core: a session opens and
-    its clock (TIM2 at 1 MHz) keeps wall time."""
+    """The STM32F4 board file (the path to real hardware) runs the same core: a session opens, the
+    clock runs. (Its rate is not checked here: QEMU's STM32 timer model counts a fixed 1 GHz
+    through the prescaler, so TIM2 set for 1 MHz from the 16 MHz HSI of a real part runs 62.5x
+    fast under netduinoplus2; docs/firmware.md.)"""
     from dhlearn.mcu.qemu import QemuFirmware
 
     elf = arm_build[0].parents[1] / "stm32f4" / "dhl_fw.elf"
@@ -486,13 +488,18 @@ def test_stm32f4_image_runs_in_qemu_netduinoplus2(arm_build):
         link.send(spec.HELLO, spec.p_hello(CFG.limits_hash(), CFG.n_joints))
         info = link.wait(lambda r: r.msg_type == spec.INFO)
         assert info.fields["hello_ok"] == 1 and info.fields["session_id"] != 0
-        a = link.wait(lambda r: r.msg_type == spec.JOINT_STATE)
-        t_a = time.monotonic()
-        time.sleep(0.5)
-        b = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["t_us"] > a.fields["t_us"] + 450_000)
-        t_b = time.monotonic()
-        mcu_s = (b.fields["t_us"] - a.fields["t_us"]) * 1e-6
-        assert abs(mcu_s - (t_b - t_a)) < 0.05 + 0.2 * (t_b - t_a), (mcu_s, t_b - t_a)  # loose: host scheduling
+        def sample() -> tuple[float, float]:  # (host time of the request, MCU time of its reply)
+            seq = link.seq
+            t = time.monotonic()
+            link.send(spec.GET_STATE)
+            r = link.wait(lambda r: r.msg_type == spec.JOINT_STATE and r.fields["last_rx_seq"] == seq)
+            return t, r.fields["t_us"] * 1e-6
+
+        t_a, m_a = sample()
+        time.sleep(1.0)
+        t_b, m_b = sample()
+        mcu_s = m_b - m_a
+        assert mcu_s > 0 and t_b > t_a
 
 
 # ----------------------------------------------------------------------------- the C core vs the Python simulator
