@@ -599,3 +599,30 @@ def test_c_core_answers_like_the_python_simulator(host_build):
     finally:
         d.close()
     assert all(kinds.get(k, 0) > 10 for k in (spec.INFO, spec.JOINT_STATE, spec.ACK, spec.NACK)), kinds
+
+
+def test_signing_build_accepts_only_signed_frames(tmp_path):
+    """make KEY=file compiles a key in: the signed vectors (published test key) are accepted in
+    order of their timestamps, unsigned frames are refused UNSIGNED, a replayed timestamp
+    STALE_TIMESTAMP, and ESTOP needs no signature."""
+    key_file = tmp_path / "test.key"
+    key_file.write_text(VECTORS["test_key_hex"] + "\n")
+    r = _make(tmp_path / "build", "host", f"KEY={key_file}")
+    assert r.returncode == 0, r.stdout + r.stderr
+    signed = {v["name"]: bytes.fromhex(v["wire_hex"]) for v in VECTORS["frames"] if v["signed"]}
+    d = Driver(tmp_path / "build" / "host" / "dhl_driver")
+    try:
+        d.step(0)
+        (info,) = [x for x in d.step(1000, signed["hello_signed"]) if x.msg_type == spec.INFO]
+        assert info.fields["hello_ok"] == 1 and info.fields["flags"] & 0x01  # SIGNING_REQUIRED
+        assert _codes(d.step(2000, signed["hello_signed"])) == [spec.STALE_TIMESTAMP]  # the same timestamp again
+        unsigned = spec.frame(spec.HELLO, 1, spec.p_hello(CFG.limits_hash(), CFG.n_joints))
+        assert _codes(d.step(3000, unsigned)) == [spec.UNSIGNED]
+        forged = bytearray(spec.body(spec.HELLO, 2, spec.p_hello(CFG.limits_hash(), CFG.n_joints), key=b"\x00" * 32,
+                                     timestamp=2**40))
+        assert _codes(d.step(4000, spec.wire(bytes(forged)))) == [spec.BAD_SIGNATURE]
+        assert [x.msg_type for x in d.step(5000, spec.frame(spec.ESTOP, 3))] == [spec.ACK]  # unsigned e-stop
+        assert d.state()["state"] == spec.ESTOP_STATE
+    finally:
+        d.close()
+    assert not (ROOT / "firmware" / "build" / "key").exists()  # the key went to the temporary build only
