@@ -71,14 +71,15 @@ def toolchain_missing() -> list[str]:
     return [t for t in TOOLS if shutil.which(t) is None]
 
 
-def build_firmware(build_dir: Path | None = None, *, python: str = sys.executable, timeout: float = 300.0) -> Path:
-    """``make -C firmware O=build_dir`` (default ``firmware/build``); returns the ELF's path."""
+def build_firmware(build_dir: Path | None = None, *, extra: tuple[str, ...] = (), timeout: float = 300.0) -> Path:
+    """``make -C firmware O=build_dir`` (default ``firmware/build``) with ``extra`` make
+    arguments (e.g. ``("KEY=file",)``); returns the mps2-an386 ELF's path."""
     missing = toolchain_missing()
     if missing:
         raise FirmwareBuildError(f"cannot build the firmware: {', '.join(missing)} not found "
                                  f"(bash scripts/setup.sh none installs the toolchain)")
     out = Path(build_dir) if build_dir is not None else FIRMWARE_DIR / "build"
-    cmd = ["make", "-s", "-C", str(FIRMWARE_DIR), f"O={out.resolve()}", f"PYTHON={python}", "all"]
+    cmd = ["make", "-s", "-C", str(FIRMWARE_DIR), f"O={out.resolve()}", *extra, "all"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     if r.returncode != 0:
         tail = (r.stdout + r.stderr).strip().splitlines()[-15:]

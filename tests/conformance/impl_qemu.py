@@ -1,28 +1,42 @@
 """The C firmware under QEMU as one more MCU implementation for the conformance suite.
 
-The suite's fixture (parametrized over implementations: sim-pty, sim-tcp, ...) can add::
+Registered with the harness as ``qemu`` (:class:`QemuImpl`): every adversarial test runs against
+``dhlearn mcu-sim --firmware qemu`` (the image of ``firmware/``, built once per test session into
+a temporary folder; with a key file, a build with ``make KEY=file`` for that test). It is skipped,
+with the reason, only where the toolchain is absent; scripts/setup.sh installs it, so in CI it
+runs. ``restart()`` boots a fresh QEMU (RAM state lost, as a power cycle).
 
-    from conformance.impl_qemu import QEMU_SKIP_REASON, QemuMcu
+:class:`QemuMcu` is the in-process variant (QEMU plus the relay in a thread) for tests that want
+the port without a subprocess::
 
-    with QemuMcu() as mcu:        # builds firmware/ into a temp dir once per session, starts QEMU
+    with QemuMcu() as mcu:        # starts QEMU
         mcu.port                  # a pty path any client may open and close (like mcu-sim's)
-        mcu.restart()             # a fresh MCU (new boot): for the replay-after-restart tests
-        mcu.name                  # "qemu"
 
-``QEMU_SKIP_REASON`` is None when the toolchain is there (scripts/setup.sh installs it: in CI it
-must run), else the reason to skip with. QEMU is always stopped (``close``/``__exit__``, and it
-dies with this process even on SIGKILL: PR_SET_PDEATHSIG).
+QEMU is always stopped (``stop``/``close``/``__exit__``), and it dies with its parent even on
+SIGKILL (PR_SET_PDEATHSIG).
 """
 
 from __future__ import annotations
 
+import os
+import select
+import subprocess
+import sys
 import tempfile
 import threading
 from pathlib import Path
 
-from dhlearn.mcu.qemu import QemuFirmware, build_firmware, toolchain_missing
+import pytest
 
-__all__ = ["QEMU_SKIP_REASON", "QemuMcu", "firmware_elf"]
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import harness  # noqa: E402
+
+from dhlearn.mcu.qemu import QemuFirmware, build_firmware, toolchain_missing  # noqa: E402
+
+__all__ = ["QEMU_SKIP_REASON", "QemuImpl", "QemuMcu", "firmware_elf"]
 
 _missing = toolchain_missing()
 QEMU_SKIP_REASON: str | None = (
@@ -110,3 +124,51 @@ class QemuMcu:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@harness.register("qemu")
+class QemuImpl(harness.McuImpl):
+    """``dhlearn mcu-sim --firmware qemu --elf <image>`` as a subprocess (its relay pty is the port)."""
+
+    transport = "pty"
+
+    def __init__(self, tmp_path: Path, key_file: Path | None = None) -> None:
+        super().__init__(tmp_path, key_file)
+        self.proc: subprocess.Popen | None = None
+        self.elf: Path | None = None
+
+    def _image(self) -> Path:
+        if QEMU_SKIP_REASON is not None:
+            pytest.skip(QEMU_SKIP_REASON)
+        if self.elf is None:
+            # the key is compiled in: a build of its own into this test's temporary folder
+            self.elf = build_firmware(self.tmp_path / "fw_key", extra=(f"KEY={self.key_file}",)) \
+                if self.key_file is not None else firmware_elf()
+        return self.elf
+
+    def start(self) -> str:
+        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", "--firmware", "qemu", "--elf", str(self._image())]
+        env = dict(os.environ, PYTHONPATH=str(harness.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                     cwd=harness.ROOT)
+        r, _, _ = select.select([self.proc.stdout], [], [], START_TIMEOUT)
+        self.port = self.proc.stdout.readline().strip() if r else ""  # type: ignore[union-attr]
+        if not self.port:
+            self.stop()
+            pytest.fail(f"qemu: mcu-sim --firmware qemu printed no port within {START_TIMEOUT} s")
+        return self.port
+
+    def stop(self) -> None:
+        p, self.proc = self.proc, None
+        if p is None:
+            return
+        if p.poll() is None:
+            p.terminate()  # its finally stops QEMU
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()  # QEMU follows it (PR_SET_PDEATHSIG)
+                p.wait(10)
+        for f in (p.stdout, p.stderr):
+            if f is not None:
+                f.close()
