@@ -24,19 +24,25 @@ KEY_H := $(O)/key/dhl_key.h
 KEY_DEF := -DDHL_KEY_HEADER='"$(abspath $(KEY_H))"'
 endif
 
+# The exported policy step: make POLICY=<dir with dhl_policy.h/.c from `dhlearn export --target c`>
+ifneq ($(POLICY),)
+POLICY_SRC := $(abspath $(POLICY))/dhl_policy.c app/policy_selftest.c
+POLICY_DEF := -DDHL_HAVE_POLICY -I$(abspath $(POLICY)) -Iapp
+endif
+
 # ------------------------------------------------------------------ MPS2 AN386 (QEMU)
 AN386 := $(O)/mps2_an386
-AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c
+AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c $(POLICY_SRC)
 CPU := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
-ARM_CFLAGS := $(WARN) $(KEY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
-ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections \
+ARM_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
+ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm \
                -Wl,-Map=$(AN386)/dhl_fw.map -Wl,--print-memory-usage
 
 # ------------------------------------------------------------------ STM32F405/F407 (real boards; QEMU netduinoplus2)
 F4 := $(O)/stm32f4
-F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c
-F4_CFLAGS := $(WARN) $(KEY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC)
-F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -Wl,-Map=$(F4)/dhl_fw.map
+F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c $(POLICY_SRC)
+F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC)
+F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm -Wl,-Map=$(F4)/dhl_fw.map
 
 .PHONY: all host check size clean stm32f4
 all: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf size

@@ -626,3 +626,67 @@ def test_signing_build_accepts_only_signed_frames(tmp_path):
     finally:
         d.close()
     assert not (ROOT / "firmware" / "build" / "key").exists()  # the key went to the temporary build only
+
+
+# ----------------------------------------------------------------------------- the policy on the MCU
+
+TOL_POLICY = 1e-5  # rad: the issue's parity figure, C step vs ONNX Runtime
+
+
+def test_policy_exported_as_c_matches_onnx_runtime(shipped, tmp_path):
+    """dhlearn export --target c: the shipped policy's whole step (observation with FK and the IK
+    feature, normalisation, MLP, scaling, clipping) in C, compiled with gcc under ASan + UBSan,
+    agrees with ONNX Runtime within 1e-5 rad on 1,000 states."""
+    from dhlearn.policy.export import load_run, random_states
+    from dhlearn.policy.export_c import check_c_parity, export_c
+
+    run, onnx_path = shipped
+    h, c = export_c(onnx_path, onnx_path.with_name("policy.json"), tmp_path / "c")
+    text = h.read_text()
+    assert f"0x{CFG.limits_hash():08x}" in text and "void dhl_policy_step" in text
+    assert "malloc" not in c.read_text()
+    states = random_states(load_run(run)["task"], 1000, seed=3)
+    d = check_c_parity(onnx_path, tmp_path / "c", tuple(s.numpy() for s in states))
+    assert d["q_target_next"] <= TOL_POLICY and d["tool_position"] <= 1e-6, d
+
+
+@needs_qemu
+def test_policy_compiled_into_the_firmware_self_tests_and_is_measured(shipped, tmp_path):
+    """make POLICY=dir links the step into the image (flash/RAM reported); under QEMU its boot
+    self-test matches ONNX Runtime, and one step's instruction count is read with gdb on a
+    QEMU run with -icount shift=0 (1 ns of virtual time per instruction, on the 25 MHz counter)."""
+    from dhlearn.policy.export_c import export_c
+
+    if shutil.which("gdb-multiarch") is None:
+        pytest.skip("gdb-multiarch not installed (bash scripts/setup.sh none)")
+    _, onnx_path = shipped
+    export_c(onnx_path, onnx_path.with_name("policy.json"), tmp_path / "c")
+    r = _make(tmp_path / "build", "all", f"POLICY={tmp_path / 'c'}")
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = re.search(r"flash (\d+) B \(text\+data\), RAM (\d+) B", r.stdout)
+    assert m and int(m.group(1)) < 1024 * 1024 and int(m.group(2)) < 128 * 1024, r.stdout  # fits an STM32F405
+    elf = tmp_path / "build" / "mps2_an386" / "dhl_fw.elf"
+    port = 3400 + os.getpid() % 500
+    q = subprocess.Popen(["qemu-system-arm", "-M", "mps2-an386", "-display", "none", "-monitor", "none", "-serial", "null",
+                          "-icount", "shift=0", "-kernel", str(elf), "-gdb", f"tcp::{port}", "-S"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        time.sleep(0.5)
+        g = subprocess.run(["gdb-multiarch", "-q", "-batch", str(elf), "-ex", f"target remote :{port}",
+                            "-ex", "break dhl_policy_step", "-ex", "continue",
+                            "-ex", "set $c0 = *(unsigned int *)0x40028018", "-ex", "finish",
+                            "-ex", "set $c1 = *(unsigned int *)0x40028018", "-ex", "print ($c1 - $c0) * 40",
+                            "-ex", "break dhl_mcu_init", "-ex", "continue",
+                            "-ex", "print dhl_policy_ok", "-ex", "print dhl_policy_selftest_error", "-ex", "kill"],
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        if q.poll() is None:
+            q.kill()
+        q.wait()
+    vals = re.findall(r"^\$\d+ = (\S+)", g.stdout, re.M)
+    assert len(vals) >= 3, g.stdout + g.stderr
+    insns, ok, err = int(vals[0]), int(vals[-2]), float(vals[-1])
+    assert ok == 1 and 0 <= err <= TOL_POLICY, (ok, err)
+    assert 10_000 < insns < 2_000_000, insns  # a step: FK, IK branches, 3 small layers
+    print(f"policy step: {insns} instructions under QEMU (icount), flash {m.group(1)} B, RAM {m.group(2)} B, "
+          f"self-test error {err:.2e} rad")

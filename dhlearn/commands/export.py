@@ -18,6 +18,7 @@ graph's inputs and outputs. The export is checked against torch on 1,000 random 
 examples:
   dhlearn export runs/reach_ppo                 # writes runs/reach_ppo/policy.onnx, policy.json
   dhlearn export runs/reach_ppo --out /tmp/pol
+  dhlearn export runs/reach_ppo --target c      # also c/dhl_policy.{h,c}: the step in C (firmware/)
   dhlearn deploy /tmp/pol/policy.onnx --port /dev/pts/7 --goal 0.3 0.1 -0.2
 """
 
@@ -27,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default: the run folder)")
     p.add_argument("--check-states", type=int, default=1000, metavar="N",
                    help="random states for the ONNX Runtime vs torch check (default 1000)")
+    p.add_argument("--target", choices=("onnx", "c"), default="onnx",
+                   help="c: also write the whole step as C source with its weights (<out>/c/dhl_policy.h, "
+                        ".c) for the firmware (make -C firmware POLICY=<out>/c), checked against ONNX Runtime "
+                        "with the host C compiler on the same states")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,4 +55,27 @@ def run(args: argparse.Namespace) -> int:
           f"control {meta['control']['rate_hz']:g} Hz, {meta['run']['algo']} {meta['run']['timesteps']:,} steps")
     print(f"ONNX Runtime vs torch on {meta['check']['states']} states: max |dq_target| {d['q_target_next']:.1e} rad, "
           f"|dp| {d['tool_position']:.1e} m")
+    if args.target == "c":
+        import shutil
+
+        from dhlearn.policy.export import load_run, random_states
+        from dhlearn.policy.export_c import CExportError, check_c_parity, export_c
+
+        try:
+            h, c = export_c(onnx_path, meta_path, onnx_path.parent / "c")
+        except CExportError as e:
+            print(f"dhlearn export: {e}", file=sys.stderr)
+            return 1
+        print(f"wrote {h}\nwrote {c} ({c.stat().st_size / 1024:.0f} KiB)")
+        if shutil.which("gcc") is None:
+            print("C step not checked: no host C compiler (gcc)")
+            return 0
+        states = random_states(load_run(args.run)["task"], args.check_states, seed=1)
+        try:
+            p = check_c_parity(onnx_path, c.parent, tuple(s.numpy() for s in states))
+        except CExportError as e:
+            print(f"dhlearn export: {e}", file=sys.stderr)
+            return 1
+        print(f"C (gcc, float32) vs ONNX Runtime on {args.check_states} states: max |dq_target| "
+              f"{p['q_target_next']:.1e} rad, |dp| {p['tool_position']:.1e} m")
     return 0

@@ -6,6 +6,13 @@
 #include "board.h"
 #include "dhl_config.h"
 #include "dhl_mcu.h"
+#ifdef DHL_HAVE_POLICY
+#include "policy_selftest.h"
+/* the exported policy compiled in (make POLICY=dir); 1 once its boot self-test passed. A mode
+ * that runs it at the control rate on goals sent by the host needs a message the protocol
+ * (v2) does not have yet. */
+int dhl_policy_ok;
+#endif
 
 static dhl_mcu_t mcu;
 
@@ -24,6 +31,9 @@ static uint32_t entropy(void *ctx)
 int main(void)
 {
     board_init();
+#ifdef DHL_HAVE_POLICY
+    dhl_policy_ok = dhl_policy_selftest();
+#endif
     dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0, entropy, 0);
     for (;;) {
         uint8_t buf[64];
