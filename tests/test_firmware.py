@@ -690,3 +690,40 @@ def test_policy_compiled_into_the_firmware_self_tests_and_is_measured(shipped, t
     assert 10_000 < insns < 2_000_000, insns  # a step: FK, IK branches, 3 small layers
     print(f"policy step: {insns} instructions under QEMU (icount), flash {m.group(1)} B, RAM {m.group(2)} B, "
           f"self-test error {err:.2e} rad")
+
+
+def test_policy_in_c_reaches_as_the_host_runtime_on_held_out_goals(shipped, tmp_path):
+    """On-MCU policy (the C step, float32) against host mode (ONNX Runtime), both in closed loop
+    with the env's actuator model on the 1,000 held-out evaluation goals: the same success rate
+    within 0.5 % (the issue's figure), the same final poses."""
+    import onnxruntime as ort
+    import torch
+
+    from dhlearn.evaluate import DEFAULT_GOALS, EVAL_SEED
+    from dhlearn.policy.export import load_run
+    from dhlearn.policy.export_c import CStep, closed_loop, export_c
+
+    run, onnx_path = shipped
+    export_c(onnx_path, onnx_path.with_name("policy.json"), tmp_path / "c")
+    task = load_run(run)["task"]
+    u = torch.from_numpy(np.random.default_rng(EVAL_SEED).random((DEFAULT_GOALS, task.n_draw)))
+    q, qt, goal = (t.numpy() for t in task.reset_from_uniform(u))
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+
+    def host(a, b, c):  # type: ignore[no-untyped-def]
+        return sess.run(None, {"q": a, "q_target": b, "goal": c})
+
+    common = dict(v_max=np.asarray(CFG.velocity), dt=CFG.control.dt, steps=100, tol_m=TOL_REACH)
+    ref = closed_loop(host, q, qt, goal, **common)
+    with CStep(tmp_path / "c", sanitize=False) as step:
+        got = closed_loop(step, q, qt, goal, **common)
+    s_ref, s_c = ref["success"].mean(), got["success"].mean()
+    f_ref, f_c = (ref["final_distance"] < TOL_REACH).mean(), (got["final_distance"] < TOL_REACH).mean()
+    dq = np.abs(ref["q"] - got["q"])
+    print(f"reach success on {DEFAULT_GOALS} held-out goals: host (ONNX Runtime) {s_ref:.1%}, C step {s_c:.1%}; "
+          f"still within 5 mm after 100 steps {f_ref:.1%} / {f_c:.1%}; final |dq| median {np.median(dq):.1e}, "
+          f"max {dq.max():.1e} rad (per joint {np.round(dq.max(axis=0), 4).tolist()})")
+    assert s_ref > 0.9 and abs(s_c - s_ref) <= 0.005 and abs(f_c - f_ref) <= 0.005
+    # step by step the two agree to 1e-6 rad; over 100 closed-loop steps a few episodes drift apart
+    # (where the policy's choice is nearly tied) but the typical one ends on the same pose
+    assert np.median(dq) < 1e-4

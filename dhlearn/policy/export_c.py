@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CExportError", "export_c", "fold_batch1", "run_c_step", "check_c_parity"]
+__all__ = ["CExportError", "CStep", "export_c", "fold_batch1", "run_c_step", "check_c_parity", "closed_loop"]
 
 
 class CExportError(ValueError):
@@ -448,33 +448,81 @@ int main(void)
 """
 
 
-def run_c_step(c_dir: str | Path, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray,
-               cc: str = "gcc", sanitize: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Compile the generated step with the host compiler (ASan + UBSan by default) in a temporary
-    folder and run it on (B, n), (B, n), (B, 3) float32 states -> (q_target_next, tool, action)."""
-    import subprocess
-    import tempfile
+class CStep:
+    """The generated step compiled with the host compiler (ASan + UBSan unless ``sanitize=False``)
+    into a temporary folder; call it on (B, n), (B, n), (B, 3) float32 states ->
+    ``(q_target_next, tool_position, action)``. Use as a context manager (removes the folder)."""
 
-    c_dir = Path(c_dir)
-    with tempfile.TemporaryDirectory() as tmp:
-        main = Path(tmp) / "main.c"
+    def __init__(self, c_dir: str | Path, cc: str = "gcc", sanitize: bool = True) -> None:
+        import subprocess
+        import tempfile
+
+        self._tmp = tempfile.TemporaryDirectory()
+        main = Path(self._tmp.name) / "main.c"
         main.write_text(_PARITY_MAIN)
-        exe = Path(tmp) / "step"
-        flags = ["-std=c11", "-O1", "-Wall", "-Wextra", "-Werror", "-Wdouble-promotion"]
+        self.exe = Path(self._tmp.name) / "step"
+        flags = ["-std=c11", "-O2" if not sanitize else "-O1", "-Wall", "-Wextra", "-Werror", "-Wdouble-promotion"]
         if sanitize:
             flags += ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
-        r = subprocess.run([cc, *flags, f"-I{c_dir}", str(main), str(c_dir / "dhl_policy.c"), "-lm", "-o", str(exe)],
+        c_dir = Path(c_dir)
+        r = subprocess.run([cc, *flags, f"-I{c_dir}", str(main), str(c_dir / "dhl_policy.c"), "-lm", "-o", str(self.exe)],
                            capture_output=True, text=True)
         if r.returncode != 0:
+            self.close()
             raise CExportError(f"the generated C does not compile: {r.stderr[-2000:]}")
+
+    def __call__(self, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        import subprocess
+
         rows = np.concatenate([q, q_target, goal], axis=1).astype(np.float32)
         text = "\n".join(" ".join(float(v).hex() for v in row) for row in rows) + "\n"
-        r = subprocess.run([str(exe)], input=text, capture_output=True, text=True)
+        r = subprocess.run([str(self.exe)], input=text, capture_output=True, text=True)
         if r.returncode != 0:
             raise CExportError(f"the generated C failed: {r.stderr[-2000:]}")
-    out = np.array([[float.fromhex(v) for v in line.split()] for line in r.stdout.splitlines() if line.strip()])
-    n = q.shape[1]
-    return out[:, :n], out[:, n:n + 3], out[:, n + 3:]
+        out = np.array([[float.fromhex(v) for v in line.split()] for line in r.stdout.splitlines() if line.strip()])
+        n = q.shape[1]
+        return out[:, :n], out[:, n:n + 3], out[:, n + 3:]
+
+    def close(self) -> None:
+        self._tmp.cleanup()
+
+    def __enter__(self) -> "CStep":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_c_step(c_dir: str | Path, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray,
+               cc: str = "gcc", sanitize: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Compile the generated step (see :class:`CStep`) and run it once on a batch of states."""
+    with CStep(c_dir, cc, sanitize) as step:
+        return step(q, q_target, goal)
+
+
+def closed_loop(step, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray, v_max: np.ndarray, dt: float,  # type: ignore[no-untyped-def]
+                steps: int, tol_m: float) -> dict[str, np.ndarray]:
+    """Roll a step function ``(q, q_target, goal) -> (q_target_next, tool, action)`` out with the
+    env's actuator model (:func:`dhlearn.actuator.track_targets`, one control period ``dt`` per
+    step), all goals at once: (B, n), (B, n), (B, 3) -> ``success`` (B,) (the tool came within
+    ``tol_m``), ``final_distance`` (B,) m, ``q`` (B, n) final positions. float32 like the MCU."""
+    from dhlearn.actuator import track_targets
+
+    q, qt, g = (np.asarray(a, dtype=np.float32) for a in (q, q_target, goal))
+    v = np.asarray(v_max, dtype=np.float32)
+    success = np.zeros(len(q), dtype=bool)
+    dist = np.full(len(q), np.inf)
+    for _ in range(steps):
+        qt_next, tool, _ = step(q, qt, g)
+        dist = np.linalg.norm(np.asarray(tool, dtype=np.float64) - g, axis=1)  # tool point of q (before the move)
+        success |= dist < tol_m
+        qt = np.asarray(qt_next, dtype=np.float32)
+        q, _ = track_targets(q, qt, v, np.float32(dt))
+        q = q.astype(np.float32)
+    _, tool, _ = step(q, qt, g)
+    dist = np.linalg.norm(np.asarray(tool, dtype=np.float64) - g, axis=1)
+    success |= dist < tol_m
+    return {"success": success, "final_distance": dist, "q": q}
 
 
 def check_c_parity(onnx_path: str | Path, c_dir: str | Path, states: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[str, float]:
