@@ -289,7 +289,15 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         raise DeployError(f"{_fault_text(st, info.watchdog_ms)}; check the arm, then clear it "
                           f"(dhlearn mcu clear --port {port_name}) and deploy again")
     try:
-        client.enable(timeout=link_timeout_s)
+        try:
+            client.enable(timeout=link_timeout_s)
+        except McuNackError as e:
+            if e.code not in (ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION):
+                raise
+            # the session ended before ENABLE (this host stalled past the MCU's watchdog, or
+            # another host's HELLO): open a new one, once, and check it as the first
+            info = _handshake(rt, client, dt, link_timeout_s)
+            client.enable(timeout=link_timeout_s)
     except McuError as e:
         raise DeployError(f"the MCU refused ENABLE: {e}") from e
 
@@ -358,11 +366,11 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                            else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
                 finish(True)
                 break
-            seq = client.set_joint_targets(out.q_target_next)
+            counter = client.set_joint_targets(out.q_target_next)
             t_out = time.perf_counter()
             lat.append(t_out - t_in)
             cyc.append(t_out - t_req)
-            reply = client.wait_state(seq, timeout=link_timeout_s)
+            reply = client.wait_state(counter, timeout=link_timeout_s)
             t_accept_us = reply.t_us
             q_target = out.q_target_next
             sent.append(q_target)

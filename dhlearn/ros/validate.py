@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from dhlearn.actuator import clamp_targets
-from dhlearn.config import RobotConfig
+from dhlearn.config import RobotConfig, reach_bound
 from dhlearn.protocol._generated import RANGE_TOLERANCE_RAD
 
 __all__ = [
@@ -132,13 +132,6 @@ def check_joint_target(config: RobotConfig, q: np.ndarray, where: str = "") -> n
             f"{where}joint {config.joint_names[i]} target {float(q[i]):.6g} rad is beyond its limits "
             f"[{lo[i]:.4f}, {hi[i]:.4f}] rad by more than the MCU's margin ({LIMIT_MARGIN_RAD} rad)")
     return clamp_targets(q, lo, hi)
-
-
-def reach_bound(config: RobotConfig) -> float:
-    """An upper bound (m) on the tool point's distance from the base origin: the sum of every
-    link length, offset and the tool offset (the triangle inequality along the chain)."""
-    links = sum(abs(j.a) + abs(j.d) for j in config.joints)
-    return float(links + math.sqrt(sum(x * x for x in config.tool.xyz)))
 
 
 def _position(config: RobotConfig, xyz: Sequence[float]) -> np.ndarray:
