@@ -252,42 +252,22 @@ typedef union {
     dhl_set_gripper_t gripper;
 } host_msg_t;
 
-/* Unpacks f's payload; returns 0 or the NACK code. *session_cmd: whether it carries the prefix. */
-static uint8_t unpack(const dhl_frame_t *f, host_msg_t *u, bool *session_cmd, uint32_t *sid, uint32_t *ctr,
-                      uint8_t *detail)
+/* Unpacks f's payload with the generated code; returns 0 or the NACK code (and its detail). */
+static uint8_t unpack(const dhl_frame_t *f, host_msg_t *u, uint8_t *detail)
 {
     const uint8_t *p = f->payload;
     size_t n = f->length;
-    uint8_t err;
-    *session_cmd = true;
     switch (f->msg_type) {
-    case DHL_MSG_HELLO: *session_cmd = false; return dhl_hello_unpack(&u->hello, p, n, detail);
-    case DHL_MSG_GET_STATE: *session_cmd = false; return dhl_get_state_unpack(&u->get_state, p, n, detail);
-    case DHL_MSG_HEARTBEAT: err = dhl_heartbeat_unpack(&u->heartbeat, p, n, detail);
-        *sid = u->heartbeat.session_id; *ctr = u->heartbeat.counter; return err;
-    case DHL_MSG_ENABLE: err = dhl_enable_unpack(&u->enable, p, n, detail);
-        *sid = u->enable.session_id; *ctr = u->enable.counter; return err;
-    case DHL_MSG_DISABLE: err = dhl_disable_unpack(&u->disable, p, n, detail);
-        *sid = u->disable.session_id; *ctr = u->disable.counter; return err;
-    case DHL_MSG_CLEAR: err = dhl_clear_unpack(&u->clear, p, n, detail);
-        *sid = u->clear.session_id; *ctr = u->clear.counter; return err;
-    case DHL_MSG_END_SESSION: err = dhl_end_session_unpack(&u->end_session, p, n, detail);
-        *sid = u->end_session.session_id; *ctr = u->end_session.counter; return err;
-    case DHL_MSG_SET_JOINT_TARGETS: err = dhl_set_joint_targets_unpack(&u->targets, p, n, detail);
-        *sid = u->targets.session_id; *ctr = u->targets.counter; return err;
-    case DHL_MSG_SET_GRIPPER: err = dhl_set_gripper_unpack(&u->gripper, p, n, detail);
-        *sid = u->gripper.session_id; *ctr = u->gripper.counter; return err;
+    case DHL_MSG_HELLO: return dhl_hello_unpack(&u->hello, p, n, detail);
+    case DHL_MSG_GET_STATE: return dhl_get_state_unpack(&u->get_state, p, n, detail);
+    case DHL_MSG_HEARTBEAT: return dhl_heartbeat_unpack(&u->heartbeat, p, n, detail);
+    case DHL_MSG_ENABLE: return dhl_enable_unpack(&u->enable, p, n, detail);
+    case DHL_MSG_DISABLE: return dhl_disable_unpack(&u->disable, p, n, detail);
+    case DHL_MSG_CLEAR: return dhl_clear_unpack(&u->clear, p, n, detail);
+    case DHL_MSG_END_SESSION: return dhl_end_session_unpack(&u->end_session, p, n, detail);
+    case DHL_MSG_SET_JOINT_TARGETS: return dhl_set_joint_targets_unpack(&u->targets, p, n, detail);
+    case DHL_MSG_SET_GRIPPER: return dhl_set_gripper_unpack(&u->gripper, p, n, detail);
     default: return DHL_ERR_UNKNOWN_TYPE;
-    }
-}
-
-static bool known_host_type(uint8_t t)
-{
-    switch (t) {
-    case DHL_MSG_HELLO: case DHL_MSG_HEARTBEAT: case DHL_MSG_ENABLE: case DHL_MSG_DISABLE:
-    case DHL_MSG_ESTOP: case DHL_MSG_CLEAR: case DHL_MSG_GET_STATE: case DHL_MSG_END_SESSION:
-    case DHL_MSG_SET_JOINT_TARGETS: case DHL_MSG_SET_GRIPPER: return true;
-    default: return false;
     }
 }
 
@@ -312,7 +292,7 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
         send_nack(m, f, DHL_ERR_BAD_LENGTH, 0);
         return;
     }
-    if (!known_host_type(f->msg_type)) { /* includes every MCU -> host type (>= 0x80) */
+    if (!dhl_is_host_type(f->msg_type)) { /* from the schema; every MCU -> host type (>= 0x80) fails */
         send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
         return;
     }
@@ -322,15 +302,16 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
         return;
     }
     host_msg_t u;
-    bool session_cmd;
-    uint32_t sid = 0, ctr = 0;
     uint8_t detail = 0;
-    code = unpack(f, &u, &session_cmd, &sid, &ctr, &detail);
+    code = unpack(f, &u, &detail);
     if (code) {
         send_nack(m, f, code, detail);
         return;
     }
-    if (session_cmd) { /* 5.2 */
+    uint32_t sid = 0, ctr = 0;
+    if (dhl_is_session_type(f->msg_type)) { /* 5.2; the prefix sits at the same place in each */
+        sid = dhl_session_id(f->payload);
+        ctr = dhl_session_counter(f->payload);
         if (!m->session) {
             send_nack(m, f, DHL_ERR_NO_SESSION, 0);
             return;
@@ -402,7 +383,7 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
     case DHL_MSG_SET_GRIPPER:
         on_gripper(m, f, &u.gripper);
         break;
-    default: /* unreachable: known_host_type and unpack agree */
+    default: /* unreachable: dhl_is_host_type and unpack agree (ESTOP is handled first) */
         send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
         break;
     }

@@ -340,8 +340,11 @@ class SpecHost:
         self.counter += 1
         c = self.counter
         self.write(self.frame(spec.SET_JOINT_TARGETS, payload))
+        # the reply has last_rx_seq == seq; a stream frame sent before the MCU read this one may
+        # echo the same (stale) counter and must not be taken for it
         return self.wait(lambda r: (r.msg_type == spec.NACK and r.fields.get("seq") == seq)
-                         or (r.msg_type == spec.JOINT_STATE and r.fields.get("last_target_counter") == c))
+                         or (r.msg_type == spec.JOINT_STATE and r.fields.get("last_target_counter") == c
+                             and r.fields.get("last_rx_seq") == seq))
 
     def state(self) -> dict:
         self.replies.clear()
