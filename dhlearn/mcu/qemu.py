@@ -74,6 +74,9 @@ def toolchain_missing() -> list[str]:
 def build_firmware(build_dir: Path | None = None, *, extra: tuple[str, ...] = (), timeout: float = 300.0) -> Path:
     """``make -C firmware O=build_dir`` (default ``firmware/build``) with ``extra`` make
     arguments (e.g. ``("KEY=file",)``); returns the mps2-an386 ELF's path."""
+    if not (FIRMWARE_DIR / "Makefile").is_file():
+        raise FirmwareBuildError(f"no firmware sources at {FIRMWARE_DIR} (an installed package has none): run from a "
+                                 f"checkout, or build there and pass --elf")
     missing = toolchain_missing()
     if missing:
         raise FirmwareBuildError(f"cannot build the firmware: {', '.join(missing)} not found "
