@@ -14,7 +14,8 @@ from torch import Tensor, nn
 
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
-from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
+from dhlearn.kinematics.dh import (check_joint_shape, fk_and_jacobian, fk_chain, fk_position, jacobian_chain,
+                                  position_jacobian_columns)
 from dhlearn.kinematics.rotations import make_pose
 
 __all__ = ["Robot", "load_robot"]
@@ -104,6 +105,10 @@ class Robot(nn.Module):
         0 (base) to n (before the tool transform).
         """
         return fk_chain(q, *self._dh(), self.convention, self._tool(), all_frames=all_frames)
+
+    def fk_position(self, q: Tensor) -> Tensor:
+        """Tool point only (differentiable): q (..., n) rad -> (..., 3) m (see :func:`dhlearn.kinematics.fk_position`)."""
+        return fk_position(q, *self._dh(), self.convention, self._tool())
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Geometric Jacobian at the tool point in the base frame: q (..., n) -> (..., 6, n),

@@ -6,6 +6,7 @@ from dhlearn.kinematics.dh import (
     dh_transform,
     fk_and_jacobian,
     fk_chain,
+    fk_position,
     jacobian_chain,
     position_jacobian_columns,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "DHConvention",
     "dh_transform",
     "fk_chain",
+    "fk_position",
     "fk_and_jacobian",
     "jacobian_chain",
     "matrix_to_rpy",

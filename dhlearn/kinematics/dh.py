@@ -20,7 +20,7 @@ from torch import Tensor
 from dhlearn.convention import DHConvention
 
 __all__ = ["dh_transform", "fk_chain", "jacobian_chain", "fk_and_jacobian", "position_jacobian_columns",
-           "check_joint_shape"]
+           "fk_position", "check_joint_shape"]
 
 
 def check_joint_shape(q: Tensor, n: int) -> None:
@@ -188,7 +188,7 @@ def _walk(
     Returns ``(x, y, z, p)`` of the tool, the list of frames (if asked) and the joint axes and
     origins (if asked), each column ``(3, B)`` (or ``(3,)`` before the first joint).
     """
-    n = len(alpha)
+    n = alpha.shape[-1] if isinstance(alpha, Tensor) else len(alpha)  # (n,) or (B, n)
     check_joint_shape(q, n)
     dtype, device = q.dtype, q.device
     alpha_, a_, d_, off_ = (
@@ -200,7 +200,9 @@ def _walk(
         if any(off_):
             qt = qt + torch.tensor(off_, dtype=dtype, device=device).unsqueeze(-1)
     else:
-        qt = qt + theta_offset.to(dtype=dtype, device=device).unsqueeze(-1)  # type: ignore[union-attr]
+        off_t = theta_offset.to(dtype=dtype, device=device)  # type: ignore[union-attr]
+        # (n,) one arm: a column; (B, n) one arm per configuration: its transpose
+        qt = qt + (off_t.unsqueeze(-1) if off_t.dim() == 1 else off_t.reshape(-1, n).t())
     cs, ss = qt.cos().unbind(0), qt.sin().unbind(0)
 
     x, y, z, p = _basis(dtype, device)  # (3, 1) each: broadcast over B
@@ -309,6 +311,29 @@ def position_jacobian_columns(
     buf = q.new_empty((3, len(axes), B))
     _fill_linear(buf, axes, origins, p)
     return p.expand(3, B), buf
+
+
+def fk_position(
+    q: Tensor,
+    alpha: Param,
+    a: Param,
+    d: Param,
+    theta_offset: Param,
+    convention: DHConvention,
+    T_last_tool: Tensor | None = None,
+) -> Tensor:
+    """Tool point only: q (..., n) rad -> (..., 3) m, differentiable in q and in tensor DH parameters.
+
+    The cheapest FK for a loss on positions (a reach reward, backpropagated through a rollout): no
+    4x4 assembly, and with no tool transform the last joint's rotation is skipped. The DH
+    parameters may be (n,) (one arm) or (B, n) with ``q`` (B, n) (one arm per configuration:
+    domain randomization over the DH table). Its gradient in q is the position rows of
+    :func:`jacobian_chain` (``position_jacobian_columns`` gives them without autograd).
+    """
+    (_, _, _, p), _, _, _ = _walk(q, alpha, a, d, theta_offset, convention, T_last_tool, False, False,
+                                  want_pose=False)
+    batch = q.shape[:-1]
+    return p.expand(3, math.prod(batch)).t().reshape(batch + (3,))
 
 
 # Below this many configurations, with constant DH parameters, FK is a product of 4x4 matrices
