@@ -10,7 +10,13 @@ Two numbers per goal:
 - ``success``: the env's own episode semantics: the tool point came within the success radius
   (5 mm) at some step of the 100 (the episode ends there when ``terminate_on_success``);
 - ``final_distance``: the distance after all 100 steps with no early stop, i.e. whether the
-  policy also *holds* the goal; reported as statistics and as ``success_final`` (< 5 mm).
+  policy also *holds* the goal; reported as statistics and as ``success_final`` (< 5 mm),
+  ``within_1mm_final`` (< 1 mm), < 1 cm and < 5 cm.
+
+The goals are the first (N, n) block of draws and random starts the second, so a home-start and
+a random-start evaluation with the same seed use the same goals. A stateful actuator
+(``task_kwargs["actuator"]``) starts at rest; its sensor noise is drawn from a torch generator
+seeded with the goal seed.
 """
 
 from __future__ import annotations
@@ -55,9 +61,14 @@ def evaluate_policy(
     kwargs = dict(task_kwargs or {})
     task = ReachTask(**kwargs)
     rng = np.random.default_rng(seed)
-    u = torch.from_numpy(rng.random((n_goals, task.n_draw)))
+    u = torch.from_numpy(rng.random((n_goals, task.n)))  # goals first: the same for home and random starts
+    if task.n_draw > task.n:
+        u = torch.cat((u, torch.from_numpy(rng.random((n_goals, task.n_draw - task.n)))), 1)
     q, qt, goal = task.reset_from_uniform(u)
     obs = task.observe(q, qt, goal)
+    act_state = task.actuator_state(q, qt)
+    noise_gen = torch.Generator().manual_seed(int(seed))
+    noisy = task.actuator.noise_std > 0
     reached = torch.zeros(n_goals, dtype=torch.bool)
     first = torch.full((n_goals,), steps, dtype=torch.int64)
     min_dist = torch.full((n_goals,), float("inf"), dtype=torch.float64)
@@ -65,7 +76,9 @@ def evaluate_policy(
     with torch.no_grad():
         for t in range(steps):
             a = torch.as_tensor(np.asarray(act(obs.numpy().astype(np.float32)), dtype=np.float32))
-            res = task.step(q, qt, goal, a.reshape(n_goals, task.n))
+            noise = torch.randn(q.shape, generator=noise_gen, dtype=q.dtype) if noisy else None
+            res = task.step(q, qt, goal, a.reshape(n_goals, task.n), act_state=act_state, noise=noise)
+            act_state = res.act_state
             q, qt, obs = res.q, res.q_target, res.obs
             d = res.distance.double()  # type: ignore[union-attr]
             new = res.success & ~reached  # type: ignore[operator]
@@ -90,12 +103,14 @@ def evaluate_policy(
         "max_steps": steps,
         "success_rate": float(r.mean()),
         "success_final_rate": float((final < thr).mean()),
+        "within_1mm_final_rate": float((final < 0.001).mean()),
         "within_1cm_final_rate": float((final < 0.01).mean()),
         "within_5cm_final_rate": float((final < 0.05).mean()),
         "final_distance_m": stats(final),
         "min_distance_m": stats(min_dist.numpy()),
         "steps_to_success": stats(first.numpy()[r].astype(np.float64)) if r.any() else None,
         "task": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in kwargs.items()},
+        "actuator": task.actuator.describe(),
         "rollout_wall_s": wall,
     }
 

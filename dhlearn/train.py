@@ -33,7 +33,7 @@ from dhlearn.pretrain import TEACHERS, PretrainConfig
 __all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "load_train_config", "parse_train_config",
            "train", "ALGOS", "CURVE_SEED"]
 
-ALGOS = ("ppo", "sac")
+ALGOS = ("ppo", "sac", "apg")  # apg: dhlearn.learn (its own recipe classes, dhlearn.learn.config)
 CURVE_SEED = 2_000_000_029  # held-out goals for the learning curve (distinct from EVAL_SEED)
 _ALGO_KWARGS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "ppo": {
@@ -171,6 +171,10 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     from dhlearn.evaluate import EVAL_SEED
 
     src = source
+    if isinstance(data, Mapping) and data.get("algo") == "apg":  # analytic policy gradients: its own recipe
+        from dhlearn.learn.config import parse_apg_config
+
+        return parse_apg_config(data, source)  # type: ignore[return-value]
     if not isinstance(data, Mapping):
         raise ConfigError(src, "<root>", f"expected a mapping, got {type(data).__name__}")
     top = {"name", "algo", "seed", "total_timesteps", "env", "policy", "eval", "learning_rate", "lr_schedule",
@@ -300,7 +304,7 @@ def load_train_config(path: str | Path) -> TrainConfig:
         raise ConfigError(src, "env.robot", str(e)) from e
     if cfg.env.ik_feature:
         _check_ik_feature(robot, src, "env.ik_feature")
-    elif cfg.pretrain.enabled and cfg.env.ik_feature is None:
+    elif cfg.algo != "apg" and cfg.pretrain.enabled and cfg.env.ik_feature is None:
         _check_ik_feature(robot, src, "pretrain.teacher")
     return cfg
 
@@ -399,6 +403,10 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         force: overwrite an existing run of the same name.
         config_text: the recipe text to copy (default: read ``cfg.source``).
     """
+    if cfg.algo == "apg":
+        from dhlearn.learn.apg import train_apg
+
+        return train_apg(cfg, out_dir, progress=progress, force=force, config_text=config_text)
     import numpy as np
     import torch
     from stable_baselines3.common.callbacks import BaseCallback

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.torch_threads)
     from stable_baselines3 import PPO, SAC
 
-    model = {"ppo": PPO, "sac": SAC}[cfg.algo].load(model_path, device="cpu")
+    model = {"ppo": PPO, "sac": SAC, "apg": PPO}[cfg.algo].load(model_path, device="cpu")  # apg: a PPO zip
     seed = EVAL_SEED if args.seed is None else args.seed
     rep = evaluate_model(model, cfg.env.task_kwargs(), n_goals=args.goals, seed=seed)
     rep.update(run=cfg.name, algo=cfg.algo)

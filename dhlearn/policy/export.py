@@ -177,7 +177,7 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
         if not (run / f).exists():
             raise FileNotFoundError(f"{run} has no {f}: not a finished training run (dhlearn train writes it)")
     cfg = load_train_config(run / "config.yaml")
-    if cfg.algo == "ppo":
+    if cfg.algo in ("ppo", "apg"):  # an APG run saves its actor as an SB3 PPO model (dhlearn.learn.apg)
         from stable_baselines3 import PPO as Algo
     else:
         from stable_baselines3 import SAC as Algo

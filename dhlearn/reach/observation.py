@@ -253,10 +253,19 @@ class ReachObservation(nn.Module):
         delta = (q_ik - q_target[:, :k]) / self.step[:k].to(q) * ok
         return [delta.clamp(-1.0, 1.0), (delta / IK_FINE).clamp(-1.0, 1.0), ok]
 
-    def forward(self, q: Tensor, q_target: Tensor, goal: Tensor) -> Tensor:
+    def forward(self, q: Tensor, q_target: Tensor, goal: Tensor, dh: tuple[Tensor, ...] | None = None) -> Tensor:
+        """``dh``: optional per-arm DH parameters ``(alpha, a, d, theta_offset)``, each (B, n), for a
+        batch of different arms (domain randomization); None: the robot's own."""
         step = self.step.to(q)
         # the kernels' components-first layout (rows of B): no 4x4 assembly, no transposes
-        p, Jp = self.robot.position_jacobian_columns(q)  # (3, B) m, (3, n, B) m/rad
+        if dh is None:
+            p, Jp = self.robot.position_jacobian_columns(q)  # (3, B) m, (3, n, B) m/rad
+        else:
+            if self.ik_feature:
+                raise ValueError("the IK feature reads one arm's geometry: it cannot take per-arm DH parameters")
+            from dhlearn.kinematics.dh import position_jacobian_columns
+
+            p, Jp = position_jacobian_columns(q, *dh, self.robot.convention, self.robot._tool())
         e_rows = goal.t() - p  # (3, B) m
         e = e_rows.t()  # (B, 3) view
         dist = e_rows.square().sum(0).sqrt().unsqueeze(-1)  # (B, 1)

@@ -10,7 +10,9 @@ One control step (period ``config.control.dt``):
 1. ``q_target <- clip(q_target + clip(a, -1, 1) * step, lower, upper)``
    (:class:`dhlearn.reach.observation.ActionToTargets`; ``step = action_scale * v_max * dt``);
 2. joints follow with :func:`dhlearn.actuator.track_targets` (the simulated microcontroller's
-   actuator model: velocity-limited tracking);
+   actuator model: velocity-limited tracking), or, with ``actuator=ActuatorModel(...)``, with
+   :func:`dhlearn.actuator.actuator_step` (delay, lag, acceleration limit, noise; its state is
+   passed in and returned, ``StepResult.act_state``); the policy observes the measured joints;
 3. distance ``d = |goal - p(q)|`` (m), reward terms, success ``d < success_threshold``.
 
 Reward terms (``info`` keys; all <= 0 per step except the success bonus, so that ending an episode early on
@@ -32,7 +34,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from dhlearn.actuator import track_targets
+from dhlearn.actuator import ActuatorModel, ActuatorState, actuator_step, track_targets
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.robot import Robot
 from dhlearn.reach.observation import ActionToTargets, ReachObservation, obs_dim
@@ -71,6 +73,8 @@ class StepResult:
     terms: dict[str, Tensor] = field(default_factory=dict)  # name -> (B,)
     distance: Tensor | None = None  # (B,) m
     success: Tensor | None = None  # (B,) bool
+    act_state: ActuatorState | None = None  # the actuator's state (stateful actuator models only)
+    q_measured: Tensor | None = None  # (B, n) rad: the joints as observed (q plus the sensor noise)
 
 
 def _as_robot(robot: str | RobotConfig | Robot) -> Robot:
@@ -98,6 +102,8 @@ class ReachTask:
             float64 and far finer than the 5 mm success radius).
         ik_feature: add the closed-form IK slices to the observation
             (:mod:`dhlearn.reach.observation`); None (default): wherever the arm has them (the paper's arm).
+        actuator: the motor model (:class:`dhlearn.actuator.ActuatorModel`); None: the ideal
+            :func:`dhlearn.actuator.track_targets`.
     """
 
     def __init__(
@@ -111,6 +117,7 @@ class ReachTask:
         reward: RewardWeights = RewardWeights(),
         dtype: torch.dtype = torch.float32,
         ik_feature: bool | None = None,
+        actuator: ActuatorModel | None = None,
     ) -> None:
         if start not in ("home", "random"):
             raise ValueError(f"start must be 'home' or 'random', got {start!r}")
@@ -128,6 +135,7 @@ class ReachTask:
         self.action_scale = float(action_scale)
         self.terminate_on_success = bool(terminate_on_success)
         self.weights = reward
+        self.actuator = actuator if actuator is not None else ActuatorModel()
         self.lower = self.robot.lower.to(dtype)
         self.upper = self.robot.upper.to(dtype)
         self.v_max = self.robot.velocity_limit.to(dtype)
@@ -182,15 +190,37 @@ class ReachTask:
             terms["reward_action"] = torch.zeros_like(distance)
         return terms
 
-    def step(self, q: Tensor, q_target: Tensor, goal: Tensor, action: Tensor, action_term: bool = True) -> StepResult:
-        """One control period for B arms. action: (B, n) in [-1, 1] (clipped; NaN holds)."""
+    def actuator_state(self, q: Tensor, q_target: Tensor | None = None) -> ActuatorState | None:
+        """The actuator's initial state at rest at q (B, n); None for the ideal actuator (stateless)."""
+        return None if self.actuator.is_ideal else self.actuator.init_state(q, q_target)
+
+    def step(self, q: Tensor, q_target: Tensor, goal: Tensor, action: Tensor, action_term: bool = True,
+             act_state: ActuatorState | None = None, noise: Tensor | None = None) -> StepResult:
+        """One control period for B arms. action: (B, n) in [-1, 1] (clipped; NaN holds).
+
+        With a stateful actuator, ``act_state`` is its state (:meth:`actuator_state` at reset; q
+        is then ignored in favour of ``act_state.q``) and ``noise`` (B, n) standard-normal draws
+        when it has sensor noise; the reward and distance use the true joints, the observation the
+        measured ones.
+        """
         clean = self.action_map.clean(action.to(self.dtype))
         q_target = self.action_map.apply(q_target, clean)
-        q, _ = track_targets(q, q_target, self.v_max, self.dt)
-        obs = self.observe(q, q_target, goal)
-        # the observation's error slice is (goal - p) / reach: reuse it, no second FK
-        e = obs[:, self._error_slice] * self.observation.reach
+        if act_state is None and self.actuator.is_ideal:
+            q, _ = track_targets(q, q_target, self.v_max, self.dt)
+            q_meas = q
+        else:
+            if act_state is None:
+                raise ValueError(f"actuator {self.actuator.describe()!r} has state: pass act_state=task.actuator_state(q)")
+            act_state, q_meas = actuator_step(self.actuator, act_state, q_target, self.v_max, self.dt, noise=noise)
+            q = act_state.q
+        obs = self.observe(q_meas, q_target, goal)
+        if q_meas is q:
+            # the observation's error slice is (goal - p) / reach: reuse it, no second FK
+            e = obs[:, self._error_slice] * self.observation.reach
+        else:
+            e = goal - self.robot.fk_position(q)
         distance = e.square().sum(-1).sqrt()
         terms = self.reward_terms(distance, clean if action_term else None)
         reward = sum_terms(terms)
-        return StepResult(q, q_target, obs, reward, terms, distance, distance < self.success_threshold)
+        return StepResult(q, q_target, obs, reward, terms, distance, distance < self.success_threshold,
+                          act_state, q_meas)
