@@ -31,7 +31,7 @@ def _smoke_data(**over):
 def test_shipped_recipes_validate():
     for p in sorted((ROOT / "configs" / "train").glob("*.yaml")):
         cfg = load_train_config(p)
-        assert cfg.name == p.stem and cfg.algo in ("ppo", "sac")
+        assert cfg.name == p.stem and cfg.algo in ("ppo", "sac", "apg")
 
 
 @pytest.mark.parametrize(

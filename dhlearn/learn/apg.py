@@ -200,7 +200,7 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
         steps += W * env.B
         it += 1
         if it % 10 == 0:
-            writer.add_scalar("train/loss", float(loss), steps)
+            writer.add_scalar("train/loss", float(loss.detach()), steps)
             writer.add_scalar("train/mean_distance_m", float(dist_sum) / W, steps)
             writer.add_scalar("train/grad_norm", float(gnorm), steps)
             writer.add_scalar("train/learning_rate", lr, steps)

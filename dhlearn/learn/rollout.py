@@ -132,8 +132,10 @@ class DiffReach:
         dh = self.dh if self.randomize_dh else None
         return self.task.observation(self.q_meas, self.q_target, self.goal, dh)
 
-    def step(self, policy: Callable[[Tensor], Tensor]) -> StepOut:
-        """Observe, act, advance every arm one control period (as ``ReachTask.step``, differentiable)."""
+    def step(self, policy: Callable[[Tensor], Tensor], noise: Tensor | None = None) -> StepOut:
+        """Observe, act, advance every arm one control period (as ``ReachTask.step``, differentiable).
+
+        ``noise``: (B, n) standard-normal sensor draws (default: from the generator, when noise is on)."""
         t = self.task
         obs = self.observe()
         a = policy(obs)
@@ -141,7 +143,8 @@ class DiffReach:
         am = t.action_map
         self.q_target = self.clip(self.q_target + clean * am.step.to(self.q_target), am.lower.to(self.q_target),
                                   am.upper.to(self.q_target))  # ActionToTargets.apply
-        noise = torch.randn((self.B, self.n), generator=self.gen, dtype=self.dtype) if self.noise_on else None
+        if noise is None and self.noise_on:
+            noise = torch.randn((self.B, self.n), generator=self.gen, dtype=self.dtype)
         self.state, self.q_meas = actuator_step(
             self.model, self.state, self.q_target, t.v_max, t.dt, noise=noise,
             delay_steps=self.delay if self.model.delay_steps else 0,

@@ -1,0 +1,194 @@
+"""The analytic-policy-gradient trainer (dhlearn.learn) and the kernels it differentiates.
+
+References: the env's own step (:meth:`dhlearn.reach.task.ReachTask.step`, bit for bit),
+``fk_chain`` per arm (batched DH parameters), the position rows of the geometric Jacobian
+(autograd of ``fk_position``), central finite differences in float64 (the rollout's gradient),
+and SB3's ``predict`` + ONNX Runtime (export). Budget: about 20 s.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from dhlearn.actuator import ActuatorModel
+from dhlearn.config import ConfigError
+from dhlearn.kinematics import fk_chain, fk_position
+from dhlearn.learn.config import RandomizeConfig, parse_apg_config
+from dhlearn.learn.rollout import DiffReach
+from dhlearn.reach.task import ReachTask
+from dhlearn.robot import load_robot
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "configs" / "train" / "smoke_apg.yaml"
+FK_TOL = 1e-12  # m: float64 batched vs per-arm FK
+JAC_TOL = 1e-12  # m/rad: autograd of fk_position vs the geometric Jacobian
+FD_RTOL = 1e-5  # rollout gradient vs central differences (float64, h = 1e-6)
+
+
+@pytest.mark.parametrize("name", ["paper6r", "ur5"])
+def test_fk_position_per_arm_dh_and_its_gradient(name):
+    r = load_robot(name)
+    g = torch.Generator().manual_seed(0)
+    q = r.random_q(7, generator=g)
+    assert torch.equal(r.fk_position(q), r.fk(q)[:, :3, 3]) or (r.fk_position(q) - r.fk(q)[:, :3, 3]).abs().max() < FK_TOL
+    dh = [t + 0.01 * torch.randn((7, 6), generator=g, dtype=torch.float64) for t in (r.alpha, r.a, r.d, r.theta_offset)]
+    batched = fk_position(q, *dh, r.convention, r._tool())
+    per_arm = torch.stack([fk_chain(q[i:i + 1], *(t[i] for t in dh), r.convention, r._tool())[0, :3, 3] for i in range(7)])
+    assert (batched - per_arm).abs().max() < FK_TOL
+    # and the observation kernel takes the same batch of arms
+    p, _ = __import__("dhlearn.kinematics", fromlist=["x"]).position_jacobian_columns(q, *dh, r.convention, r._tool())
+    assert (p.t() - per_arm).abs().max() < FK_TOL
+    jac = torch.autograd.functional.jacobian(lambda x: r.fk_position(x).sum(0), q)  # (3, B, n)
+    assert (jac.permute(1, 0, 2) - r.jacobian(q)[:, :3]).abs().max() < JAC_TOL
+
+
+def _policy(obs_dim: int, n: int, dtype=torch.float32):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(obs_dim, 32), torch.nn.Tanh(), torch.nn.Linear(32, n)).to(dtype)
+    with torch.no_grad():
+        net[-1].weight.mul_(8.0)  # large outputs: the action clip and the velocity limit bind often
+    return net
+
+
+@pytest.mark.parametrize("actuator", [None, ActuatorModel(delay_steps=1, lag_tau=0.03, noise_std=0.002),
+                                      ActuatorModel(accel_limit=10.0)])
+def test_surrogate_rollout_is_the_env_bit_for_bit(actuator):
+    task = ReachTask(start="random", ik_feature=False, actuator=actuator)
+    net = _policy(task.obs_dim, task.n)
+    B = 64
+    for straight_through in (True, False):
+        env = DiffReach(task, B, None, torch.Generator().manual_seed(1), straight_through=straight_through)
+        q, qt, goal = env.state.q.clone(), env.q_target.clone(), env.goal.clone()
+        act_state = task.actuator_state(q, qt)
+        g = torch.Generator().manual_seed(2)
+        saturated = 0
+        for _ in range(15):
+            noise = torch.randn((B, 6), generator=g) if task.actuator.noise_std > 0 else None
+            obs_ref = task.observe(q if act_state is None else res.q_measured, qt, goal) if _ else None
+            out = env.step(net, noise=noise)
+            with torch.no_grad():
+                a = net(out.obs)
+                res = task.step(q, qt, goal, a, act_state=act_state, noise=noise)
+            saturated += int((a.abs() > 1).sum())
+            if obs_ref is not None:
+                assert torch.equal(out.obs.detach(), obs_ref)
+            assert torch.equal(env.q_target.detach(), res.q_target)
+            assert torch.equal(env.state.q.detach(), res.q)
+            assert torch.equal(out.distance.detach().square(), res.distance.square() + 1e-18) or \
+                (out.distance.detach() - res.distance).abs().max() < 1e-6
+            q, qt, act_state = res.q, res.q_target, res.act_state
+        assert saturated > 0  # the test exercised the clips
+        # the straight-through rollout has a gradient where the real one is cut by the clips
+        loss = out.distance.sum()
+        grads = torch.autograd.grad(loss, list(net.parameters()), allow_unused=True)
+        total = sum(float(gr.abs().sum()) for gr in grads if gr is not None)
+        assert np.isfinite(total) and (total > 0 or not straight_through)
+
+
+def test_rollout_gradient_matches_finite_differences():
+    """Without binding clips the rollout is smooth: autograd of the final distance with respect
+    to a policy's parameters equals central differences (float64)."""
+    task = ReachTask(start="random", ik_feature=False, dtype=torch.float64, action_scale=1.0,
+                     actuator=ActuatorModel(delay_steps=1, lag_tau=0.04))
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 8), torch.nn.Tanh(), torch.nn.Linear(8, 6)).double()
+    with torch.no_grad():
+        net[-1].weight.mul_(0.05)  # small actions: no clip binds
+    w = net[-1].bias
+
+    def final(straight: bool) -> torch.Tensor:
+        env = DiffReach(task, 8, None, torch.Generator().manual_seed(5), straight_through=straight)
+        for _ in range(6):
+            out = env.step(net)
+        return out.distance.sum()
+
+    g, = torch.autograd.grad(final(True), w)
+    h = 1e-6
+    fd = torch.zeros_like(w)
+    with torch.no_grad():
+        for i in range(w.numel()):
+            w[i] += h
+            up = final(False)
+            w[i] -= 2 * h
+            dn = final(False)
+            w[i] += h
+            fd[i] = (up - dn) / (2 * h)
+    assert torch.allclose(g, fd, rtol=FD_RTOL, atol=1e-9)
+
+
+def test_domain_randomization_draws_per_arm_dh_and_actuators():
+    task = ReachTask(start="random", ik_feature=False)
+    rnd = RandomizeConfig(delay_steps=(0, 2), lag_tau=(0.0, 0.05), noise_std_deg=(0.0, 0.2), dh_length_m=0.002,
+                          dh_angle_deg=0.2)
+    env = DiffReach(task, 256, rnd, torch.Generator().manual_seed(0))
+    a_nom = task.robot.a.float()
+    da = env.dh[1] - a_nom
+    assert da.abs().max() <= 0.002 + 1e-7 and da.std() > 0.0005  # uniform in +-2 mm, per arm
+    assert set(env.delay.tolist()) == {0, 1, 2} and env.tau.min() >= 0 and env.tau.max() <= 0.05
+    # each arm's goal is reachable by that arm: the tool point of its own DH table at some in-limit q
+    assert env.goal.shape == (256, 3) and torch.isfinite(env.goal).all()
+    out = env.step(_policy(task.obs_dim, 6))
+    assert torch.isfinite(out.distance).all()
+
+
+def _smoke(**over):
+    data = yaml.safe_load(SMOKE.read_text())
+    for k, v in over.items():
+        data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) else v
+    return data
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"apg": {"window": 0}}, "apg.window"),
+    ({"apg": {"colour": 1}}, "apg.colour"),
+    ({"env": {"actuator": {"delay_steps": -1}}}, "env.actuator"),
+    ({"env": {"start": "sideways"}}, "env.start"),
+    ({"randomize": {"lag_tau": [0.1, 0.0]}}, "randomize.lag_tau"),
+    ({"randomize": {"delay_steps": [0, 1.5]}}, "randomize.delay_steps"),
+    ({"loss": {"precision_eps": 0.0}}, "loss.precision_eps"),
+    ({"policy": {"net_arch": [8, -1]}}, "policy.net_arch"),
+    ({"name": "../x"}, "name"),
+])
+def test_bad_apg_recipes_name_file_and_field(change, field):
+    with pytest.raises(ConfigError) as err:
+        parse_apg_config(_smoke(**change), "r.yaml")
+    assert err.value.field == field and str(err.value).startswith(f"r.yaml: {field}")
+
+
+def test_smoke_apg_run_evaluates_exports_and_matches_onnx(tmp_path, capsys):
+    from dhlearn.cli import main
+    from dhlearn.policy.export import export_policy, load_run, random_states
+    from dhlearn.policy.runtime import PolicyRuntime
+    from dhlearn.train import load_train_config
+
+    cfg = load_train_config(SMOKE)
+    assert cfg.algo == "apg" and cfg.env.actuator.delay_steps == 1
+    assert main(["train", str(SMOKE), "--out", str(tmp_path), "--no-progress"]) == 0
+    run = tmp_path / "smoke_apg"
+    for name in ("config.yaml", "model.zip", "eval.json", "curve.json", "learning_curve.png"):
+        assert (run / name).is_file() and (run / name).stat().st_size > 0, name
+    assert list((run / "tb").rglob("events.out.tfevents.*"))
+    rep = json.loads((run / "eval.json").read_text())
+    assert rep["algo"] == "apg" and rep["timesteps"] > 0 and rep["n_goals"] == 32
+    assert "delay 1 period" in rep["actuator"] and set(rep["variants"]) == {
+        "home/ideal", "home/delay1_noise0.1deg", "random/ideal", "random/delay1_noise0.1deg"}
+    capsys.readouterr()
+    assert main(["eval", str(run), "--goals", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["n_goals"] == 16
+    # export through the existing path; ONNX Runtime equals the env's observation + SB3 predict + action map
+    onnx_path, meta_path = export_policy(run, tmp_path / "export", check_states=100)
+    loaded = load_run(run)
+    task = loaded["task"]
+    q, qt, goal = random_states(task, 500, seed=9)
+    with torch.no_grad():
+        a = loaded["model"].predict(task.observe(q, qt, goal).numpy(), deterministic=True)[0]
+        ref = task.action_map(qt, torch.as_tensor(a)).numpy()
+    out = PolicyRuntime(onnx_path).step(q.numpy(), qt.numpy(), goal.numpy())
+    assert np.max(np.abs(out.q_target_next - ref)) < 1e-5
+    assert json.loads(meta_path.read_text())["run"]["algo"] == "apg"
