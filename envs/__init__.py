@@ -2,6 +2,8 @@
 
 ``import envs`` registers (needs gymnasium only; torch is loaded when an env is made):
 
+- ``dhlearn/Reach-v2``: :class:`envs.reach.ReachEnv` from random in-limit starts, no closed-form
+  slices on any arm (``4 n + 13`` values), optional ``actuator=ActuatorModel(...)``,
 - ``dhlearn/Reach-v1``: :class:`envs.reach.ReachEnv` (Box observation; the closed-form IK slices
   wherever the arm has them, 44 values on the paper's arm),
 - ``dhlearn/Reach-v0``: the same env with its first observation (no IK slices, 37 values on a 6-joint
@@ -25,9 +27,10 @@ from dhlearn._lazy import lazy_getattr
 import gymnasium as gym
 
 __all__ = ["ReachEnv", "ReachGoalEnv", "ReachVecEnv", "ReachTask", "RewardWeights", "ReachObservation",
-           "ActionToTargets", "REACH_ID", "REACH_V0_ID", "REACH_GOAL_ID", "MAX_EPISODE_STEPS"]
+           "ActionToTargets", "REACH_ID", "REACH_V0_ID", "REACH_V2_ID", "REACH_GOAL_ID", "MAX_EPISODE_STEPS"]
 
-REACH_ID = "dhlearn/Reach-v1"  # the current Reach version
+REACH_ID = "dhlearn/Reach-v1"  # the home-start Reach version the shipped PPO policy was trained on
+REACH_V2_ID = "dhlearn/Reach-v2"  # random starts, no closed form: the latest version
 REACH_V0_ID = "dhlearn/Reach-v0"
 REACH_GOAL_ID = "dhlearn/ReachGoal-v0"
 MAX_EPISODE_STEPS = 100  # = dhlearn.reach.task.MAX_EPISODE_STEPS (kept here so registration needs no torch)
@@ -35,6 +38,7 @@ MAX_EPISODE_STEPS = 100  # = dhlearn.reach.task.MAX_EPISODE_STEPS (kept here so 
 _REGISTRY: tuple[tuple[str, str, dict[str, object]], ...] = (
     (REACH_V0_ID, "envs.reach:ReachEnv", {"ik_feature": False}),
     (REACH_ID, "envs.reach:ReachEnv", {}),
+    (REACH_V2_ID, "envs.reach:ReachEnv", {"start": "random", "ik_feature": False}),
     (REACH_GOAL_ID, "envs.reach_goal:ReachGoalEnv", {}),
 )
 for _id, _entry, _kwargs in _REGISTRY:

@@ -1,4 +1,15 @@
-"""``dhlearn/Reach-v1`` (and ``-v0``): move the tool point of a DH arm to a goal position.
+"""``dhlearn/Reach-v2`` (and ``-v1``, ``-v0``): move the tool point of a DH arm to a goal position.
+
+Version history (``gym.make`` keyword arguments override any of these defaults):
+
+- ``Reach-v0``: starts at home; the first observation (``4 n + 13`` values, no closed-form slices).
+- ``Reach-v1``: starts at home; the closed-form IK slices wherever the arm has them (44 values on
+  the paper's arm, ``4 n + 13`` elsewhere).
+- ``Reach-v2``: starts at a uniformly random in-limit configuration (goals, as always, the tool
+  points of uniformly random in-limit configurations: the whole reachable workspace); no
+  closed-form slices on any arm (``4 n + 13`` values), so it is the same task on every DH arm;
+  takes ``actuator=dhlearn.actuator.ActuatorModel(...)`` (delay, lag, acceleration limit, sensor
+  noise drawn from the env's ``np_random``; the default is the ideal actuator).
 
 The single env is the batch-1 case of :class:`dhlearn.reach.task.ReachTask`, the same kernels that
 :class:`dhlearn.reach.vec_env.ReachVecEnv` runs for N arms.
@@ -104,6 +115,7 @@ class ReachEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
         self._q = self._q_target = self._goal = None  # (1, n), (1, n), (1, 3) tensors
+        self._act = None  # the actuator's state (stateful actuator models only)
         self._obs: torch.Tensor | None = None
 
     def _make_observation_space(self) -> spaces.Space:
@@ -127,6 +139,7 @@ class ReachEnv(gym.Env):
             q = self.task.robot.clamp(torch.as_tensor(qs, dtype=self.task.dtype).reshape(1, -1))
             q_target = q.clone()
         self._q, self._q_target, self._goal = q, q_target, goal
+        self._act = self.task.actuator_state(q, q_target)  # None for the ideal actuator
 
     def _observation(self) -> Any:
         return self._obs[0].numpy().astype(np.float32)  # type: ignore[index]
@@ -147,8 +160,12 @@ class ReachEnv(gym.Env):
         if self._q is None:
             raise RuntimeError("call reset() before step()")
         a = torch.as_tensor(np.asarray(action, dtype=np.float32).reshape(1, self.task.n))
-        res = self.task.step(self._q, self._q_target, self._goal, a, action_term=action_term)  # type: ignore[arg-type]
-        self._q, self._q_target, self._obs = res.q, res.q_target, res.obs
+        noise = None
+        if self.task.actuator.noise_std > 0:  # sensor noise from the env's own stream
+            noise = torch.from_numpy(self.np_random.standard_normal((1, self.task.n))).to(self.task.dtype)
+        res = self.task.step(self._q, self._q_target, self._goal, a, action_term=action_term,  # type: ignore[arg-type]
+                             act_state=self._act, noise=noise)
+        self._q, self._q_target, self._obs, self._act = res.q, res.q_target, res.obs, res.act_state
         info: dict[str, Any] = {k: float(v[0]) for k, v in res.terms.items()}
         info["distance"] = float(res.distance[0])  # type: ignore[index]
         info["is_success"] = bool(res.success[0])  # type: ignore[index]

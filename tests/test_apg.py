@@ -192,3 +192,26 @@ def test_smoke_apg_run_evaluates_exports_and_matches_onnx(tmp_path, capsys):
     out = PolicyRuntime(onnx_path).step(q.numpy(), qt.numpy(), goal.numpy())
     assert np.max(np.abs(out.q_target_next - ref)) < 1e-5
     assert json.loads(meta_path.read_text())["run"]["algo"] == "apg"
+
+
+def test_reach_v2_random_starts_no_closed_form_and_a_stateful_actuator():
+    import gymnasium as gym
+
+    import envs
+
+    env = gym.make(envs.REACH_V2_ID, actuator=ActuatorModel(delay_steps=1, noise_std=0.01))
+    assert env.observation_space.shape == (37,)  # no closed-form slices, also on the paper's arm
+    assert gym.make(envs.REACH_V2_ID, robot="ur5").observation_space.shape == (37,)
+    starts = []
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        starts.append(env.unwrapped._q[0].clone())
+    assert not torch.equal(starts[0], starts[1])  # random starts, not home
+    q0 = env.unwrapped._q.clone()
+    _, _, _, _, info = env.step(np.ones(6, np.float32))
+    assert np.allclose(info["q"], q0[0].double().numpy())  # one period of delay: the joints have not moved yet
+    _, _, _, _, info = env.step(np.ones(6, np.float32))
+    assert not np.allclose(info["q"], q0[0].double().numpy())
+    # the observation is of the noisy measurement, the distance of the true joints
+    obs_q = env.unwrapped.task.observation.center + env.unwrapped._obs[0, :6].double() * env.unwrapped.task.observation.half_range
+    assert 0 < float((obs_q - torch.as_tensor(info["q"])).abs().max()) < 0.1

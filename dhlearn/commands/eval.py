@@ -10,9 +10,14 @@ DESCRIPTION = """\
 Evaluate the policy of a training run (runs/<name>/model.zip with its config.yaml) on held-out
 goals drawn with a fixed seed that training never uses, one deterministic episode per goal.
 
+--start and the actuator options override the run's task: `--start both` evaluates home and
+random starts over the same goals; `--delay 1 --noise-deg 0.1` adds one control period of
+transport delay and 0.1 deg of joint-angle noise (dhlearn.actuator.ActuatorModel).
+
 example:
   dhlearn eval runs/reach_ppo
   dhlearn eval runs/reach_ppo --goals 5000 --json
+  dhlearn eval runs/reach_apg --start both --delay 1 --noise-deg 0.1
 """
 
 
@@ -22,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="goal seed (default: the fixed held-out seed)")
     parser.add_argument("--json", action="store_true", help="print the full report as JSON")
     parser.add_argument("--write", action="store_true", help="also write <run>/eval.json")
+    parser.add_argument("--start", choices=("run", "home", "random", "both"), default="run",
+                        help="start configurations (default: the run's; both: home and random over the same goals)")
+    act = parser.add_argument_group("actuator (default: the run's)")
+    act.add_argument("--delay", type=int, default=None, metavar="K", help="transport delay (control periods)")
+    act.add_argument("--lag-tau", type=float, default=None, metavar="S", help="first-order velocity lag (s)")
+    act.add_argument("--accel-limit", type=float, default=None, metavar="A", help="acceleration limit (rad/s^2)")
+    act.add_argument("--noise-deg", type=float, default=None, metavar="DEG", help="joint-angle noise std (deg)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +62,24 @@ def run(args: argparse.Namespace) -> int:
 
     model = {"ppo": PPO, "sac": SAC, "apg": PPO}[cfg.algo].load(model_path, device="cpu")  # apg: a PPO zip
     seed = EVAL_SEED if args.seed is None else args.seed
-    rep = evaluate_model(model, cfg.env.task_kwargs(), n_goals=args.goals, seed=seed)
+    import dataclasses
+    import math
+
+    from dhlearn.actuator import ActuatorModel
+
+    kwargs = cfg.env.task_kwargs()
+    base = kwargs.get("actuator") or ActuatorModel()
+    over = {k: v for k, v in (("delay_steps", args.delay), ("lag_tau", args.lag_tau), ("accel_limit", args.accel_limit),
+                              ("noise_std", None if args.noise_deg is None else math.radians(args.noise_deg)))
+            if v is not None}
+    try:
+        kwargs["actuator"] = dataclasses.replace(base, **over)
+    except ValueError as e:
+        print(f"dhlearn eval: {e}", file=sys.stderr)
+        return 2
+    starts = {"run": [kwargs["start"]], "both": ["home", "random"]}.get(args.start, [args.start])
+    reps = {s: evaluate_model(model, dict(kwargs, start=s), n_goals=args.goals, seed=seed) for s in starts}
+    rep = reps[starts[0]] if len(starts) == 1 else dict(reps[starts[0]], by_start=reps)
     rep.update(run=cfg.name, algo=cfg.algo)
     if args.write:
         old = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
@@ -59,15 +88,21 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
+    for start, r in reps.items():
+        _print(cfg, r, seed, start)
+    return 0
+
+
+def _print(cfg, rep, seed, start) -> None:  # type: ignore[no-untyped-def]
     fd, md = rep["final_distance_m"], rep["min_distance_m"]
     mm = 1e3
-    print(f"run {cfg.name} ({cfg.algo}), {rep['n_goals']} held-out goals (seed {seed}), {rep['max_steps']} steps each")
+    print(f"run {cfg.name} ({cfg.algo}), {rep['n_goals']} held-out goals (seed {seed}), {rep['max_steps']} steps each, "
+          f"{start} starts, actuator: {rep['actuator']}")
     print(f"  success (within {rep['success_threshold_m'] * mm:.0f} mm at some step): {rep['success_rate']:.1%}")
     print(f"  still within {rep['success_threshold_m'] * mm:.0f} mm at the last step:   {rep['success_final_rate']:.1%}"
-          f"   (< 1 cm {rep['within_1cm_final_rate']:.1%}, < 5 cm {rep['within_5cm_final_rate']:.1%})")
+          f"   (< 1 mm {rep['within_1mm_final_rate']:.1%}, < 1 cm {rep['within_1cm_final_rate']:.1%}, < 5 cm {rep['within_5cm_final_rate']:.1%})")
     print(f"  final distance (mm): mean {fd['mean'] * mm:.2f}  median {fd['median'] * mm:.2f}  p90 {fd['p90'] * mm:.2f}"
           f"  p99 {fd['p99'] * mm:.2f}  max {fd['max'] * mm:.2f}")
     print(f"  closest approach (mm): median {md['median'] * mm:.2f}  p99 {md['p99'] * mm:.2f}  max {md['max'] * mm:.2f}")
     if rep["steps_to_success"]:
         print(f"  steps to success: median {rep['steps_to_success']['median']:.0f}  p90 {rep['steps_to_success']['p90']:.0f}")
-    return 0

@@ -95,6 +95,33 @@ def _evaluate(model: Any, task_kwargs: dict[str, Any], n_goals: int, seed: int |
     return evaluate_model(model, task_kwargs, n_goals=n_goals, seed=EVAL_SEED if seed is None else seed)
 
 
+def _warm_start(env: Any, act: Any, params: list[Any], cfg: Any, task: Any) -> dict[str, Any]:
+    """Regress the actor onto the observation's ``dls`` slice (the damped least-squares step from
+    the differentiable Jacobian, in action units) on the states of its own rollout (DAgger-style:
+    the states come from the policy being fitted). No gradient through the rollout here."""
+    import torch
+
+    sl = next(p for p in task.observation.layout if p["name"] == "dls")
+    dls = slice(sl["start"], sl["start"] + sl["size"])
+    opt = torch.optim.Adam(params, lr=cfg.apg.learning_rate)
+    t0 = time.perf_counter()
+    total = 0.0
+    for _ in range(cfg.apg.warm_start_iterations):
+        with torch.no_grad():
+            obs = env.observe()
+        loss = (act(obs) - obs[:, dls]).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            env.step(act)
+        env.detach()
+        env.reset(env.elapsed >= cfg.apg.episode_steps)
+        total = float(loss.detach())
+    return {"iterations": cfg.apg.warm_start_iterations, "env_steps": cfg.apg.warm_start_iterations * env.B,
+            "final_mse": total, "wall_s": time.perf_counter() - t0}
+
+
 def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, force: bool = False,
               config_text: str | None = None) -> Path:
     """Train an :class:`dhlearn.learn.config.ApgConfig` and write ``<out_dir>/<cfg.name>/``. Returns the run directory."""
@@ -167,7 +194,13 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
 
         bar = tqdm(total=int(wall) if wall is not None else cfg.apg.iterations,
                    unit="s" if wall is not None else "it", desc=f"apg {cfg.name}")
-    curve_point(0)
+    warm = None
+    if cfg.apg.warm_start_iterations > 0:
+        warm = _warm_start(env, act, params, cfg, task)
+        steps += warm["env_steps"]
+        curve_point(0)
+    else:
+        curve_point(0)
     last_curve = time.perf_counter()
     it = 0
     stopped_by_wall = False
@@ -238,7 +271,7 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
     report.update(
         run=cfg.name, algo=cfg.algo, seed=cfg.seed, timesteps=steps, iterations=it, train_wall_s=train_wall,
         curve_eval_wall_s=eval_time, stopped_by_max_wall=stopped_by_wall, torch_threads=cfg.torch_threads,
-        load_average=list(os.getloadavg()), variants=variants,
+        load_average=list(os.getloadavg()), variants=variants, warm_start=warm,
         machine={"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version()},
         date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
     )

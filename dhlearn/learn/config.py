@@ -11,8 +11,8 @@ hands an ``algo: apg`` recipe to :func:`parse_apg_config`. Errors name the file 
                 dh_length_m, dh_angle_deg                                    # uniform +- DH uncertainty
     policy:     net_arch, activation
     apg:        window, episode_steps, learning_rate, lr_schedule, grad_clip, max_wall_s,
-                iterations, straight_through, gamma, loss{distance, precision, precision_eps,
-                action, saturation}
+                iterations, straight_through, gamma, warm_start_iterations
+    loss:       distance, precision, precision_eps, action, saturation
     eval:       goals, curve_goals, curve_every_s
 """
 
@@ -105,6 +105,8 @@ class ApgOptions:
     iterations: int = 1_000_000
     straight_through: bool = True  # straight-through clamps (exact forward) in the rollout's clips
     gamma: float = 1.0  # per-step weight within a window
+    warm_start_iterations: int = 0  # first regress the actor on the observation's DLS step (a teacher from the
+    #                                 differentiable Jacobian, no closed form), on the rollout's own states
 
 
 @dataclass(frozen=True)

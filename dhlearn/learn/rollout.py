@@ -6,7 +6,8 @@ action map, the actuator (:func:`dhlearn.actuator.actuator_step`) and the tool p
 (:func:`dhlearn.kinematics.fk_position`) are all torch ops. The forward pass is the env's:
 :meth:`DiffReach.step` runs exactly the ops of :meth:`dhlearn.reach.task.ReachTask.step`, and with
 ``straight_through`` its clips are :func:`dhlearn.learn.surrogate.st_clamp` (same forward, bit for
-bit; tested), so a saturated action or a binding velocity limit does not zero the gradient.
+bit; tested), so a saturated action or a binding velocity limit does not zero the gradient (the
+joint-limit clip of the targets keeps its true gradient).
 
 Per arm, at every reset: a goal (the tool point of a uniform in-limit configuration of *that*
 arm), a start (home or uniform in the limits), and, with a :class:`RandomizeConfig`, its
@@ -141,8 +142,10 @@ class DiffReach:
         a = policy(obs)
         clean = self.clip(torch.nan_to_num(a.to(self.dtype), nan=0.0), -1.0, 1.0)  # ActionToTargets.clean
         am = t.action_map
-        self.q_target = self.clip(self.q_target + clean * am.step.to(self.q_target), am.lower.to(self.q_target),
-                                  am.upper.to(self.q_target))  # ActionToTargets.apply
+        # ActionToTargets.apply; the joint-limit clip keeps its true (zero) gradient: a straight-through
+        # one would tell the policy that pushing a target past its limit moves the joint
+        self.q_target = (self.q_target + clean * am.step.to(self.q_target)).clip(am.lower.to(self.q_target),
+                                                                                  am.upper.to(self.q_target))
         if noise is None and self.noise_on:
             noise = torch.randn((self.B, self.n), generator=self.gen, dtype=self.dtype)
         self.state, self.q_meas = actuator_step(
