@@ -215,3 +215,48 @@ def test_reach_v2_random_starts_no_closed_form_and_a_stateful_actuator():
     # the observation is of the noisy measurement, the distance of the true joints
     obs_q = env.unwrapped.task.observation.center + env.unwrapped._obs[0, :6].double() * env.unwrapped.task.observation.half_range
     assert 0 < float((obs_q - torch.as_tensor(info["q"])).abs().max()) < 0.1
+
+
+SHIPPED_APG = ROOT / "runs" / "reach_apg"
+DEPLOY_REACH_TOL = 0.005  # m: the issue's success radius
+DEPLOY_PARITY_TOL = 1e-4  # rad: deployed joint trajectory vs the env rollout (as tests/test_deploy.py)
+
+
+def test_shipped_apg_policy_exports_and_deploys_through_the_protocol(tmp_path):
+    """The shipped APG run -> ONNX -> ``dhlearn deploy`` (torch-free) against ``dhlearn mcu-sim`` on a
+    pty: the goal is reached and the joint trajectory equals the env's (ideal actuator, as the
+    simulated firmware's) from the same start."""
+    from dhlearn.policy.export import export_policy, load_run
+    from envs.reach import ReachEnv
+    from test_deploy import Sim, _deploy_proc
+
+    assert (SHIPPED_APG / "model.zip").exists(), f"no shipped APG policy at {SHIPPED_APG}: dhlearn train configs/train/reach_apg.yaml"
+    onnx_path, _ = export_policy(SHIPPED_APG, tmp_path / "export", check_states=100)
+    loaded = load_run(SHIPPED_APG)
+    task = loaded["task"]
+    goal = task.goals_from_uniform(torch.from_numpy(np.random.default_rng(11).random((1, 6))))[0].double().numpy()
+    sim = Sim()
+    try:
+        proc = _deploy_proc(onnx_path, sim.port, goal, tmp_path / "r.json", "--timeout", "8")
+        out, err = proc.communicate(timeout=60)
+    finally:
+        sim.stop()
+    assert proc.returncode == 0, out + err
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["outcome"] == "success" and res["error_m"] < DEPLOY_REACH_TOL
+    q = np.asarray(res["q"])
+    env = ReachEnv(**{**loaded["task_kwargs"], "actuator": None, "terminate_on_success": False})
+    obs, _ = env.reset(options={"goal": goal, "q": q[0]})
+    ref = [q[0]]
+    for _ in range(res["steps"]):
+        obs, _, _, _, info = env.step(loaded["model"].predict(obs, deterministic=True)[0])
+        ref.append(info["q"])
+    assert np.max(np.abs(q - np.asarray(ref))) < DEPLOY_PARITY_TOL
+
+
+def test_ik_guidance_targets_are_in_limit_solutions_of_the_goals():
+    task = ReachTask(start="random", ik_feature=False, dtype=torch.float64)
+    env = DiffReach(task, 32, None, torch.Generator().manual_seed(4), ik_guidance=True)
+    q_ik = env.q_ik
+    assert bool(task.robot.within_limits(q_ik).all())
+    assert (task.robot.fk_position(q_ik) - env.goal).norm(dim=-1).max() < 1e-4  # LM tolerance 1e-5 m (+ polish)

@@ -155,7 +155,8 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
     task_kwargs = cfg.env.task_kwargs()
     task = ReachTask(**task_kwargs)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
-    env = DiffReach(task, cfg.env.num_envs, cfg.randomize, gen, straight_through=cfg.apg.straight_through)
+    env = DiffReach(task, cfg.env.num_envs, cfg.randomize, gen, straight_through=cfg.apg.straight_through,
+                    ik_guidance=cfg.loss.ik_guidance > 0)
     W, T = cfg.apg.window, cfg.apg.episode_steps
     # staggered episodes: arm i starts at a random phase (a multiple of the window)
     env.elapsed[:] = torch.randint(0, max(T // W, 1), (env.B,), generator=gen) * W
@@ -222,6 +223,10 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
             clean = st_clamp(a, -1.0, 1.0)
             per = (L.distance * d + L.precision * torch.log1p(d / L.precision_eps)
                    + L.action * clean.square().mean(-1) + L.saturation * (a.abs() - 1.0).relu().square().mean(-1))
+            if env.ik_guidance:  # pseudo-Huber pull of the joints toward the reset's IK solution
+                dq = env.state.q - env.q_ik
+                dl = L.ik_guidance_delta
+                per = per + L.ik_guidance * ((dq.square() + dl * dl).sqrt() - dl).mean(-1)
             loss = loss + gamma_w[k] * per.mean()
             dist_sum = dist_sum + d.detach().mean()
         opt.zero_grad(set_to_none=True)

@@ -12,7 +12,7 @@ hands an ``algo: apg`` recipe to :func:`parse_apg_config`. Errors name the file 
     policy:     net_arch, activation
     apg:        window, episode_steps, learning_rate, lr_schedule, grad_clip, max_wall_s,
                 iterations, straight_through, gamma, warm_start_iterations
-    loss:       distance, precision, precision_eps, action, saturation
+    loss:       distance, precision, precision_eps, action, saturation, ik_guidance, ik_guidance_delta
     eval:       goals, curve_goals, curve_every_s
 """
 
@@ -92,6 +92,9 @@ class ApgLoss:
     precision_eps: float = 0.001  # m
     action: float = 0.01
     saturation: float = 1.0  # weight of mean(relu(|a| - 1)^2): keeps the raw action inside the clip
+    ik_guidance: float = 0.0  # weight of a joint-space pull toward an in-limit LM IK solution of the goal
+    #                           (solved at reset, warm-started from the start): teaches the way around a limit
+    ik_guidance_delta: float = 0.05  # rad: the pull is pseudo-Huber, quadratic (weak) within this of the solution
 
 
 @dataclass(frozen=True)
@@ -268,6 +271,8 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
     for k in ("distance", "precision", "action", "saturation"):
         _positive(getattr(loss, k), src, f"loss.{k}", strict=False)
     _positive(loss.precision_eps, src, "loss.precision_eps")
+    _positive(loss.ik_guidance, src, "loss.ik_guidance", strict=False)
+    _positive(loss.ik_guidance_delta, src, "loss.ik_guidance_delta")
     ev = _section(ApgEvalConfig, data.get("eval"), src, "eval")
     for k in ("goals", "curve_goals", "curve_every_s"):
         _positive(getattr(ev, k), src, f"eval.{k}")

@@ -49,7 +49,7 @@ class DiffReach:
     """
 
     def __init__(self, task: Any, num_envs: int, randomize: Any = None, generator: torch.Generator | None = None,
-                 straight_through: bool = True) -> None:
+                 straight_through: bool = True, ik_guidance: bool = False) -> None:
         self.task = task
         self.B = int(num_envs)
         self.n = task.n
@@ -79,6 +79,8 @@ class DiffReach:
         self.tau = torch.full((B, 1), base.lag_tau, dtype=dt)
         self.sigma = torch.full((B, 1), base.noise_std, dtype=dt)
         self.dh = tuple(t.unsqueeze(0).expand(B, n).clone() for t in self.dh_nominal)
+        self.ik_guidance = bool(ik_guidance)
+        self.q_ik = torch.zeros((B, n), dtype=dt)  # in-limit IK solution of each goal (with ik_guidance)
         self.reset(torch.ones(B, dtype=torch.bool))
 
     # ------------------------------------------------------------------ resets
@@ -115,12 +117,25 @@ class DiffReach:
             q = t.lower + self._uniform((k, n)) * (t.upper - t.lower)
         else:
             q = t.home.expand(k, n).clone()
+        if self.ik_guidance:
+            self.q_ik = _put(self.q_ik, idx, self._solve_ik(goal, q))
         st = self.model.init_state(q)
         self.state = ActuatorState(*(_put(old, idx, new) for old, new in zip(self.state, st)))
         self.q_target = _put(self.q_target, idx, q)
         self.q_meas = _put(self.q_meas, idx, q)
         self.goal = _put(self.goal, idx, goal)
         self.elapsed[idx] = 0
+
+    def _solve_ik(self, goal: Tensor, q_start: Tensor) -> Tensor:
+        """An in-limit IK solution of each goal (nominal arm), LM warm-started from the start: the
+        solution the start leads to where that one is in the limits, another in-limit one where
+        it is not (a straight joint-space line to it stays in the limits). (k, 3), (k, n) -> (k, n)."""
+        from dhlearn.ik.lm import solve_lm
+
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self.gen))
+        with torch.no_grad():
+            res = solve_lm(self.task.robot, goal.double(), q0=q_start.double(), max_seeds=16, seed=seed)
+        return res.q.to(self.dtype)
 
     def detach(self) -> None:
         """Cut the graph at the window boundary (the state's values stay)."""
