@@ -260,3 +260,26 @@ def test_ik_guidance_targets_are_in_limit_solutions_of_the_goals():
     q_ik = env.q_ik
     assert bool(task.robot.within_limits(q_ik).all())
     assert (task.robot.fk_position(q_ik) - env.goal).norm(dim=-1).max() < 1e-4  # LM tolerance 1e-5 m (+ polish)
+
+
+def test_a_layout_computes_only_its_slices(monkeypatch):
+    import dhlearn.kinematics.dh as dh_mod
+    from dhlearn.policy.export import random_states
+
+    full = ReachTask(robot="ur5", ik_feature=False)
+    q, qt, goal = random_states(full, 64, seed=3)
+    ref = full.observe(q, qt, goal)
+    names = ["q_norm", "lag", "error_mm", "log_distance"]
+    part = ReachTask(robot="ur5", ik_feature=False, obs_slices=names)
+    calls = []
+    orig = dh_mod.position_jacobian_columns
+    monkeypatch.setattr(dh_mod, "position_jacobian_columns", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    got = part.observe(q, qt, goal)
+    assert not calls  # no Jacobian without the dls slices
+    cols = torch.cat([torch.arange(p["start"], p["start"] + p["size"]) for p in full.observation.layout if p["name"] in names])
+    assert got.shape == (64, part.obs_dim) == (64, 6 + 6 + 3 + 1)
+    assert (got - ref[:, cols]).abs().max() < 1e-6  # same values (FK alone vs FK + Jacobian walk)
+    res = part.step(q, qt, goal, torch.zeros(64, 6))
+    assert torch.isfinite(res.distance).all()
+    with pytest.raises(ValueError, match="slices"):
+        ReachTask(obs_slices=["q_norm", "colour"])

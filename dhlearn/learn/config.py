@@ -5,7 +5,7 @@ hands an ``algo: apg`` recipe to :func:`parse_apg_config`. Errors name the file 
 (:class:`dhlearn.config.ConfigError`). Sections and fields (defaults in the dataclasses below)::
 
     name, algo: apg, seed, torch_threads
-    env:        robot, num_envs, start, action_scale, success_threshold, ik_feature, reward{...},
+    env:        robot, num_envs, start, action_scale, success_threshold, ik_feature, reward{...}, obs_slices,
                 actuator{delay_steps, lag_tau, accel_limit, noise_std_deg}   # evaluation/deploy actuator
     randomize:  delay_steps [lo, hi], lag_tau [lo, hi], noise_std_deg [lo, hi],  # per arm, each reset
                 dh_length_m, dh_angle_deg                                    # uniform +- DH uncertainty
@@ -55,6 +55,7 @@ class ApgEnvConfig:
     ik_feature: bool = False  # no closed form: the observation comes from the differentiable module
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides (evaluation reward)
     actuator: ActuatorOptions = ActuatorOptions()
+    obs_slices: tuple[str, ...] | None = None  # observe only these slices (None: all)
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (evaluation and export)."""
@@ -63,7 +64,7 @@ class ApgEnvConfig:
         return {"robot": self.robot, "start": self.start, "action_scale": self.action_scale,
                 "success_threshold": self.success_threshold, "terminate_on_success": False,
                 "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
-                "actuator": self.actuator.model()}
+                "actuator": self.actuator.model(), "obs_slices": self.obs_slices}
 
 
 @dataclass(frozen=True)
@@ -229,7 +230,18 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
             raise ConfigError(src, path, str(e)) from e
         return opts
 
-    env = _section(ApgEnvConfig, data.get("env"), src, "env", {"reward": reward, "actuator": actuator})
+    def slices(v: Any, path: str) -> tuple[str, ...] | None:
+        from dhlearn.reach.observation import check_slices
+
+        if v is not None and not isinstance(v, list):
+            raise ConfigError(src, path, f"expected a list of slice names, got {v!r}")
+        try:
+            return check_slices(v)
+        except ValueError as e:
+            raise ConfigError(src, path, str(e)) from e
+
+    env = _section(ApgEnvConfig, data.get("env"), src, "env", {"reward": reward, "actuator": actuator,
+                                                                "obs_slices": slices})
     _positive(env.num_envs, src, "env.num_envs")
     _positive(env.action_scale, src, "env.action_scale")
     _positive(env.success_threshold, src, "env.success_threshold")

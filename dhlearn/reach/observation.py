@@ -64,7 +64,7 @@ from dhlearn.actuator import clamp_targets
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
-           "resolve_ik_feature", "reach_of", "observation_bounds", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
+           "resolve_ik_feature", "reach_of", "observation_bounds", "check_slices", "SLICE_NAMES", "ERROR_SCALE", "DLS_DAMPING", "IK_FINE", "IK_JOINTS"]
 
 ERROR_SCALE = 0.01  # m: errors are amplified by 1/ERROR_SCALE (100x) before clipping
 DIRECTION_EPS = 1e-4  # m: smooths the unit direction and the log distance at zero error
@@ -93,10 +93,29 @@ _IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
 )
 
 
-def observation_layout(n: int, ik_feature: bool = False) -> list[dict[str, Any]]:
-    """The observation's slices: ``name``, ``start``, ``size``, ``bound`` (Box bound, +-; None: unbounded) and ``meaning``."""
+SLICE_NAMES = tuple(row[0] for row in _LAYOUT)  # the slices a layout may choose from (besides the IK ones)
+
+
+def check_slices(slices: Any) -> tuple[str, ...] | None:
+    """None (every slice) or a non-empty tuple of known slice names, in the table's order; else ValueError."""
+    if slices is None:
+        return None
+    names = tuple(slices)
+    bad = [x for x in names if x not in SLICE_NAMES]
+    if bad or not names:
+        raise ValueError(f"observation slices must be a non-empty subset of {', '.join(SLICE_NAMES)}; got {list(names)}")
+    return tuple(x for x in SLICE_NAMES if x in names)
+
+
+def observation_layout(n: int, ik_feature: bool = False, slices: Any = None) -> list[dict[str, Any]]:
+    """The observation's slices: ``name``, ``start``, ``size``, ``bound`` (Box bound, +-; None: unbounded) and ``meaning``.
+
+    ``slices``: only these (names of the table, kept in its order); None: all of them."""
+    keep = check_slices(slices)
     out, start = [], 0
     for name, size, bound, meaning in _LAYOUT + (_IK_LAYOUT if ik_feature else ()):
+        if keep is not None and name in SLICE_NAMES and name not in keep:
+            continue
         k = n if size == "n" else int(size)
         out.append({"name": name, "start": start, "size": k, "bound": bound, "meaning": meaning})
         start += k
@@ -110,9 +129,9 @@ def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.nda
     return -high, high
 
 
-def obs_dim(n_joints: int, ik_feature: bool = False) -> int:
-    """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature)."""
-    return sum(part["size"] for part in observation_layout(n_joints, ik_feature))
+def obs_dim(n_joints: int, ik_feature: bool = False, slices: Any = None) -> int:
+    """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature; less with ``slices``)."""
+    return sum(part["size"] for part in observation_layout(n_joints, ik_feature, slices))
 
 
 def ik_feature_available(robot: Robot) -> str | None:
@@ -190,17 +209,21 @@ class ReachObservation(nn.Module):
         robot: the arm (its FK, Jacobian and limits are used).
         step: (n,) joint-target change per control period at action 1 (rad).
         ik_feature: append the IK slices (see the module docstring); None: where the arm has them.
+        slices: compute only these slices of the table (None: all); without ``dls`` and ``dls_unit``
+            no Jacobian is computed, only the tool point.
 
     Forward:
         q: (B, n) joint positions (rad); q_target: (B, n) joint targets (rad);
         goal: (B, 3) goal position in the base frame (m). -> (B, obs_dim), dtype of q.
     """
 
-    def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None) -> None:
+    def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None, slices: Any = None) -> None:
         super().__init__()
         self.robot = robot
         self.ik_feature = resolve_ik_feature(robot, ik_feature)
-        self.layout = observation_layout(robot.config.n_joints, self.ik_feature)
+        self.slices = check_slices(slices)
+        self.layout = observation_layout(robot.config.n_joints, self.ik_feature, self.slices)
+        self._names = frozenset(self.slices if self.slices is not None else SLICE_NAMES)
         self.reach = reach_of(robot)
         lo, hi = robot.lower, robot.upper
         self.register_buffer("center", (lo + hi) / 2)
@@ -257,32 +280,48 @@ class ReachObservation(nn.Module):
         """``dh``: optional per-arm DH parameters ``(alpha, a, d, theta_offset)``, each (B, n), for a
         batch of different arms (domain randomization); None: the robot's own."""
         step = self.step.to(q)
+        want = self._names
+        need_j = "dls" in want or "dls_unit" in want
+        need_p = need_j or bool(want & {"error", "error_mm", "direction", "log_distance"})
+        if dh is not None and self.ik_feature:
+            raise ValueError("the IK feature reads one arm's geometry: it cannot take per-arm DH parameters")
+        args = (self.robot._dh() if dh is None else dh)
         # the kernels' components-first layout (rows of B): no 4x4 assembly, no transposes
-        if dh is None:
-            p, Jp = self.robot.position_jacobian_columns(q)  # (3, B) m, (3, n, B) m/rad
-        else:
-            if self.ik_feature:
-                raise ValueError("the IK feature reads one arm's geometry: it cannot take per-arm DH parameters")
+        if need_j:
             from dhlearn.kinematics.dh import position_jacobian_columns
 
-            p, Jp = position_jacobian_columns(q, *dh, self.robot.convention, self.robot._tool())
-        e_rows = goal.t() - p  # (3, B) m
-        e = e_rows.t()  # (B, 3) view
-        dist = e_rows.square().sum(0).sqrt().unsqueeze(-1)  # (B, 1)
+            p, Jp = position_jacobian_columns(q, *args, self.robot.convention, self.robot._tool())  # (3, B), (3, n, B)
+        elif need_p:
+            from dhlearn.kinematics.dh import fk_position
+
+            p = fk_position(q, *args, self.robot.convention, self.robot._tool()).t()  # (3, B) m, no Jacobian
         inv_reach = 1.0 / self.reach
-        r = (_dls_step(Jp, e_rows, DLS_DAMPING) / step.unsqueeze(-1)).t()  # (B, n) action units
-        m = r.abs().amax(-1, keepdim=True)
-        feats = [
-            (q - self.center.to(q)) / self.half_range.to(q),
-            ((q_target - q) / step).clamp(-1.0, 1.0),
-            goal * inv_reach,
-            e * inv_reach,
-            (e / ERROR_SCALE).clamp(-1.0, 1.0),
-            e / (dist + DIRECTION_EPS),
-            torch.log10(dist + DIRECTION_EPS) / 4.0,
-            r / m.clamp(min=1.0),  # the step itself, saturated to the action range
-            r / m.clamp(min=1e-12),  # its direction, largest component +-1 at any error size
-        ]
+        feats = []
+        if "q_norm" in want:
+            feats.append((q - self.center.to(q)) / self.half_range.to(q))
+        if "lag" in want:
+            feats.append(((q_target - q) / step).clamp(-1.0, 1.0))
+        if "goal" in want:
+            feats.append(goal * inv_reach)
+        if need_p:
+            e_rows = goal.t() - p  # (3, B) m
+            e = e_rows.t()  # (B, 3) view
+            dist = e_rows.square().sum(0).sqrt().unsqueeze(-1)  # (B, 1)
+            if "error" in want:
+                feats.append(e * inv_reach)
+            if "error_mm" in want:
+                feats.append((e / ERROR_SCALE).clamp(-1.0, 1.0))
+            if "direction" in want:
+                feats.append(e / (dist + DIRECTION_EPS))
+            if "log_distance" in want:
+                feats.append(torch.log10(dist + DIRECTION_EPS) / 4.0)
+        if need_j:
+            r = (_dls_step(Jp, e_rows, DLS_DAMPING) / step.unsqueeze(-1)).t()  # (B, n) action units
+            m = r.abs().amax(-1, keepdim=True)
+            if "dls" in want:
+                feats.append(r / m.clamp(min=1.0))  # the step itself, saturated to the action range
+            if "dls_unit" in want:
+                feats.append(r / m.clamp(min=1e-12))  # its direction, largest component +-1 at any error size
         if self.ik_feature:
             feats += self.ik_slices(q, q_target, goal)
         return torch.cat(feats, dim=-1)

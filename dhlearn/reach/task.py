@@ -104,6 +104,8 @@ class ReachTask:
             (:mod:`dhlearn.reach.observation`); None (default): wherever the arm has them (the paper's arm).
         actuator: the motor model (:class:`dhlearn.actuator.ActuatorModel`); None: the ideal
             :func:`dhlearn.actuator.track_targets`.
+        obs_slices: compute and observe only these slices (names of
+            :func:`dhlearn.reach.observation.observation_layout`); None: all.
     """
 
     def __init__(
@@ -118,6 +120,7 @@ class ReachTask:
         dtype: torch.dtype = torch.float32,
         ik_feature: bool | None = None,
         actuator: ActuatorModel | None = None,
+        obs_slices: tuple[str, ...] | list[str] | None = None,
     ) -> None:
         if start not in ("home", "random"):
             raise ValueError(f"start must be 'home' or 'random', got {start!r}")
@@ -141,12 +144,12 @@ class ReachTask:
         self.v_max = self.robot.velocity_limit.to(dtype)
         self.home = self.robot.home.to(dtype)
         step = self.robot.velocity_limit * self.dt * self.action_scale
-        self.observation = ReachObservation(self.robot, step, ik_feature)
+        self.observation = ReachObservation(self.robot, step, ik_feature, obs_slices)
         self.ik_feature = self.observation.ik_feature
         self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
-        self.obs_dim = obs_dim(self.n, self.ik_feature)
-        err = next(p for p in self.observation.layout if p["name"] == "error")
-        self._error_slice = slice(err["start"], err["start"] + err["size"])
+        self.obs_dim = obs_dim(self.n, self.ik_feature, self.observation.slices)
+        err = next((p for p in self.observation.layout if p["name"] == "error"), None)
+        self._error_slice = None if err is None else slice(err["start"], err["start"] + err["size"])
         # uniform draws per reset: n for the goal configuration (+ n for a random start)
         self.n_draw = self.n * (2 if start == "random" else 1)
 
@@ -214,7 +217,7 @@ class ReachTask:
             act_state, q_meas = actuator_step(self.actuator, act_state, q_target, self.v_max, self.dt, noise=noise)
             q = act_state.q
         obs = self.observe(q_meas, q_target, goal)
-        if q_meas is q:
+        if q_meas is q and self._error_slice is not None:
             # the observation's error slice is (goal - p) / reach: reuse it, no second FK
             e = obs[:, self._error_slice] * self.observation.reach
         else:
