@@ -283,3 +283,22 @@ def test_a_layout_computes_only_its_slices(monkeypatch):
     assert torch.isfinite(res.distance).all()
     with pytest.raises(ValueError, match="slices"):
         ReachTask(obs_slices=["q_norm", "colour"])
+
+
+def test_dls_init_makes_the_actor_the_dls_controller_exactly():
+    from dhlearn.learn.apg import actor_forward, init_as_dls, make_model
+    from dhlearn.policy.export import random_states
+
+    data = _smoke(policy={"net_arch": [16, 16], "activation": "relu"}, apg={"init": "dls"})
+    cfg = parse_apg_config(data, "r.yaml")
+    model = make_model(cfg)
+    task = ReachTask(**cfg.env.task_kwargs())
+    init_as_dls(model.policy, task)
+    q, qt, goal = random_states(task, 256, seed=1)
+    obs = task.observe(q, qt, goal)
+    part = next(p for p in task.observation.layout if p["name"] == "dls")
+    with torch.no_grad():
+        a = actor_forward(model.policy, obs)
+    assert torch.equal(a, obs[:, part["start"]:part["start"] + part["size"]])
+    with pytest.raises(ConfigError, match="relu"):
+        parse_apg_config(_smoke(apg={"init": "dls"}), "r.yaml")

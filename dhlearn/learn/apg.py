@@ -58,6 +58,42 @@ def actor_forward(policy: Any, obs: Any) -> Any:
     return policy.action_net(latent)
 
 
+def init_as_dls(policy: Any, task: Any) -> None:
+    """Set an SB3 ReLU actor so that its deterministic action is exactly the observation's ``dls``
+    slice (the damped least-squares step controller), whatever its other units do.
+
+    Units 2j and 2j+1 of every hidden layer carry ``relu(x_j)`` and ``relu(-x_j)`` of that slice
+    (a ReLU of a ReLU is itself), the action layer takes their difference; every other weight into
+    the action is zero, so the policy starts as the fixed controller and training adds to it.
+    Raises ValueError when a hidden layer has fewer than 2 n units or the activation is not ReLU.
+    """
+    import torch
+
+    layers = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
+    acts = [m for m in policy.mlp_extractor.policy_net if not isinstance(m, torch.nn.Linear)]
+    n = task.n
+    if not layers or any(not isinstance(a, torch.nn.ReLU) for a in acts):
+        raise ValueError("init_as_dls needs a ReLU MLP actor")
+    if any(m.out_features < 2 * n for m in layers):
+        raise ValueError(f"init_as_dls needs hidden layers of at least {2 * n} units")
+    part = next(p for p in task.observation.layout if p["name"] == "dls")
+    with torch.no_grad():
+        for k, lin in enumerate(layers):
+            w, b = lin.weight, lin.bias
+            w[: 2 * n] = 0.0
+            b[: 2 * n] = 0.0
+            for j in range(n):
+                src = part["start"] + j if k == 0 else 2 * j
+                w[2 * j, src] = 1.0
+                w[2 * j + 1, src if k == 0 else 2 * j + 1] = -1.0 if k == 0 else 1.0
+        a = policy.action_net
+        a.weight.zero_()
+        a.bias.zero_()
+        for j in range(n):
+            a.weight[j, 2 * j] = 1.0
+            a.weight[j, 2 * j + 1] = -1.0
+
+
 def _actor_params(policy: Any) -> list[Any]:
     mods = (policy.pi_features_extractor, policy.mlp_extractor.policy_net, policy.action_net)
     return [p for m in mods for p in m.parameters()]
@@ -150,6 +186,8 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
     np.random.seed(cfg.seed)
     model = make_model(cfg)
     policy = model.policy
+    if cfg.apg.init == "dls":
+        init_as_dls(policy, ReachTask(**cfg.env.task_kwargs()))
     params = _actor_params(policy)
     opt = torch.optim.Adam(params, lr=cfg.apg.learning_rate)
     task_kwargs = cfg.env.task_kwargs()

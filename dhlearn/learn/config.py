@@ -11,7 +11,7 @@ hands an ``algo: apg`` recipe to :func:`parse_apg_config`. Errors name the file 
                 dh_length_m, dh_angle_deg                                    # uniform +- DH uncertainty
     policy:     net_arch, activation
     apg:        window, episode_steps, learning_rate, lr_schedule, grad_clip, max_wall_s,
-                iterations, straight_through, gamma, warm_start_iterations
+                iterations, straight_through, gamma, init, warm_start_iterations
     loss:       distance, precision, precision_eps, action, saturation, ik_guidance, ik_guidance_delta
     eval:       goals, curve_goals, curve_every_s
 """
@@ -109,6 +109,8 @@ class ApgOptions:
     iterations: int = 1_000_000
     straight_through: bool = True  # straight-through clamps (exact forward) in the rollout's clips
     gamma: float = 1.0  # per-step weight within a window
+    init: str = "random"  # random | dls: the actor starts as exactly the DLS-step controller (ReLU pass-through
+    #                       units carry the observation's dls slice to the action; needs relu, layers >= 2 n)
     warm_start_iterations: int = 0  # first regress the actor on the observation's DLS step (a teacher from the
     #                                 differentiable Jacobian, no closed form), on the rollout's own states
 
@@ -279,6 +281,13 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
         _positive(apg.max_wall_s, src, "apg.max_wall_s")
     if apg.lr_schedule not in ("constant", "linear"):
         raise ConfigError(src, "apg.lr_schedule", f"must be 'constant' or 'linear', got {apg.lr_schedule!r}")
+    if apg.init not in ("random", "dls"):
+        raise ConfigError(src, "apg.init", f"must be 'random' or 'dls', got {apg.init!r}")
+    if apg.init == "dls":
+        if pol.activation != "relu":
+            raise ConfigError(src, "apg.init", "init: dls passes the DLS step through ReLU units: set policy.activation: relu")
+        if "dls" not in (env.obs_slices or ("dls",)):
+            raise ConfigError(src, "apg.init", "init: dls needs the dls slice in env.obs_slices")
     loss = _section(ApgLoss, data.get("loss"), src, "loss")
     for k in ("distance", "precision", "action", "saturation"):
         _positive(getattr(loss, k), src, f"loss.{k}", strict=False)

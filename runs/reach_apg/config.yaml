@@ -2,8 +2,8 @@
 # differentiable rollout (dhlearn/learn/), random in-limit starts, goals over the whole reachable
 # workspace, under a realistic actuator: one control period of transport delay and 0.1 deg joint
 # noise (env.actuator, what eval and deploy assume), with the delay, a velocity lag, the noise and
-# the DH table randomized per arm in training. No closed-form IK feature: the observation (and the
-# warm start's teacher, the damped least-squares step) come from the differentiable Jacobian, so
+# the DH table randomized per arm in training. No closed-form IK feature: the observation and the
+# initial policy (exactly the damped least-squares step controller) come from the differentiable Jacobian, so
 # the same recipe trains any DH arm (reach_apg_ur5.yaml). Measured figures: runs/reach_apg/eval.json
 # and benchmarks/results/learning.md.
 name: reach_apg
@@ -24,15 +24,16 @@ randomize:                 # per arm, at every reset
   dh_angle_deg: 0.05       # +- 0.05 deg on alpha and theta_offset
 policy:
   net_arch: [64, 64]
-  activation: tanh
+  activation: relu         # init: dls passes the DLS step through ReLU units exactly
 apg:
   window: 10               # control periods per backpropagated window (0.5 s)
   episode_steps: 100
-  learning_rate: 1.0e-3
+  learning_rate: 3.0e-4
   lr_schedule: linear
   grad_clip: 1.0
   max_wall_s: 270          # training wall time (the issue's budget: 5 minutes)
-  warm_start_iterations: 300
+  init: dls                # the actor starts as exactly the damped least-squares step controller
+                           # (a teacher from the differentiable Jacobian, no closed form); APG adds to it
 loss:
   distance: 10.0
   precision: 1.0
