@@ -11,7 +11,8 @@ Steps, in order (each a function of a :class:`DemoConfig` returning rows for the
    pty, and the exported policy driving the arm to the goal over the protocol
    (:func:`dhlearn.deploy.deploy`);
 6. ``reach-png``: the arm at the start and the end of the reach, the tool's path, the goal, and
-   the distance over time.
+   the distance over time;
+7. ``calibrate``: DH calibration of a simulated built arm (:mod:`dhlearn.calibrate.demo_step`).
 
 Steps share results through ``DemoConfig.context``; a step whose input is missing (no shipped
 policy, IK step not run, no export) fails with a message that says what to run, and the steps
@@ -26,12 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from dhlearn.resources import shipped_dir
+
 __all__ = ["DemoConfig", "run_demo", "STEPS", "DemoStepError", "SHIPPED_RUN", "DEMO_IK_Q"]
 
 # FK agreement demanded of pytorch-kinematics (which parses the URDF in float32)
 PK_TOL = {"float64": 1e-7, "float32": 1e-5}
-REPO = Path(__file__).resolve().parent.parent
-SHIPPED_RUN = REPO / "runs" / "reach_ppo"  # the shipped policy (dhlearn train configs/train/reach_ppo.yaml)
+# the shipped policy (dhlearn train configs/train/reach_ppo.yaml): runs/reach_ppo, or the wheel's copy
+SHIPPED_RUN = shipped_dir("runs/reach_ppo", must_exist=False)
 # the IK query's configuration (rad); the tool pose there is the IK target and its position the reach goal
 DEMO_IK_Q = (0.6, -0.9, -0.6, 0.4, -0.7, 0.3)
 IK_POS_TOL = 1e-6  # m: a solution counts as exact below this (both solvers reach ~1e-12 here)
@@ -301,6 +304,14 @@ def step_reach_png(cfg: DemoConfig) -> StepResult:
     return StepResult("reach-png", True, [("path", f"{len(path)} tool points, from {d[0] * 1e3:.0f} mm to {d[-1] * 1e3:.2f} mm")], [p1, p2])
 
 
+def step_calibrate(cfg: DemoConfig) -> StepResult:
+    """Calibration of a simulated built arm: plan, measure, identify; before/after and residual PNGs."""
+    from dhlearn.calibrate.demo_step import run_step
+
+    ok, rows, files = run_step(cfg.robot, cfg.out, cfg.seed)
+    return StepResult("calibrate", ok, rows, files)
+
+
 STEPS: dict[str, Callable[[DemoConfig], StepResult]] = {
     "fk-check": step_fk_check,
     "poses-png": step_poses_png,
@@ -308,6 +319,7 @@ STEPS: dict[str, Callable[[DemoConfig], StepResult]] = {
     "export": step_export,
     "deploy": step_deploy,
     "reach-png": step_reach_png,
+    "calibrate": step_calibrate,
 }
 
 
