@@ -181,6 +181,12 @@ def test_smoke_apg_run_evaluates_exports_and_matches_onnx(tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(run), "--goals", "16", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["n_goals"] == 16
+    # home and random starts over the same goals, under an overridden actuator
+    assert main(["eval", str(run), "--goals", "16", "--start", "both", "--delay", "0", "--noise-deg", "0", "--json"]) == 0
+    both = json.loads(capsys.readouterr().out)["by_start"]
+    assert set(both) == {"home", "random"} and both["home"]["actuator"] == "ideal"
+    assert both["home"]["goal_seed"] == both["random"]["goal_seed"]
+    assert main(["eval", str(run), "--goals", "4", "--delay", "-1"]) == 2
     # export through the existing path; ONNX Runtime equals the env's observation + SB3 predict + action map
     onnx_path, meta_path = export_policy(run, tmp_path / "export", check_states=100)
     loaded = load_run(run)
