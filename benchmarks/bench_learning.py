@@ -120,6 +120,12 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
         "- learned policies: runs/reach_apg (paper6r), runs/reach_apg_ur5 (both `algo: apg`, random starts, trained "
         "under delay/lag/noise randomization), runs/reach_ppo (the shipped PPO recipe: home starts, closed-form "
         "feature + warm start)",
+        "- the delay is a transport delay of the joint *targets* (`ActuatorModel(delay_steps=1)`): controllers that "
+        "integrate the measured error (DLS) oscillate under it; the closed-form controller sets targets from the "
+        "commanded ones and the IK answer and is immune to it (the issue's 1.5 % for that controller came from "
+        "another latency model)",
+        "- PPO was trained on a different task (home starts, closed-form feature): it is not a same-task comparison "
+        "of training time",
         "",
     ]
     for arm, conds in res.items():
