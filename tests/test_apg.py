@@ -308,3 +308,36 @@ def test_dls_init_makes_the_actor_the_dls_controller_exactly():
     assert torch.equal(a, obs[:, part["start"]:part["start"] + part["size"]])
     with pytest.raises(ConfigError, match="relu"):
         parse_apg_config(_smoke(apg={"init": "dls"}), "r.yaml")
+
+
+def test_the_trainer_runs_on_a_calibrated_arm_without_a_closed_form(tmp_path):
+    """A calibrated paper6r (DH rows moved by millimetres, a tool offset: no closed form any more)
+    trains through the same recipe: the DLS init is exact and a few APG updates run."""
+    from dhlearn.learn.apg import actor_forward, init_as_dls, make_model
+    from dhlearn.reach.observation import ik_feature_available
+    from dhlearn.robot import Robot
+
+    data = yaml.safe_load((ROOT / "configs" / "robots" / "paper6r.yaml").read_text())
+    data["name"] = "paper6r_calibrated"
+    for j, joint in enumerate(data["joints"]):
+        joint["d"] = float(joint["d"]) + 0.001 * (j % 3)
+        joint["theta_offset"] = 0.002 * j
+    data["tool"] = {"xyz": [0.0, 0.0, 0.05], "rpy": [0.0, 0.0, 0.0]}
+    data["calibration"] = {"nominal": "paper6r.yaml", "note": "test"}
+    arm = tmp_path / "paper6r_calibrated.yaml"
+    arm.write_text(yaml.safe_dump(data))
+    cfg = parse_apg_config(_smoke(env={"robot": str(arm)}, policy={"net_arch": [16, 16], "activation": "relu"},
+                                  apg={"init": "dls"}), "r.yaml")
+    task = ReachTask(**cfg.env.task_kwargs())
+    assert ik_feature_available(Robot(task.config)) is not None  # the closed form does not apply
+    model = make_model(cfg)
+    init_as_dls(model.policy, task)
+    env = DiffReach(task, 16, cfg.randomize, torch.Generator().manual_seed(0))
+    opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
+    for _ in range(3):
+        loss = sum(env.step(lambda o: actor_forward(model.policy, o)).distance.mean() for _ in range(4))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        env.detach()
+    assert torch.isfinite(loss)
