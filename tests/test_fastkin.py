@@ -7,6 +7,7 @@ by the torch FK of the returned angles, independently of the solver's own error 
 
 import copy
 import math
+import os
 import pickle
 
 import numpy as np
@@ -25,6 +26,8 @@ IK_ROT_TOL = 1e-5  # rad
 
 @pytest.fixture(scope="module", autouse=True)
 def _needs_core():
+    if os.environ.get("DHLEARN_FASTKIN") == "0":
+        pytest.skip("DHLEARN_FASTKIN=0 switches the C core off")
     if not fast.available():
         pytest.fail("dhlearn._fastkin is not built: run `pip install -e .` or `python setup.py build_ext --inplace`")
 
@@ -290,6 +293,10 @@ def test_ik_warm_start_and_limits(arms):
     # a warm start outside the limits is allowed; the answer is inside
     res = robot.ik(T, q0=robot.upper + 1.0)
     assert bool(res.converged) and bool(robot.within_limits(res.q))
+    # one warm start per goal
+    qs = robot.random_q(3, torch.Generator().manual_seed(6))
+    res = robot.ik(robot.fk(qs), q0=qs + 1e-4)
+    assert bool(res.converged.all()) and bool((res.seeds == 1).all()) and (res.q - qs).abs().max() < 1e-6
 
 
 def test_ik_unreachable_and_bad_targets(arms, monkeypatch):
@@ -330,6 +337,12 @@ def test_ik_dispatch_rules(arms, monkeypatch):
     assert spy.ik == 0
     robot.ik(T[:2], max_seeds=8, max_iter=40, rot_weight=0.5, polish=False)
     assert spy.ik == 1
+    from dhlearn.ik.lm import LMOptions
+
+    res = robot.ik(T[:2], options=LMOptions(max_iter=40), pos_tol=1e-7)  # the torch solver's settings object
+    assert spy.ik == 2 and bool(res.converged.all()) and float(res.pos_err.max()) <= 1e-7
+    with pytest.raises(ValueError, match="max_seeds"):
+        robot.ik(T[:2], max_seeds=0)
 
 
 def test_ros_goal_and_cli_use_the_fast_path(arms, monkeypatch, capsys):
