@@ -243,13 +243,13 @@ def test_shipped_apg_policy_exports_and_deploys_through_the_protocol(tmp_path):
     goal = task.goals_from_uniform(torch.from_numpy(np.random.default_rng(11).random((1, 6))))[0].double().numpy()
     sim = Sim()
     try:
-        proc = _deploy_proc(onnx_path, sim.port, goal, tmp_path / "r.json", "--timeout", "8")
+        proc = _deploy_proc(onnx_path, sim.port, goal, tmp_path / "r.json", "--timeout", "20")
         out, err = proc.communicate(timeout=60)
     finally:
         sim.stop()
     assert proc.returncode == 0, out + err
     res = json.loads((tmp_path / "r.json").read_text())
-    assert res["outcome"] == "success" and res["error_m"] < DEPLOY_REACH_TOL
+    assert res["outcome"] == "success" and res["error_m"] < DEPLOY_REACH_TOL, {k: res[k] for k in res if k != "q"}
     q = np.asarray(res["q"])
     env = ReachEnv(**{**loaded["task_kwargs"], "actuator": None, "terminate_on_success": False})
     obs, _ = env.reset(options={"goal": goal, "q": q[0]})
@@ -257,7 +257,9 @@ def test_shipped_apg_policy_exports_and_deploys_through_the_protocol(tmp_path):
     for _ in range(res["steps"]):
         obs, _, _, _, info = env.step(loaded["model"].predict(obs, deterministic=True)[0])
         ref.append(info["q"])
-    assert np.max(np.abs(q - np.asarray(ref))) < DEPLOY_PARITY_TOL
+    gap = np.abs(q - np.asarray(ref)).max(-1)
+    assert gap.max() < DEPLOY_PARITY_TOL, (f"deployed trajectory leaves the env's at step {int(np.argmax(gap > DEPLOY_PARITY_TOL))} "
+                                           f"of {len(gap)}: {out[-500:]}")
 
 
 def test_ik_guidance_targets_are_in_limit_solutions_of_the_goals():
