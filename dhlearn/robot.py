@@ -16,7 +16,8 @@ from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
 from dhlearn.ik import solve
 from dhlearn.kinematics import fast
-from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
+from dhlearn.kinematics.dh import (check_joint_shape, fk_and_jacobian, fk_chain, fk_position, jacobian_chain,
+                                  position_jacobian_columns)
 from dhlearn.kinematics.rotations import make_pose
 from dhlearn.urdf import robot_to_urdf
 
@@ -111,6 +112,10 @@ class Robot(nn.Module):
         if T is not None:
             return T
         return fk_chain(q, *self._dh(), self.convention, self._tool(), all_frames=all_frames)
+
+    def fk_position(self, q: Tensor) -> Tensor:
+        """Tool point only (differentiable): q (..., n) rad -> (..., 3) m (see :func:`dhlearn.kinematics.fk_position`)."""
+        return fk_position(q, *self._dh(), self.convention, self._tool())
 
     def jacobian(self, q: Tensor) -> Tensor:
         """Geometric Jacobian at the tool point in the base frame: q (..., n) -> (..., 6, n),

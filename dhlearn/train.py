@@ -43,7 +43,7 @@ __all__ = ["TrainConfig", "EnvConfig", "PolicyConfig", "EvalConfig", "PPOOptions
            "load_train_config", "parse_train_config", "recipe_path", "train", "ALGOS", "CURVE_SEED"]
 
 Algo = Literal["ppo", "sac"]
-ALGOS: tuple[str, ...] = typing.get_args(Algo)
+ALGOS: tuple[str, ...] = typing.get_args(Algo)  # SB3 recipes; algo: apg recipes go to dhlearn.learn.config
 CURVE_SEED = 2_000_000_029  # held-out goals for the learning curve (distinct from EVAL_SEED)
 # the keys of env.reward: the fields of dhlearn.reach.task.RewardWeights (which imports torch; tested equal)
 _REWARD_KEYS = ("distance", "precision", "precision_eps", "success", "action")
@@ -191,7 +191,12 @@ def _check_ik_feature(robot: Any, src: str, field_path: str) -> None:
 
 
 def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
-    """Validate plain data (as loaded from YAML) into a :class:`TrainConfig`. Raises :class:`ConfigError`."""
+    """Validate plain data (as loaded from YAML) into a :class:`TrainConfig` (an ``algo: apg`` recipe into
+    a :class:`dhlearn.learn.config.ApgConfig`). Raises :class:`ConfigError`."""
+    if isinstance(data, Mapping) and data.get("algo") == "apg":  # analytic policy gradients: its own recipe
+        from dhlearn.learn.config import parse_apg_config
+
+        return parse_apg_config(data, source)  # type: ignore[return-value]
     return parse(TrainConfig, data, source)
 
 
@@ -218,7 +223,7 @@ def load_train_config(path: str | Path) -> TrainConfig:
         raise ConfigError(src, "env.robot", str(e)) from e
     if cfg.env.ik_feature:
         _check_ik_feature(robot, src, "env.ik_feature")
-    elif cfg.pretrain.enabled and cfg.env.ik_feature is None:
+    elif cfg.algo != "apg" and cfg.pretrain.enabled and cfg.env.ik_feature is None:
         _check_ik_feature(robot, src, "pretrain.teacher")
     return cfg
 
@@ -317,6 +322,10 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         force: overwrite an existing run of the same name.
         config_text: the recipe text to copy (default: read ``cfg.source``).
     """
+    if cfg.algo == "apg":
+        from dhlearn.learn.apg import train_apg
+
+        return train_apg(cfg, out_dir, progress=progress, force=force, config_text=config_text)
     # lazy: torch, SB3 (heavy): a recipe validates without it
     import torch
     from stable_baselines3.common.callbacks import BaseCallback

@@ -177,7 +177,8 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
         if not (run / f).exists():
             raise FileNotFoundError(f"{run} has no {f}: not a finished training run (dhlearn train writes it)")
     cfg = load_train_config(run / "config.yaml")
-    Algo = PPO if cfg.algo == "ppo" else SAC
+    # an APG run saves its actor as an SB3 PPO model (dhlearn.learn.apg)
+    Algo = PPO if cfg.algo in ("ppo", "apg") else SAC
     model = Algo.load(run / "model.zip", device="cpu")
     task_kwargs = cfg.env.task_kwargs()
     task = ReachTask(**task_kwargs)
