@@ -9,7 +9,7 @@ policies the training wall time and env steps recorded in their run's eval.json.
 
     nice -n 5 .venv/bin/python benchmarks/bench_learning.py [--goals 1000] [--out benchmarks/results/learning.md]
 
-Runs read: runs/reach_apg (paper6r), runs/reach_apg_ur5, runs/reach_ppo (paper6r; trained from
+Runs read: runs/reach_apg, runs/reach_apg_lmik (paper6r), runs/reach_apg_ur5, runs/reach_apg_lmik_ur5, runs/reach_ppo (paper6r; trained from
 home starts with the closed-form feature, as shipped). A missing run is reported as missing.
 """
 
@@ -34,12 +34,13 @@ from dhlearn.machine import machine_summary
 ROOT = Path(__file__).resolve().parent.parent
 CONDITIONS = {"ideal actuator": ActuatorModel(),
               "1 period delay + 0.1 deg noise": ActuatorModel(delay_steps=1, noise_std=math.radians(0.1))}
-APG_RUNS = {"paper6r": "reach_apg", "ur5": "reach_apg_ur5"}
-PPO_RUNS = {"paper6r": "reach_ppo"}
+APG_RUNS = {"paper6r": ["reach_apg", "reach_apg_lmik"], "ur5": ["reach_apg_ur5", "reach_apg_lmik_ur5"]}
+PPO_RUNS = {"paper6r": ["reach_ppo"]}
 
 
-def _dls_controller(task: Any) -> Callable[[np.ndarray], np.ndarray]:
-    part = next(p for p in task.observation.layout if p["name"] == "dls")
+def _dls_controller(task: Any, name: str = "dls") -> Callable[[np.ndarray], np.ndarray]:
+    """The fixed controller 'action = this n-wide slice of the observation' (dls or lm_ik_step)."""
+    part = next(p for p in task.observation.layout if p["name"] == name)
     lo, k = part["start"], part["size"]
     return lambda obs: obs[:, lo:lo + k]
 
@@ -76,12 +77,15 @@ def bench(goals: int) -> dict[str, dict[str, list[dict[str, Any]]]]:
         for cname, act in CONDITIONS.items():
             rows = []
             for runs in (APG_RUNS, PPO_RUNS):
-                if arm in runs:
-                    r = _learned(runs[arm], arm, act, goals)
-                    rows.append(r if r is not None else {"controller": f"{runs[arm]} (missing: not trained)"})
+                for name in runs.get(arm, []):
+                    r = _learned(name, arm, act, goals)
+                    rows.append(r if r is not None else {"controller": f"{name} (missing: not trained)"})
             base = {"robot": arm, "start": "random", "actuator": act, "ik_feature": False}
             rows.append(_row("fixed DLS step (observation's dls slice)",
                              evaluate_policy(_dls_controller(ReachTask(**base)), base, goals, EVAL_SEED), None))
+            lm = dict(base, lm_ik=True)
+            rows.append(_row("fixed LM-IK-feature controller (action = lm_ik_step slice)",
+                             evaluate_policy(_dls_controller(ReachTask(**lm), "lm_ik_step"), lm, goals, EVAL_SEED), None))
             if ik_feature_available(load_robot(arm)) is None:
                 kw = dict(base, ik_feature=True)
                 rows.append(_row("fixed closed-form IK-feature controller",
@@ -118,8 +122,12 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
         f"- {goals} held-out goals (seed {EVAL_SEED}), each from a uniformly random in-limit start, 100 control "
         "periods, deterministic policies; success = final distance after 100 periods",
         "- learned policies: runs/reach_apg (paper6r), runs/reach_apg_ur5 (both `algo: apg`, random starts, trained "
-        "under delay/lag/noise randomization), runs/reach_ppo (the shipped PPO recipe: home starts, closed-form "
-        "feature + warm start)",
+        "under delay/lag/noise randomization), runs/reach_apg_lmik, runs/reach_apg_lmik_ur5 (the same with the "
+        "`lm_ik` observation feature: the goal's batched LM IK answer solved at reset, any DH arm; init: follow it), "
+        "runs/reach_ppo (the shipped PPO recipe: home starts, closed-form feature + warm start)",
+        "- fixed LM-IK-feature controller: action = the observation's lm_ik_step slice, i.e. move the joint targets "
+        "straight to the goal's LM IK answer (solved once at reset from 6 warm starts, the in-limit answer nearest in "
+        "travel time); no learning, no closed form",
         "- the delay is a transport delay of the joint *targets* (`ActuatorModel(delay_steps=1)`): controllers that "
         "integrate the measured error (DLS) oscillate under it; the closed-form controller sets targets from the "
         "commanded ones and the IK answer and is immune to it (the issue's 1.5 % for that controller came from "

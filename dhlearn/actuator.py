@@ -125,6 +125,7 @@ class ActuatorModel:
 
     def init_state(self, q: "Tensor", q_target: "Tensor | None" = None) -> "ActuatorState":
         """The state of joints at rest at ``q`` (B, n) with the queue full of ``q_target`` (default q)."""
+        # lazy: torch; ActuatorModel's options are built by torch-free recipe parsing (dhlearn.learn.config)
         import torch
 
         qt = q if q_target is None else q_target
@@ -181,7 +182,7 @@ def actuator_step(
     Returns:
         ``(new_state, q_measured (B, n))``.
     """
-    import torch
+    import torch  # lazy: torch stays out of the torch-free users of ActuatorModel (recipe parsing)
 
     clip = clip or _clamp
     delay = model.delay_steps if delay_steps is None else delay_steps

@@ -66,7 +66,8 @@ def evaluate_policy(
     if task.n_draw > task.n:
         u = torch.cat((u, torch.from_numpy(rng.random((n_goals, task.n_draw - task.n)))), 1)
     q, qt, goal = task.reset_from_uniform(u)
-    obs = task.observe(q, qt, goal)
+    q_ik = task.solve_ik(goal, q, torch.Generator().manual_seed(int(seed) + 1))  # None without lm_ik
+    obs = task.observe(q, qt, goal, q_ik)
     act_state = task.actuator_state(q, qt)
     noise_gen = torch.Generator().manual_seed(int(seed))
     noisy = task.actuator.noise_std > 0
@@ -78,7 +79,8 @@ def evaluate_policy(
         for t in range(steps):
             a = torch.as_tensor(np.asarray(act(obs.numpy().astype(np.float32)), dtype=np.float32))
             noise = torch.randn(q.shape, generator=noise_gen, dtype=q.dtype) if noisy else None
-            res = task.step(q, qt, goal, a.reshape(n_goals, task.n), act_state=act_state, noise=noise)
+            res = task.step(q, qt, goal, a.reshape(n_goals, task.n), act_state=act_state, noise=noise,
+                            q_ik=q_ik)
             act_state = res.act_state
             q, qt, obs = res.q, res.q_target, res.obs
             d = res.distance.double()  # type: ignore[union-attr]

@@ -29,11 +29,14 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import math
+import os
+import random
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from dhlearn.config import ConfigError
+from dhlearn.config import ConfigError, read_yaml
 
 __all__ = ["SweepConfig", "load_sweep", "expand_grid", "trial_configs", "apply_overrides", "run_sweep", "DISTRIBUTIONS"]
 
@@ -77,8 +80,6 @@ def apply_overrides(recipe: Mapping[str, Any], overrides: Mapping[str, Any], src
 
 def load_sweep(path: str | Path) -> SweepConfig:
     """Read and validate a sweep file; errors name the file and the field."""
-    from dhlearn.config import read_yaml
-
     src = str(path)
     data = read_yaml(path)
     if not isinstance(data, Mapping):
@@ -142,9 +143,6 @@ def expand_grid(cfg: SweepConfig) -> list[dict[str, Any]]:
 def trial_configs(cfg: SweepConfig, out_root: Path) -> list[dict[str, Any]]:
     """One dict per trial: its base recipe, overrides (grid values, then sampled search values),
     ``_name`` (= its run directory name) and ``_out`` (the parent of its run directory)."""
-    import math
-    import random
-
     trials = []
     k = 0
     for point in expand_grid(cfg):
@@ -173,9 +171,9 @@ def _overrides(conf: Mapping[str, Any]) -> dict[str, Any]:
 
 def _trial(config: dict[str, Any]) -> dict[str, Any]:
     """One Ray Tune trial: build the recipe, train it into a normal run directory, return its metrics."""
+    # lazy: yaml and the trainers (numpy, torch) only inside a Ray trial's worker
     import yaml
 
-    from dhlearn.config import read_yaml
     from dhlearn.train import parse_train_config, train
 
     conf = config["trial"]
@@ -197,8 +195,7 @@ def run_sweep(cfg: SweepConfig, address: str | None = None, num_cpus: int | None
     None starts a local Ray with ``num_cpus`` CPUs (default: all). Raises RuntimeError naming
     the first failed trial.
     """
-    import os
-
+    # lazy: ray is a heavy optional dependency, needed only to run trials (not for --dry-run)
     import ray
     from ray import tune
 
@@ -236,9 +233,9 @@ def run_sweep(cfg: SweepConfig, address: str | None = None, num_cpus: int | None
 
 
 def _run_config(storage: str, name: str) -> Any:
-    from ray import tune
+    from ray import tune  # lazy: ray, heavy and optional
 
     RunConfig = getattr(tune, "RunConfig", None)
     if RunConfig is None:  # Ray < 2.40
-        from ray.train import RunConfig
+        from ray.train import RunConfig  # lazy: ray, heavy and optional
     return RunConfig(storage_path=storage, name=name, verbose=0)

@@ -194,7 +194,7 @@ def parse_train_config(data: Any, source: str = "<memory>") -> TrainConfig:
     """Validate plain data (as loaded from YAML) into a :class:`TrainConfig` (an ``algo: apg`` recipe into
     a :class:`dhlearn.learn.config.ApgConfig`). Raises :class:`ConfigError`."""
     if isinstance(data, Mapping) and data.get("algo") == "apg":  # analytic policy gradients: its own recipe
-        from dhlearn.learn.config import parse_apg_config
+        from dhlearn.learn.config import parse_apg_config  # lazy: apg recipes only; dhlearn.learn.config reads CURVE_SEED from here
 
         return parse_apg_config(data, source)  # type: ignore[return-value]
     return parse(TrainConfig, data, source)
@@ -323,7 +323,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         config_text: the recipe text to copy (default: read ``cfg.source``).
     """
     if cfg.algo == "apg":
-        from dhlearn.learn.apg import train_apg
+        from dhlearn.learn.apg import train_apg  # lazy: the APG trainer's torch/SB3 stack, only for apg recipes
 
         return train_apg(cfg, out_dir, progress=progress, force=force, config_text=config_text)
     # lazy: torch, SB3 (heavy): a recipe validates without it

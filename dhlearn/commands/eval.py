@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
+
+from dhlearn.actuator import ActuatorModel  # light: math and dataclasses only, no torch at import
 
 NAME = "eval"
 HELP = "evaluate a trained run on held-out goals (success rate, final-distance statistics)"
@@ -63,11 +67,6 @@ def run(args: argparse.Namespace) -> int:
 
     model = {"ppo": PPO, "sac": SAC, "apg": PPO}[cfg.algo].load(model_path, device="cpu")  # apg: a PPO zip
     seed = EVAL_SEED if args.seed is None else args.seed
-    import dataclasses
-    import math
-
-    from dhlearn.actuator import ActuatorModel
-
     kwargs = cfg.env.task_kwargs()
     base = kwargs.get("actuator") or ActuatorModel()
     over = {k: v for k, v in (("delay_steps", args.delay), ("lag_tau", args.lag_tau), ("accel_limit", args.accel_limit),

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 NAME = "sweep"
 HELP = "run a sweep (seeds x arms x algorithms x hyperparameters) of training runs as Ray Tune trials"
@@ -30,13 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-
+    # lazy: dhlearn.sweep loads the recipe machinery (yaml); `dhlearn --help` stays without it
     from dhlearn.sweep import load_sweep, run_sweep, trial_configs
 
     cfg = load_sweep(args.sweep)
-    from pathlib import Path
 
     trials = trial_configs(cfg, Path(cfg.out) / cfg.name)
     if args.dry_run:

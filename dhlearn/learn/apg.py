@@ -25,9 +25,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import platform
+import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from dhlearn.machine import cpu_model
 
 __all__ = ["train_apg", "make_model", "actor_forward", "ROBUSTNESS_ACTUATORS"]
 
@@ -37,6 +43,7 @@ ROBUSTNESS_ACTUATORS = {"ideal": {}, "delay1_noise0.1deg": {"delay_steps": 1, "n
 
 def make_model(cfg: Any) -> Any:
     """An SB3 PPO model whose actor is the policy to train (spaces from a 1-arm ReachVecEnv of the recipe's task)."""
+    # lazy: torch and SB3 (heavy); this module's names are read by recipe tooling that trains nothing
     import torch
     from stable_baselines3 import PPO
 
@@ -58,16 +65,17 @@ def actor_forward(policy: Any, obs: Any) -> Any:
     return policy.action_net(latent)
 
 
-def init_as_dls(policy: Any, task: Any) -> None:
+def init_as_dls(policy: Any, task: Any, slice_name: str = "dls") -> None:
     """Set an SB3 ReLU actor so that its deterministic action is exactly the observation's ``dls``
     slice (the damped least-squares step controller), whatever its other units do.
 
     Units 2j and 2j+1 of every hidden layer carry ``relu(x_j)`` and ``relu(-x_j)`` of that slice
     (a ReLU of a ReLU is itself), the action layer takes their difference; every other weight into
     the action is zero, so the policy starts as the fixed controller and training adds to it.
-    Raises ValueError when a hidden layer has fewer than 2 n units or the activation is not ReLU.
+    ``slice_name``: another n-wide slice to pass through instead (``lm_ik_step``: follow the goal's
+    LM IK answer). Raises ValueError when a hidden layer has fewer than 2 n units or the activation is not ReLU.
     """
-    import torch
+    import torch  # lazy: torch (heavy), as above
 
     layers = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
     acts = [m for m in policy.mlp_extractor.policy_net if not isinstance(m, torch.nn.Linear)]
@@ -76,7 +84,7 @@ def init_as_dls(policy: Any, task: Any) -> None:
         raise ValueError("init_as_dls needs a ReLU MLP actor")
     if any(m.out_features < 2 * n for m in layers):
         raise ValueError(f"init_as_dls needs hidden layers of at least {2 * n} units")
-    part = next(p for p in task.observation.layout if p["name"] == "dls")
+    part = next(p for p in task.observation.layout if p["name"] == slice_name)
     with torch.no_grad():
         for k, lin in enumerate(layers):
             w, b = lin.weight, lin.bias
@@ -100,6 +108,7 @@ def _actor_params(policy: Any) -> list[Any]:
 
 
 def _plot(points: list[dict[str, Any]], path: Path, title: str) -> None:
+    # lazy: matplotlib (heavy), only to draw the curve at the end
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -126,7 +135,7 @@ def _plot(points: list[dict[str, Any]], path: Path, title: str) -> None:
 
 
 def _evaluate(model: Any, task_kwargs: dict[str, Any], n_goals: int, seed: int | None = None) -> dict[str, Any]:
-    from dhlearn.evaluate import EVAL_SEED, evaluate_model
+    from dhlearn.evaluate import EVAL_SEED, evaluate_model  # lazy: numpy/torch, as above
 
     return evaluate_model(model, task_kwargs, n_goals=n_goals, seed=EVAL_SEED if seed is None else seed)
 
@@ -135,7 +144,7 @@ def _warm_start(env: Any, act: Any, params: list[Any], cfg: Any, task: Any) -> d
     """Regress the actor onto the observation's ``dls`` slice (the damped least-squares step from
     the differentiable Jacobian, in action units) on the states of its own rollout (DAgger-style:
     the states come from the policy being fitted). No gradient through the rollout here."""
-    import torch
+    import torch  # lazy: torch (heavy), as above
 
     sl = next(p for p in task.observation.layout if p["name"] == "dls")
     dls = slice(sl["start"], sl["start"] + sl["size"])
@@ -161,6 +170,7 @@ def _warm_start(env: Any, act: Any, params: list[Any], cfg: Any, task: Any) -> d
 def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, force: bool = False,
               config_text: str | None = None) -> Path:
     """Train an :class:`dhlearn.learn.config.ApgConfig` and write ``<out_dir>/<cfg.name>/``. Returns the run directory."""
+    # lazy: numpy, torch, TensorBoard and the torch rollout (heavy), only when training
     import numpy as np
     import torch
     from torch.utils.tensorboard import SummaryWriter
@@ -175,8 +185,6 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
         raise FileExistsError(f"{run} already holds a trained model; pass force=True (--force) to overwrite")
     run.mkdir(parents=True, exist_ok=True)
     if force and (run / "tb").exists():
-        import shutil
-
         shutil.rmtree(run / "tb")
     text = config_text if config_text is not None else Path(cfg.source).read_text()
     (run / "config.yaml").write_text(text)
@@ -186,8 +194,8 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
     np.random.seed(cfg.seed)
     model = make_model(cfg)
     policy = model.policy
-    if cfg.apg.init == "dls":
-        init_as_dls(policy, ReachTask(**cfg.env.task_kwargs()))
+    if cfg.apg.init in ("dls", "lm_ik"):
+        init_as_dls(policy, ReachTask(**cfg.env.task_kwargs()), "dls" if cfg.apg.init == "dls" else "lm_ik_step")
     params = _actor_params(policy)
     opt = torch.optim.Adam(params, lr=cfg.apg.learning_rate)
     task_kwargs = cfg.env.task_kwargs()
@@ -229,7 +237,7 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from tqdm.auto import tqdm  # lazy: only with a progress bar
 
         bar = tqdm(total=int(wall) if wall is not None else cfg.apg.iterations,
                    unit="s" if wall is not None else "it", desc=f"apg {cfg.name}")
@@ -298,8 +306,6 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
 
     report = _evaluate(model, task_kwargs, cfg.eval.goals)
     variants: dict[str, Any] = {}
-    from dataclasses import replace
-
     for start in ("home", "random"):
         for name, opts in ROBUSTNESS_ACTUATORS.items():
             kw = dict(task_kwargs, start=start, actuator=replace(cfg.env.actuator, **{
@@ -307,10 +313,6 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
             ev = _evaluate(model, kw, cfg.eval.goals)
             variants[f"{start}/{name}"] = {k: ev[k] for k in ("success_rate", "success_final_rate", "within_1mm_final_rate")}
             variants[f"{start}/{name}"]["median_final_distance_m"] = ev["final_distance_m"]["median"]
-    from dhlearn.machine import cpu_model
-    import os
-    import platform
-
     report.update(
         run=cfg.name, algo=cfg.algo, seed=cfg.seed, timesteps=steps, iterations=it, train_wall_s=train_wall,
         curve_eval_wall_s=eval_time, stopped_by_max_wall=stopped_by_wall, torch_threads=cfg.torch_threads,

@@ -22,6 +22,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Mapping
 
+from dhlearn.actuator import ActuatorModel  # light: no torch at import
 from dhlearn.config import ConfigError
 
 __all__ = ["ApgEnvConfig", "RandomizeConfig", "ApgPolicyConfig", "ApgConfig", "ApgLoss", "ApgOptions",
@@ -40,8 +41,6 @@ class ActuatorOptions:
     noise_std_deg: float = 0.0  # deg
 
     def model(self) -> Any:
-        from dhlearn.actuator import ActuatorModel
-
         return ActuatorModel(self.delay_steps, self.lag_tau, self.accel_limit, math.radians(self.noise_std_deg))
 
 
@@ -56,15 +55,16 @@ class ApgEnvConfig:
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides (evaluation reward)
     actuator: ActuatorOptions = ActuatorOptions()
     obs_slices: tuple[str, ...] | None = None  # observe only these slices (None: all)
+    lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; no export)
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (evaluation and export)."""
-        from dhlearn.reach.task import RewardWeights
+        from dhlearn.reach.task import RewardWeights  # lazy: torch; recipes validate without it
 
         return {"robot": self.robot, "start": self.start, "action_scale": self.action_scale,
                 "success_threshold": self.success_threshold, "terminate_on_success": False,
                 "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
-                "actuator": self.actuator.model(), "obs_slices": self.obs_slices}
+                "actuator": self.actuator.model(), "obs_slices": self.obs_slices, "lm_ik": self.lm_ik}
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,7 @@ class ApgOptions:
     gamma: float = 1.0  # per-step weight within a window
     init: str = "random"  # random | dls: the actor starts as exactly the DLS-step controller (ReLU pass-through
     #                       units carry the observation's dls slice to the action; needs relu, layers >= 2 n)
+    #                       | lm_ik: the same with the lm_ik_step slice (follow the goal's LM IK answer; needs env.lm_ik)
     warm_start_iterations: int = 0  # first regress the actor on the observation's DLS step (a teacher from the
     #                                 differentiable Jacobian, no closed form), on the rollout's own states
 
@@ -192,7 +193,7 @@ def _positive(v: float, src: str, path: str, strict: bool = True) -> None:
 
 def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
     """Validate plain data (as loaded from YAML) into an :class:`ApgConfig`."""
-    from dhlearn.evaluate import EVAL_SEED
+    from dhlearn.evaluate import EVAL_SEED  # lazy: numpy; parsing a recipe's header stays light
 
     src = source
     if not isinstance(data, Mapping):
@@ -213,7 +214,7 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
         raise ConfigError(src, "seed", f"must be >= 0, got {seed}")
 
     def reward(v: Any, path: str) -> dict[str, float]:
-        from dhlearn.reach.task import RewardWeights
+        from dhlearn.reach.task import RewardWeights  # lazy: torch, only when a recipe has a reward section
 
         if not isinstance(v, Mapping):
             raise ConfigError(src, path, "expected a mapping")
@@ -233,7 +234,7 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
         return opts
 
     def slices(v: Any, path: str) -> tuple[str, ...] | None:
-        from dhlearn.reach.observation import check_slices
+        from dhlearn.reach.observation import check_slices  # lazy: torch, only when a recipe lists slices
 
         if v is not None and not isinstance(v, list):
             raise ConfigError(src, path, f"expected a list of slice names, got {v!r}")
@@ -281,8 +282,13 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
         _positive(apg.max_wall_s, src, "apg.max_wall_s")
     if apg.lr_schedule not in ("constant", "linear"):
         raise ConfigError(src, "apg.lr_schedule", f"must be 'constant' or 'linear', got {apg.lr_schedule!r}")
-    if apg.init not in ("random", "dls"):
-        raise ConfigError(src, "apg.init", f"must be 'random' or 'dls', got {apg.init!r}")
+    if apg.init not in ("random", "dls", "lm_ik"):
+        raise ConfigError(src, "apg.init", f"must be 'random', 'dls' or 'lm_ik', got {apg.init!r}")
+    if apg.init == "lm_ik":
+        if pol.activation != "relu":
+            raise ConfigError(src, "apg.init", "init: lm_ik passes the IK slice through ReLU units: set policy.activation: relu")
+        if not env.lm_ik:
+            raise ConfigError(src, "apg.init", "init: lm_ik needs env.lm_ik: true")
     if apg.init == "dls":
         if pol.activation != "relu":
             raise ConfigError(src, "apg.init", "init: dls passes the DLS step through ReLU units: set policy.activation: relu")
@@ -297,7 +303,7 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
     ev = _section(ApgEvalConfig, data.get("eval"), src, "eval")
     for k in ("goals", "curve_goals", "curve_every_s"):
         _positive(getattr(ev, k), src, f"eval.{k}")
-    from dhlearn.train import CURVE_SEED
+    from dhlearn.train import CURVE_SEED  # lazy: dhlearn.train imports this module's parser (cycle)
 
     if seed <= EVAL_SEED < seed + 4 or seed <= CURVE_SEED < seed + 4:  # the trainer uses torch seeds seed..seed+3
         raise ConfigError(src, "seed", "would reuse the held-out goal seeds")

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from dhlearn.actuator import ActuatorModel, ActuatorState, actuator_step
+from dhlearn.ik.lm import solve_lm
 from dhlearn.kinematics.dh import fk_position
 from dhlearn.learn.surrogate import st_clamp
 
@@ -81,6 +82,7 @@ class DiffReach:
         self.dh = tuple(t.unsqueeze(0).expand(B, n).clone() for t in self.dh_nominal)
         self.ik_guidance = bool(ik_guidance)
         self.q_ik = torch.zeros((B, n), dtype=dt)  # in-limit IK solution of each goal (with ik_guidance)
+        self.lm_q_ik = torch.zeros((B, n + 1), dtype=dt) if task.lm_ik else None  # the lm_ik feature's answer
         self.reset(torch.ones(B, dtype=torch.bool))
 
     # ------------------------------------------------------------------ resets
@@ -119,6 +121,8 @@ class DiffReach:
             q = t.home.expand(k, n).clone()
         if self.ik_guidance:
             self.q_ik = _put(self.q_ik, idx, self._solve_ik(goal, q))
+        if t.lm_ik:  # the observation's LM IK answer, of the nominal arm
+            self.lm_q_ik = _put(self.lm_q_ik, idx, t.solve_ik(goal, q, self.gen))
         st = self.model.init_state(q)
         self.state = ActuatorState(*(_put(old, idx, new) for old, new in zip(self.state, st)))
         self.q_target = _put(self.q_target, idx, q)
@@ -126,12 +130,10 @@ class DiffReach:
         self.goal = _put(self.goal, idx, goal)
         self.elapsed[idx] = 0
 
-    def _solve_ik(self, goal: Tensor, q_start: Tensor) -> Tensor:
+    def _solve_ik(self, goal: Tensor, q_start: Tensor) -> Tensor:  # noqa: D401
         """An in-limit IK solution of each goal (nominal arm), LM warm-started from the start: the
         solution the start leads to where that one is in the limits, another in-limit one where
         it is not (a straight joint-space line to it stays in the limits). (k, 3), (k, n) -> (k, n)."""
-        from dhlearn.ik.lm import solve_lm
-
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self.gen))
         with torch.no_grad():
             res = solve_lm(self.task.robot, goal.double(), q0=q_start.double(), max_seeds=16, seed=seed)
@@ -146,7 +148,7 @@ class DiffReach:
     # ------------------------------------------------------------------ one period
     def observe(self) -> Tensor:
         dh = self.dh if self.randomize_dh else None
-        return self.task.observation(self.q_meas, self.q_target, self.goal, dh)
+        return self.task.observation(self.q_meas, self.q_target, self.goal, dh, q_ik=self.lm_q_ik)
 
     def step(self, policy: Callable[[Tensor], Tensor], noise: Tensor | None = None) -> StepOut:
         """Observe, act, advance every arm one control period (as ``ReachTask.step``, differentiable).

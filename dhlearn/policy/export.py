@@ -73,6 +73,9 @@ def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = N
         obs_norm: ``{"mean": (obs_dim,), "var": (obs_dim,), "epsilon": float, "clip": float}``
             from VecNormalize, or None.
     """
+    if getattr(task, "lm_ik", False):
+        raise ValueError("env.lm_ik: the exported graph takes (q, q_target, goal) and has no input for the goal's LM IK "
+                         "answer; lm_ik policies are for training and evaluation only (see dhlearn.reach.goal_ik)")
     return ExportedReachPolicy(policy, task, obs_norm)
 
 

@@ -30,7 +30,18 @@ slice                     size   meaning
                                  the last millimetres
 ``ik_valid``              1      1 if the goal has an in-limit IK solution, else 0 (then both IK
                                  slices are 0)
+``lm_ik_step``            n      only with ``lm_ik``: ``clip((q_ik - q_target) / step, -1, 1)`` for
+                                 every joint, q_ik the LM IK answer solved at reset (below)
+``lm_ik_fine``            n      the same divided by ``IK_FINE`` before clipping
+``lm_ik_valid``           1      1 if LM converged for the goal, else 0 (then both slices are 0)
 ========================  =====  ===============================================================
+
+The ``lm_ik`` feature is the closed-form one for any DH arm: q_ik comes from batched LM IK
+(:func:`dhlearn.reach.goal_ik.solve_goal_ik`, the in-limit answer nearest in travel time),
+solved once when the goal is set and passed to :meth:`ReachObservation.forward` as ``q_ik``
+(B, n + 1) (the answer and its valid flag); the task carries it in its state. It is a training and
+evaluation feature: the exported ONNX graph does not take q_ik, so ``dhlearn export`` refuses
+such runs (a deployed controller would have to solve the IK on the host at goal time).
 
 ``dls`` is ``J^T (J J^T + lambda^2 I)^-1 e`` with J the (3, n) position Jacobian at the tool
 point, solved in closed form (3x3 adjugate): the resolved-rate step a kinematic controller would
@@ -62,6 +73,7 @@ from torch import Tensor, nn
 from dhlearn.actuator import clamp_targets
 from dhlearn.config import reach_bound
 from dhlearn.ik.analytic import WristGeometry, wrist_centre_branches
+from dhlearn.kinematics.dh import fk_position, position_jacobian_columns
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
@@ -93,6 +105,11 @@ _IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
     ("ik_fine", str(IK_JOINTS), 1.0, f"clip((q_ik - q_target)[:{IK_JOINTS}] / ({IK_FINE:g} step), -1, 1)"),
     ("ik_valid", "1", 1.0, "1 if an in-limit IK branch exists, else 0 (then the IK slices are 0)"),
 )
+_LM_IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
+    ("lm_ik_step", "n", 1.0, "clip((q_ik - q_target) / step, -1, 1), q_ik the LM IK answer solved at reset"),
+    ("lm_ik_fine", "n", 1.0, f"clip((q_ik - q_target) / ({IK_FINE:g} step), -1, 1)"),
+    ("lm_ik_valid", "1", 1.0, "1 if LM converged for the goal, else 0 (then the lm_ik slices are 0)"),
+)
 
 
 SLICE_NAMES = tuple(row[0] for row in _LAYOUT)  # the slices a layout may choose from (besides the IK ones)
@@ -109,13 +126,14 @@ def check_slices(slices: Any) -> tuple[str, ...] | None:
     return tuple(x for x in SLICE_NAMES if x in names)
 
 
-def observation_layout(n: int, ik_feature: bool = False, slices: Any = None) -> list[dict[str, Any]]:
+def observation_layout(n: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False) -> list[dict[str, Any]]:
     """The observation's slices: ``name``, ``start``, ``size``, ``bound`` (Box bound, +-; None: unbounded) and ``meaning``.
 
-    ``slices``: only these (names of the table, kept in its order); None: all of them."""
+    ``slices``: only these (names of the table, kept in its order); None: all of them.
+    ``lm_ik``: append the LM IK slices (last)."""
     keep = check_slices(slices)
     out, start = [], 0
-    for name, size, bound, meaning in _LAYOUT + (_IK_LAYOUT if ik_feature else ()):
+    for name, size, bound, meaning in _LAYOUT + (_IK_LAYOUT if ik_feature else ()) + (_LM_IK_LAYOUT if lm_ik else ()):
         if keep is not None and name in SLICE_NAMES and name not in keep:
             continue
         k = n if size == "n" else int(size)
@@ -131,9 +149,10 @@ def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.nda
     return -high, high
 
 
-def obs_dim(n_joints: int, ik_feature: bool = False, slices: Any = None) -> int:
-    """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature; less with ``slices``)."""
-    return sum(part["size"] for part in observation_layout(n_joints, ik_feature, slices))
+def obs_dim(n_joints: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False) -> int:
+    """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature,
+    ``+ 2 n + 1`` with ``lm_ik``; less with ``slices``)."""
+    return sum(part["size"] for part in observation_layout(n_joints, ik_feature, slices, lm_ik))
 
 
 def ik_feature_available(robot: Robot) -> str | None:
@@ -205,18 +224,22 @@ class ReachObservation(nn.Module):
         ik_feature: append the IK slices (see the module docstring); None: where the arm has them.
         slices: compute only these slices of the table (None: all); without ``dls`` and ``dls_unit``
             no Jacobian is computed, only the tool point.
+        lm_ik: append the LM IK slices; forward then needs ``q_ik``.
 
     Forward:
         q: (B, n) joint positions (rad); q_target: (B, n) joint targets (rad);
-        goal: (B, 3) goal position in the base frame (m). -> (B, obs_dim), dtype of q.
+        goal: (B, 3) goal position in the base frame (m); q_ik: (B, n + 1) with ``lm_ik``, the LM IK
+        answer and its valid flag (:func:`dhlearn.reach.goal_ik.solve_goal_ik`). -> (B, obs_dim), dtype of q.
     """
 
-    def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None, slices: Any = None) -> None:
+    def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None, slices: Any = None,
+                 lm_ik: bool = False) -> None:
         super().__init__()
         self.robot = robot
         self.ik_feature = resolve_ik_feature(robot, ik_feature)
+        self.lm_ik = bool(lm_ik)
         self.slices = check_slices(slices)
-        self.layout = observation_layout(robot.config.n_joints, self.ik_feature, self.slices)
+        self.layout = observation_layout(robot.config.n_joints, self.ik_feature, self.slices, self.lm_ik)
         self._names = frozenset(self.slices if self.slices is not None else SLICE_NAMES)
         self.reach = reach_bound(robot.config)
         lo, hi = robot.lower, robot.upper
@@ -266,7 +289,8 @@ class ReachObservation(nn.Module):
         delta = (q_ik - q_target[:, :k]) / self.step[:k].to(q) * ok
         return [delta.clamp(-1.0, 1.0), (delta / IK_FINE).clamp(-1.0, 1.0), ok]
 
-    def forward(self, q: Tensor, q_target: Tensor, goal: Tensor, dh: tuple[Tensor, ...] | None = None) -> Tensor:
+    def forward(self, q: Tensor, q_target: Tensor, goal: Tensor, dh: tuple[Tensor, ...] | None = None,
+                q_ik: Tensor | None = None) -> Tensor:
         """``dh``: optional per-arm DH parameters ``(alpha, a, d, theta_offset)``, each (B, n), for a
         batch of different arms (domain randomization); None: the robot's own."""
         step = self.step.to(q)
@@ -278,12 +302,8 @@ class ReachObservation(nn.Module):
         args = (self.robot._dh() if dh is None else dh)
         # the kernels' components-first layout (rows of B): no 4x4 assembly, no transposes
         if need_j:
-            from dhlearn.kinematics.dh import position_jacobian_columns
-
             p, Jp = position_jacobian_columns(q, *args, self.robot.convention, self.robot._tool())  # (3, B), (3, n, B)
         elif need_p:
-            from dhlearn.kinematics.dh import fk_position
-
             p = fk_position(q, *args, self.robot.convention, self.robot._tool()).t()  # (3, B) m, no Jacobian
         inv_reach = 1.0 / self.reach
         feats = []
@@ -314,6 +334,13 @@ class ReachObservation(nn.Module):
                 feats.append(r / m.clamp(min=1e-12))  # its direction, largest component +-1 at any error size
         if self.ik_feature:
             feats += self.ik_slices(q, q_target, goal)
+        if self.lm_ik:
+            if q_ik is None:
+                raise ValueError("the lm_ik feature needs q_ik (B, n + 1): the goal's LM IK answer, solved at reset")
+            n = q.shape[-1]
+            ok = q_ik[:, n:].to(q)
+            delta = (q_ik[:, :n].to(q) - q_target) / step * ok
+            feats += [delta.clamp(-1.0, 1.0), (delta / IK_FINE).clamp(-1.0, 1.0), ok]
         return torch.cat(feats, dim=-1)
 
 

@@ -37,6 +37,7 @@ from torch import Tensor
 
 from dhlearn.actuator import ActuatorModel, ActuatorState, actuator_step, track_targets
 from dhlearn.config import RobotConfig, load_robot_config
+from dhlearn.reach.goal_ik import solve_goal_ik
 from dhlearn.reach.observation import ActionToTargets, ReachObservation, obs_dim
 from dhlearn.robot import Robot
 
@@ -105,6 +106,9 @@ class ReachTask:
             :func:`dhlearn.actuator.track_targets`.
         obs_slices: compute and observe only these slices (names of
             :func:`dhlearn.reach.observation.observation_layout`); None: all.
+        lm_ik: add the LM IK slices (any DH arm; :mod:`dhlearn.reach.goal_ik`): the caller solves
+            :meth:`solve_ik` when it sets a goal and passes its answer as ``q_ik`` to
+            :meth:`observe` and :meth:`step`.
     """
 
     def __init__(
@@ -120,6 +124,7 @@ class ReachTask:
         ik_feature: bool | None = None,
         actuator: ActuatorModel | None = None,
         obs_slices: tuple[str, ...] | list[str] | None = None,
+        lm_ik: bool = False,
     ) -> None:
         if start not in ("home", "random"):
             raise ValueError(f"start must be 'home' or 'random', got {start!r}")
@@ -143,10 +148,11 @@ class ReachTask:
         self.v_max = self.robot.velocity_limit.to(dtype)
         self.home = self.robot.home.to(dtype)
         step = self.robot.velocity_limit * self.dt * self.action_scale
-        self.observation = ReachObservation(self.robot, step, ik_feature, obs_slices)
+        self.observation = ReachObservation(self.robot, step, ik_feature, obs_slices, lm_ik)
         self.ik_feature = self.observation.ik_feature
+        self.lm_ik = self.observation.lm_ik
         self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
-        self.obs_dim = obs_dim(self.n, self.ik_feature, self.observation.slices)
+        self.obs_dim = obs_dim(self.n, self.ik_feature, self.observation.slices, self.lm_ik)
         err = next((p for p in self.observation.layout if p["name"] == "error"), None)
         self._error_slice = None if err is None else slice(err["start"], err["start"] + err["size"])
         # uniform draws per reset: n for the goal configuration (+ n for a random start)
@@ -173,9 +179,15 @@ class ReachTask:
         """q: (B, n) rad -> (B, 3) tool point (m)."""
         return self.robot.fk(q)[:, :3, 3]  # type: ignore[index]
 
-    def observe(self, q: Tensor, q_target: Tensor, goal: Tensor) -> Tensor:
-        """(B, n), (B, n), (B, 3) -> (B, obs_dim)."""
-        return self.observation(q, q_target, goal)
+    def observe(self, q: Tensor, q_target: Tensor, goal: Tensor, q_ik: Tensor | None = None) -> Tensor:
+        """(B, n), (B, n), (B, 3) [, (B, n + 1) with ``lm_ik``] -> (B, obs_dim)."""
+        return self.observation(q, q_target, goal, q_ik=q_ik)
+
+    def solve_ik(self, goal: Tensor, q_start: Tensor, generator: torch.Generator | None = None) -> Tensor | None:
+        """The ``lm_ik`` feature's answer for new goals: (B, 3) m, (B, n) rad -> (B, n + 1); None without ``lm_ik``."""
+        if not self.lm_ik:
+            return None
+        return solve_goal_ik(self.robot, goal, q_start, generator)
 
     def reward_terms(self, distance: Tensor, action: Tensor | None = None) -> dict[str, Tensor]:
         """Reward terms from the distance (B,) m and the action (B, n) (None: no action term)."""
@@ -197,7 +209,8 @@ class ReachTask:
         return None if self.actuator.is_ideal else self.actuator.init_state(q, q_target)
 
     def step(self, q: Tensor, q_target: Tensor, goal: Tensor, action: Tensor, action_term: bool = True,
-             act_state: ActuatorState | None = None, noise: Tensor | None = None) -> StepResult:
+             act_state: ActuatorState | None = None, noise: Tensor | None = None,
+             q_ik: Tensor | None = None) -> StepResult:
         """One control period for B arms. action: (B, n) in [-1, 1] (clipped; NaN holds).
 
         With a stateful actuator, ``act_state`` is its state (:meth:`actuator_state` at reset; q
@@ -215,7 +228,7 @@ class ReachTask:
                 raise ValueError(f"actuator {self.actuator.describe()!r} has state: pass act_state=task.actuator_state(q)")
             act_state, q_meas = actuator_step(self.actuator, act_state, q_target, self.v_max, self.dt, noise=noise)
             q = act_state.q
-        obs = self.observe(q_meas, q_target, goal)
+        obs = self.observe(q_meas, q_target, goal, q_ik)
         if q_meas is q and self._error_slice is not None:
             # the observation's error slice is (goal - p) / reach: reuse it, no second FK
             e = obs[:, self._error_slice] * self.observation.reach

@@ -91,6 +91,8 @@ class ReachVecEnv(VecEnv):
         self.q = torch.zeros((num_envs, n), dtype=dtype)
         self.q_target = torch.zeros((num_envs, n), dtype=dtype)
         self.goal = torch.zeros((num_envs, 3), dtype=dtype)
+        # the lm_ik feature's answer per env, solved when its goal is set (None without lm_ik)
+        self.q_ik = torch.zeros((num_envs, n + 1), dtype=dtype) if self.task.lm_ik else None
         self.elapsed = torch.zeros(num_envs, dtype=torch.int64)
         self._obs = torch.zeros((num_envs, self.task.obs_dim), dtype=dtype)
         self._actions: np.ndarray | None = None
@@ -147,7 +149,10 @@ class ReachVecEnv(VecEnv):
         t = torch.from_numpy(idx)
         self.q[t], self.q_target[t], self.goal[t] = q, qt, g
         self.elapsed[t] = 0
-        self._obs[t] = self.task.observe(q, qt, g)
+        q_ik = self.task.solve_ik(g, q)
+        if q_ik is not None:
+            self.q_ik[t] = q_ik
+        self._obs[t] = self.task.observe(q, qt, g, q_ik)
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:
@@ -167,7 +172,7 @@ class ReachVecEnv(VecEnv):
             raise RuntimeError("call reset() before step()")
         a = check_actions(self._actions, self.num_envs, self.task.n)
         self._actions = None
-        res = self.task.step(self.q, self.q_target, self.goal, a)
+        res = self.task.step(self.q, self.q_target, self.goal, a, q_ik=self.q_ik)
         self.q, self.q_target, self._obs = res.q, res.q_target, res.obs
         self.elapsed += 1
         success = res.success
