@@ -157,6 +157,11 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
                 beat = [f["controller"] for f in fixed if f["success_1mm"] > best_l["success_1mm"]]
                 lines += ["", (f"**A fixed controller beats every learned policy here** (within 1 mm): {', '.join(beat)}."
                                if beat else "No fixed controller beats the best learned policy here (within 1 mm).")]
+                tie = [f for f in fixed if f["success_1mm"] == best_l["success_1mm"] and f["median_mm"] < best_l["median_mm"]]
+                if not beat and tie:
+                    lines.append(f"**At equal success, a fixed controller is more precise** (median final distance): "
+                                 + ", ".join(f"{f['controller']} {_fmt(f['median_mm'], 'mm')} mm" for f in tie)
+                                 + f" vs {best_l['controller']} {_fmt(best_l['median_mm'], 'mm')} mm.")
             lines.append("")
     return "\n".join(lines)
 

@@ -17,8 +17,9 @@ randomize:                 # per arm, at every reset
   delay_steps: [0, 1]
   lag_tau: [0.0, 0.02]     # s
   noise_std_deg: [0.0, 0.15]
-  dh_length_m: 0.0005      # +- 0.5 mm on a and d
-  dh_angle_deg: 0.05       # +- 0.05 deg on alpha and theta_offset
+  dh_length_m: 0.0          # no DH randomization: the IK answer is the nominal arm's, wrong by the randomized error on a
+  dh_angle_deg: 0.0         # randomized arm; with +-0.5 mm / 0.05 deg, 90 s of APG cost precision on the nominal arm
+                            # (held-out, delay + noise, within 1 mm: UR5 92.5 %, paper6r 97.4 %; measured 2026-12-15)
 policy:
   net_arch: [64, 64]
   activation: relu         # init: lm_ik passes the IK slice through ReLU units exactly
