@@ -125,3 +125,12 @@ def test_lm_ik_init_makes_the_actor_follow_the_slice_and_needs_the_feature():
     data["env"]["lm_ik"] = False
     with pytest.raises(ConfigError, match="apg.init"):
         parse_apg_config(data, "r.yaml")
+
+
+def test_export_of_a_shipped_lm_ik_run_is_a_one_line_error(tmp_path, capsys):
+    from dhlearn.cli import main
+
+    assert main(["export", str(ROOT / "runs" / "reach_apg_lmik"), "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "lm_ik" in err and "\n" not in err
+    assert not any(tmp_path.iterdir())  # nothing written

@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         onnx_path, meta_path = export_policy(args.run, args.out, check_states=args.check_states)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:  # ValueError: a run the graph cannot take (obs shape, lm_ik)
         print(f"dhlearn export: {e}", file=sys.stderr)
         return 1
     meta = json.loads(meta_path.read_text())

@@ -73,9 +73,6 @@ def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = N
         obs_norm: ``{"mean": (obs_dim,), "var": (obs_dim,), "epsilon": float, "clip": float}``
             from VecNormalize, or None.
     """
-    if getattr(task, "lm_ik", False):
-        raise ValueError("env.lm_ik: the exported graph takes (q, q_target, goal) and has no input for the goal's LM IK "
-                         "answer; lm_ik policies are for training and evaluation only (see dhlearn.reach.goal_ik)")
     return ExportedReachPolicy(policy, task, obs_norm)
 
 
@@ -100,6 +97,9 @@ class ExportedReachPolicy(nn.Module):
     """
 
     def __init__(self, policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> None:
+        if getattr(task, "lm_ik", False):
+            raise ValueError("env.lm_ik: the exported graph takes (q, q_target, goal) and has no input for the goal's "
+                             "LM IK answer; lm_ik policies are for training and evaluation only (dhlearn.reach.goal_ik)")
         super().__init__()
         self.kind = _policy_kind(policy)
         self.policy = policy
