@@ -41,7 +41,7 @@ ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.spe
 # ------------------------------------------------------------------ STM32F405/F407 (real boards; QEMU netduinoplus2)
 F4 := $(O)/stm32f4
 F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c $(POLICY_SRC)
-F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC)
+F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/stm32f4
 F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm -Wl,-Map=$(F4)/dhl_fw.map
 
 .PHONY: all host check size clean stm32f4
@@ -49,14 +49,14 @@ all: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf size
 
 stm32f4: $(F4)/dhl_fw.elf $(F4)/dhl_fw.bin
 
-$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h) $(GEN_H) $(KEY_H) board/stm32f4/link.ld Makefile
+$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) board/stm32f4/link.ld Makefile
 	@mkdir -p $(F4)
 	$(CROSS)gcc $(F4_CFLAGS) $(F4_SRC) $(F4_LDFLAGS) -o $@
 
 $(F4)/dhl_fw.bin: $(F4)/dhl_fw.elf
 	$(CROSS)objcopy -O binary $< $@
 
-$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h) $(GEN_H) $(KEY_H) board/mps2_an386/link.ld Makefile
+$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) board/mps2_an386/link.ld Makefile
 	@mkdir -p $(AN386)
 	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
 

@@ -601,6 +601,9 @@ def _same_reply(a: spec.Reply, b: spec.Reply) -> bool:
         elif key == "velocities":
             if np.max(np.abs(np.asarray(va) - np.asarray(vb))) > 1e-3:  # rad/s: a float32 difference over 1 ms
                 return False
+        elif key == "implementation":  # INFO: each says who it is (the host build of the core: UNKNOWN)
+            if (va, vb) != (0, 1):
+                return False
         elif va != vb:
             return False
     return True

@@ -47,6 +47,7 @@ from dhlearn.protocol.messages import (
     GetState,
     Heartbeat,
     Hello,
+    Implementation,
     Info,
     JointState,
     McuState,
@@ -340,7 +341,7 @@ MESSAGES = st.one_of(
     st.builds(SetGripper, session_id=u32, counter=u32, opening=f32),
     st.builds(Info, protocol_version=u8, fw_major=u8, fw_minor=u8, fw_patch=u8, n_joints=u8, hello_ok=u8,
               max_frame=u16, limits_hash=u32, servo_rate_hz=u16, state_rate_hz=u16, watchdog_ms=u16,
-              flags=st.sampled_from([0, 1]), session_id=u32),
+              flags=st.sampled_from([0, 1]), implementation=st.sampled_from(list(Implementation)), session_id=u32),
     st.integers(1, MAX_JOINTS).flatmap(
         lambda n: st.builds(
             JointState, t_us=u32, last_target_counter=u32, last_rx_seq=u16,
@@ -381,7 +382,7 @@ def test_payload_sizes_are_the_documented_ones():
     assert len(SetGripper(session_id=1, counter=2, opening=0.01).pack()) == 13
     assert len(Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0, n_joints=6, hello_ok=1, max_frame=281,
                     limits_hash=5, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0,
-                    session_id=9).pack()) == 24
+                    implementation=Implementation.PYTHON_SIM, session_id=9).pack()) == 24
 
     def js(n: int) -> JointState:
         return JointState(t_us=0, last_target_counter=0, last_rx_seq=0, faults=FaultFlags.NONE, rx_dropped=0,

@@ -156,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
                 info = mcu.hello(cfg.limits_hash(), cfg.n_joints)
                 ok = (info.limits_hash == cfg.limits_hash() and info.n_joints == cfg.n_joints and info.hello_ok)
                 print(f"port      {args.port}")
+                print(f"answered  {info.implementation.name} (INFO.implementation, docs/protocol.md)")
                 print(f"firmware  {info.fw_version}   protocol {info.protocol_version}   joints {info.n_joints}   "
                       f"max frame {info.max_frame} B   signing {'required' if info.flags & 1 else 'off'}")
                 print(f"rates     servo {info.servo_rate_hz} Hz   state stream {info.state_rate_hz} Hz   "

@@ -41,6 +41,7 @@ from dhlearn.protocol._generated import (
     DEFAULT_SERVO_RATE_HZ,
     DEFAULT_STATE_RATE_HZ,
     GRIPPER_TOLERANCE_M,
+    Implementation,
     RANGE_TOLERANCE_RAD,
     WATCHDOG_PERIODS,
     InfoFlags,
@@ -76,7 +77,7 @@ from dhlearn.protocol.signing import Signer
 
 __all__ = ["FIRMWARE_VERSION", "FirmwareSettings", "FirmwareCounters", "Firmware"]
 
-FIRMWARE_VERSION = (0, 2, 0)
+FIRMWARE_VERSION = (0, 3, 0)
 _AT_TARGET = 1e-9  # rad (or m): closer than this counts as arrived (MOVING flag)
 _ESTOP = int(MsgType.ESTOP)
 
@@ -346,7 +347,7 @@ class Firmware:
             fw_patch=FIRMWARE_VERSION[2], n_joints=self.n, hello_ok=hello_ok, max_frame=MAX_FRAME,
             limits_hash=self.limits_hash, servo_rate_hz=s.servo_rate_hz, state_rate_hz=s.state_rate_hz,
             watchdog_ms=self._watchdog_ms, flags=int(InfoFlags.SIGNING_REQUIRED) if self._signer else 0,
-            session_id=self._session if hello_ok else 0,
+            implementation=Implementation.PYTHON_SIM, session_id=self._session if hello_ok else 0,
         )
 
     def _joint_state(self) -> JointState:

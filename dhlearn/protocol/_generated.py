@@ -43,6 +43,7 @@ __all__ = [
     "MsgType",
     "ErrorCode",
     "McuState",
+    "Implementation",
     "StatusFlags",
     "FaultFlags",
     "TargetFlags",
@@ -142,6 +143,13 @@ class McuState(enum.IntEnum):
     ENABLED = 1  # joints track the last accepted target
     FAULT = 2  # watchdog tripped: holding, latched until CLEAR
     ESTOP = 3  # e-stop: holding (motor power cut on hardware), latched until CLEAR
+
+
+class Implementation(enum.IntEnum):
+    UNKNOWN = 0  # not said (a host build of the C core, a foreign implementation)
+    PYTHON_SIM = 1  # the Python simulator dhlearn/mcu/firmware.py (dhlearn mcu-sim)
+    QEMU_MPS2_AN386 = 2  # the C firmware on QEMU's mps2-an386 (Cortex-M4F), firmware/board/mps2_an386
+    STM32F4 = 3  # the C firmware on an STM32F405/F407 board (or QEMU netduinoplus2), firmware/board/stm32f4
 
 
 class StatusFlags(enum.IntFlag):
@@ -434,7 +442,7 @@ class SetGripper:
 class Info(InfoMixin):
     """INFO (0x81, mcu to host): Answer to HELLO.
 
-    Payload 24 bytes: protocol_version u8@0, fw_major u8@1, fw_minor u8@2, fw_patch u8@3, n_joints u8@4, hello_ok u8@5, max_frame u16@6, limits_hash u32@8, servo_rate_hz u16@12, state_rate_hz u16@14, watchdog_ms u16@16, flags u8@18, reserved u8@19, session_id u32@20."""
+    Payload 24 bytes: protocol_version u8@0, fw_major u8@1, fw_minor u8@2, fw_patch u8@3, n_joints u8@4, hello_ok u8@5, max_frame u16@6, limits_hash u32@8, servo_rate_hz u16@12, state_rate_hz u16@14, watchdog_ms u16@16, flags u8@18, implementation u8@19, session_id u32@20."""
 
     TYPE: ClassVar[MsgType] = MsgType.INFO
     SESSION: ClassVar[bool] = False
@@ -453,10 +461,11 @@ class Info(InfoMixin):
     state_rate_hz: int  # Hz
     watchdog_ms: int  # ms
     flags: int
+    implementation: Implementation
     session_id: int
 
     def pack(self) -> bytes:
-        return self._S.pack(self.protocol_version, self.fw_major, self.fw_minor, self.fw_patch, self.n_joints, self.hello_ok, self.max_frame, self.limits_hash, self.servo_rate_hz, self.state_rate_hz, self.watchdog_ms, int(self.flags), 0, self.session_id)
+        return self._S.pack(self.protocol_version, self.fw_major, self.fw_minor, self.fw_patch, self.n_joints, self.hello_ok, self.max_frame, self.limits_hash, self.servo_rate_hz, self.state_rate_hz, self.watchdog_ms, int(self.flags), int(self.implementation), self.session_id)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Info":
@@ -465,9 +474,9 @@ class Info(InfoMixin):
         vals = cls._S.unpack(payload)
         if vals[11] & ~0x01:
             raise MessageError(ErrorCode.RESERVED_BITS, f"Info.flags (offset 18) has reserved bits set: {vals[11]:#04x}", 18)
-        if vals[12]:
-            raise MessageError(ErrorCode.RESERVED_BITS, "Info.reserved (offset 19) must be zero", 19)
-        return cls(protocol_version=vals[0], fw_major=vals[1], fw_minor=vals[2], fw_patch=vals[3], n_joints=vals[4], hello_ok=vals[5], max_frame=vals[6], limits_hash=vals[7], servo_rate_hz=vals[8], state_rate_hz=vals[9], watchdog_ms=vals[10], flags=vals[11], session_id=vals[13])
+        if vals[12] not in Implementation._value2member_map_:
+            raise MessageError(ErrorCode.BAD_VALUE, f"Info.implementation (offset 19) = {vals[12]} is not a Implementation", 19)
+        return cls(protocol_version=vals[0], fw_major=vals[1], fw_minor=vals[2], fw_patch=vals[3], n_joints=vals[4], hello_ok=vals[5], max_frame=vals[6], limits_hash=vals[7], servo_rate_hz=vals[8], state_rate_hz=vals[9], watchdog_ms=vals[10], flags=vals[11], implementation=Implementation(vals[12]), session_id=vals[13])
 
 
 @dataclass(frozen=True)

@@ -224,7 +224,7 @@ def render_python(schema: dict[str, Any]) -> str:
                     "from dataclasses import dataclass", "from typing import ClassVar", "",
                     "from dhlearn.protocol._mixins import InfoMixin, JointStateMixin, NackMixin, MessageError", ""]
     lays = layouts(schema)
-    names = list(c) + ["MsgType", "ErrorCode", "McuState", "StatusFlags", "FaultFlags", "TargetFlags", "InfoFlags",
+    names = list(c) + list(schema["enums"]) + ["StatusFlags", "FaultFlags", "TargetFlags", "InfoFlags",
                        "ACK_REQUESTED", "SESSION_TYPES", "MESSAGE_CLASSES", "HOST_TO_MCU", "MCU_TO_HOST", "MessageError"]
     names += [lo.class_name for lo in lays]
     L.append("__all__ = [")
@@ -234,7 +234,7 @@ def render_python(schema: dict[str, Any]) -> str:
     for k, v in c.items():
         L.append(f"{k} = {_py_literal(v)}")
     L.append("")
-    for ename in ("MsgType", "ErrorCode", "McuState"):
+    for ename in schema["enums"]:
         L += ["", f"class {ename}(enum.IntEnum):"]
         items = [(n, v, "") for n, v in schema["enums"]["MsgType"].items()] if ename == "MsgType" else _enum_items(schema["enums"][ename])
         for n, v, doc in items:
@@ -364,6 +364,10 @@ def _c_num(v: int | float, unsigned: bool = True) -> str:
     return f"{v}u" if unsigned and v >= 0 else str(v)
 
 
+# C macro prefix of each enum of the schema (MsgType: DHL_MSG_, written apart)
+_C_ENUM_PREFIX = {"ErrorCode": "DHL_ERR_", "McuState": "DHL_STATE_", "Implementation": "DHL_IMPL_"}
+
+
 def render_c_protocol(schema: dict[str, Any]) -> str:
     c = constants(schema)
     lays = layouts(schema)
@@ -386,7 +390,10 @@ def render_c_protocol(schema: dict[str, Any]) -> str:
     for n, v in schema["enums"]["MsgType"].items():
         L.append(f"#define DHL_MSG_{n} {int(v):#04x}u")
     L.append("")
-    for ename, prefix in (("ErrorCode", "DHL_ERR_"), ("McuState", "DHL_STATE_")):
+    for ename in schema["enums"]:
+        if ename == "MsgType":
+            continue
+        prefix = _C_ENUM_PREFIX[ename]
         L.append(f"/* ---- {ename} ---- */")
         for n, v, doc in _enum_items(schema["enums"][ename]):
             L.append(f"#define {prefix}{n} {v}u" + (f"  /* {doc} */" if doc else ""))
@@ -637,6 +644,10 @@ def _md_tables(schema: dict[str, Any]) -> dict[str, str]:
     for n, v, doc in _enum_items(schema["enums"]["McuState"]):
         rows.append(f"| {v} | {n} | {doc} |")
     t["states"] = "\n".join(rows)
+    rows = ["| value | implementation | meaning |", "|---|---|---|"]
+    for n, v, doc in _enum_items(schema["enums"]["Implementation"]):
+        rows.append(f"| {v} | {n} | {doc} |")
+    t["implementations"] = "\n".join(rows)
     rows = ["| flag set | bit | name | meaning |", "|---|---|---|---|"]
     for fname, spec in schema["flags"].items():
         for n, v in spec.items():
@@ -715,7 +726,8 @@ def render_vectors() -> str:
         ("set_gripper", "SET_GRIPPER 0.0625 m", M.SetGripper(session_id=sess, counter=ctr + 6, opening=0.0625), 9, None),
         ("info", "INFO answering a matching HELLO",
          M.Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0, n_joints=6, hello_ok=1, max_frame=M.MAX_FRAME,
-                limits_hash=0x138ED6CB, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0, session_id=sess), 0, None),
+                limits_hash=0x138ED6CB, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0,
+                implementation=M.Implementation.QEMU_MPS2_AN386, session_id=sess), 0, None),
         ("joint_state", "JOINT_STATE, 6 joints",
          M.JointState(t_us=1_234_567, last_target_counter=ctr + 5, last_rx_seq=8, faults=M.FaultFlags.NONE, rx_dropped=3,
                       state=M.McuState.ENABLED, status=M.StatusFlags.SESSION | M.StatusFlags.MOVING, gripper=0.0625,

@@ -103,6 +103,11 @@ enums:
     ENABLED:  {value: 1, doc: "joints track the last accepted target"}
     FAULT:    {value: 2, doc: "watchdog tripped: holding, latched until CLEAR"}
     ESTOP:    {value: 3, doc: "e-stop: holding (motor power cut on hardware), latched until CLEAR"}
+  Implementation:
+    UNKNOWN:         {value: 0, doc: "not said (a host build of the C core, a foreign implementation)"}
+    PYTHON_SIM:      {value: 1, doc: "the Python simulator dhlearn/mcu/firmware.py (dhlearn mcu-sim)"}
+    QEMU_MPS2_AN386: {value: 2, doc: "the C firmware on QEMU's mps2-an386 (Cortex-M4F), firmware/board/mps2_an386"}
+    STM32F4:         {value: 3, doc: "the C firmware on an STM32F405/F407 board (or QEMU netduinoplus2), firmware/board/stm32f4"}
 
 flags:
   StatusFlags:
@@ -204,7 +209,7 @@ messages:
       - {name: state_rate_hz,    type: u16, unit: Hz, doc: "JOINT_STATE stream rate; 0 = no stream"}
       - {name: watchdog_ms,      type: u16, unit: ms, doc: "session watchdog"}
       - {name: flags,            type: u8,  flags: InfoFlags}
-      - {name: reserved,         type: u8,  reserved: true}
+      - {name: implementation,   type: u8,  enum: Implementation, doc: "which implementation answered (was reserved, 0, before 0.3)"}
       - {name: session_id,       type: u32, doc: "the new session's id (0 when hello_ok = 0)"}
   - name: JOINT_STATE
     dir: mcu_to_host

@@ -3,10 +3,11 @@
  * source; the limits hash is computed there the same way as on the host). */
 #include "dhl_config.h"
 
+#include "board_impl.h" /* the board layer says which implementation this is */
 #include "dhl_robot.h"
 
 #define FW_MAJOR 0
-#define FW_MINOR 2
+#define FW_MINOR 3
 #define FW_PATCH 0
 
 _Static_assert(DHL_ROBOT_N_JOINTS <= DHL_MAX_JOINTS, "the robot's joints fit a JOINT_STATE");
@@ -39,6 +40,7 @@ const dhl_config_t dhl_board_config = {
     .state_rate_hz = DHL_ROBOT_STATE_RATE_HZ,
     .watchdog_ms = DHL_ROBOT_WATCHDOG_MS,
     .fw_version = {FW_MAJOR, FW_MINOR, FW_PATCH},
+    .implementation = DHL_BOARD_IMPLEMENTATION,
     .key = KEY_PTR,
     .key_len = KEY_LEN,
 };

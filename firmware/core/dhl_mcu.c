@@ -130,7 +130,7 @@ static void send_info(dhl_mcu_t *m, uint8_t hello_ok)
         .fw_patch = c->fw_version[2], .n_joints = c->n_joints, .hello_ok = hello_ok, .max_frame = DHL_MAX_FRAME,
         .limits_hash = c->limits_hash, .servo_rate_hz = c->servo_rate_hz, .state_rate_hz = c->state_rate_hz,
         .watchdog_ms = c->watchdog_ms, .flags = c->key_len ? DHL_INFO_SIGNING_REQUIRED : 0,
-        .session_id = hello_ok ? m->session : 0,
+        .implementation = c->implementation, .session_id = hello_ok ? m->session : 0,
     };
     send_msg(m, DHL_MSG_INFO, p, dhl_info_pack(&i, p));
 }

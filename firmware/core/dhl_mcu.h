@@ -33,6 +33,7 @@ typedef struct {
     uint16_t state_rate_hz;       /* 0: no stream */
     uint16_t watchdog_ms;         /* session watchdog */
     uint8_t fw_version[3];
+    uint8_t implementation;       /* DHL_IMPL_*: INFO.implementation, from the board layer */
     const uint8_t *key;           /* signing key, DHL_MIN_KEY_LEN..DHL_MAX_KEY_LEN bytes; NULL: none */
     size_t key_len;
 } dhl_config_t;

@@ -88,6 +88,12 @@ extern "C" {
 #define DHL_STATE_FAULT 2u  /* watchdog tripped: holding, latched until CLEAR */
 #define DHL_STATE_ESTOP 3u  /* e-stop: holding (motor power cut on hardware), latched until CLEAR */
 
+/* ---- Implementation ---- */
+#define DHL_IMPL_UNKNOWN 0u  /* not said (a host build of the C core, a foreign implementation) */
+#define DHL_IMPL_PYTHON_SIM 1u  /* the Python simulator dhlearn/mcu/firmware.py (dhlearn mcu-sim) */
+#define DHL_IMPL_QEMU_MPS2_AN386 2u  /* the C firmware on QEMU's mps2-an386 (Cortex-M4F), firmware/board/mps2_an386 */
+#define DHL_IMPL_STM32F4 3u  /* the C firmware on an STM32F405/F407 board (or QEMU netduinoplus2), firmware/board/stm32f4 */
+
 /* ---- StatusFlags ---- */
 #define DHL_STATUS_SESSION 0x01u  /* a session is open */
 #define DHL_STATUS_MOVING 0x02u  /* some joint is not at its target */
@@ -394,7 +400,7 @@ static inline uint8_t dhl_set_gripper_unpack(dhl_set_gripper_t *m, const uint8_t
 #define DHL_INFO_OFF_STATE_RATE_HZ 14u
 #define DHL_INFO_OFF_WATCHDOG_MS 16u
 #define DHL_INFO_OFF_FLAGS 18u
-#define DHL_INFO_OFF_RESERVED 19u
+#define DHL_INFO_OFF_IMPLEMENTATION 19u
 #define DHL_INFO_OFF_SESSION_ID 20u
 typedef struct {
     uint8_t protocol_version;
@@ -409,6 +415,7 @@ typedef struct {
     uint16_t state_rate_hz;  /* Hz */
     uint16_t watchdog_ms;  /* ms */
     uint8_t flags;
+    uint8_t implementation;
     uint32_t session_id;
 } dhl_info_t;
 /* writes the payload into buf (at least DHL_INFO_LEN bytes); returns its length, 0 if n is out of range */
@@ -425,7 +432,7 @@ static inline size_t dhl_info_pack(const dhl_info_t *m, uint8_t *buf) {
     dhl_put_u16(buf + DHL_INFO_OFF_STATE_RATE_HZ, m->state_rate_hz);
     dhl_put_u16(buf + DHL_INFO_OFF_WATCHDOG_MS, m->watchdog_ms);
     dhl_put_u8(buf + DHL_INFO_OFF_FLAGS, m->flags);
-    dhl_put_u8(buf + DHL_INFO_OFF_RESERVED, 0);
+    dhl_put_u8(buf + DHL_INFO_OFF_IMPLEMENTATION, m->implementation);
     dhl_put_u32(buf + DHL_INFO_OFF_SESSION_ID, m->session_id);
     return DHL_INFO_LEN;
 }
@@ -445,7 +452,8 @@ static inline uint8_t dhl_info_unpack(dhl_info_t *m, const uint8_t *buf, size_t 
     m->watchdog_ms = dhl_get_u16(buf + DHL_INFO_OFF_WATCHDOG_MS);
     m->flags = dhl_get_u8(buf + DHL_INFO_OFF_FLAGS);
     if (m->flags & (uint32_t)~DHL_INFO_DEFINED_MASK) { *detail = DHL_INFO_OFF_FLAGS; return DHL_ERR_RESERVED_BITS; }
-    if (dhl_get_u8(buf + DHL_INFO_OFF_RESERVED) != 0) { *detail = DHL_INFO_OFF_RESERVED; return DHL_ERR_RESERVED_BITS; }
+    m->implementation = dhl_get_u8(buf + DHL_INFO_OFF_IMPLEMENTATION);
+    if (m->implementation > 3u) { *detail = DHL_INFO_OFF_IMPLEMENTATION; return DHL_ERR_BAD_VALUE; }
     m->session_id = dhl_get_u32(buf + DHL_INFO_OFF_SESSION_ID);
     return 0;
 }

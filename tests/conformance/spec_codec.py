@@ -134,7 +134,7 @@ def parse_reply(b: bytes) -> Reply | None:
     f: dict = {}
     if t == INFO and length == 24:
         keys = ("protocol_version", "fw_major", "fw_minor", "fw_patch", "n_joints", "hello_ok", "max_frame",
-                "limits_hash", "servo_rate_hz", "state_rate_hz", "watchdog_ms", "flags", "reserved", "session_id")
+                "limits_hash", "servo_rate_hz", "state_rate_hz", "watchdog_ms", "flags", "implementation", "session_id")
         f = dict(zip(keys, struct.unpack("<BBBBBBHIHHHBBI", p)))
     elif t == JOINT_STATE and length >= 24:
         keys = ("t_us", "last_target_counter", "last_rx_seq", "faults", "rx_dropped", "state", "status", "n",
@@ -177,7 +177,7 @@ class Stream:
 def p_info(f: dict) -> bytes:
     return struct.pack("<BBBBBBHIHHHBBI", f["protocol_version"], f["fw_major"], f["fw_minor"], f["fw_patch"],
                        f["n_joints"], f["hello_ok"], f["max_frame"], f["limits_hash"], f["servo_rate_hz"],
-                       f["state_rate_hz"], f["watchdog_ms"], f["flags"], 0, f["session_id"])
+                       f["state_rate_hz"], f["watchdog_ms"], f["flags"], f.get("implementation", 0), f["session_id"])
 
 
 def p_joint_state(f: dict) -> bytes:
