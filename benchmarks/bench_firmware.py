@@ -281,6 +281,10 @@ def main() -> None:
               "gdb on the 25 MHz counter, +-40; an instruction count, not cycles: at 168 MHz and 1-1.5 cycles per "
               f"instruction that would be about {pol['insns'] / 168e6 * 1e3:.1f}-{pol['insns'] * 1.5 / 168e6 * 1e3:.1f} ms, "
               "an estimate, not a measurement)",
+              "- host mode vs on-MCU-policy mode on 1,000 held-out goals: a closed loop of the exported C step (the code "
+              "compiled into the firmware, here built for the host) against ONNX Runtime on the host, both with the env's "
+              "actuator model and no link (1,000 goals over the QEMU link would take about 20 min; goals-only mode over "
+              "the link on a few goals is bench_goal_mode.py, results/goal_mode.md)",
               f"- closed loop on the 1,000 held-out goals (env actuator model, 100 steps): reach success host (ONNX Runtime) "
               f"{h['success'].mean():.1%}, C step {c['success'].mean():.1%}; within 5 mm after 100 steps "
               f"{(h['final_distance'] < 0.005).mean():.1%} / {(c['final_distance'] < 0.005).mean():.1%}; final |dq| median "

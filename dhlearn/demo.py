@@ -219,7 +219,7 @@ def _firmware_choice(cfg: DemoConfig) -> str:
     compiled in (paper6r), else the Python simulator."""
     if cfg.firmware != "auto":
         return cfg.firmware
-    from dhlearn.mcu.qemu import toolchain_missing
+    from dhlearn.mcu.qemu import toolchain_missing  # lazy: dhlearn.mcu loads numpy, only "auto" needs it
 
     return "qemu" if cfg.robot == "paper6r" and not toolchain_missing() else "python"
 

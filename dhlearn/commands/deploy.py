@@ -8,8 +8,10 @@ import os
 import signal
 import sys
 from pathlib import Path
+
 from dhlearn.config import load_robot_config
 from dhlearn.policy.metadata import PolicyError, load_metadata
+from dhlearn.protocol.signing import KeyError_, load_key
 
 NAME = "deploy"
 HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch)"
@@ -49,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the arm's config as the MCU runs it (e.g. a calibrated YAML): its geometry (DH table, tool) is "
                         "compared with the policy's; a difference is a warning, or a refusal with --strict")
     p.add_argument("--strict", action="store_true", help="refuse (exit 2) when --robot's geometry differs from the policy's")
+    p.add_argument("--on-mcu", action="store_true",
+                   help="goals-only mode: the MCU runs the policy itself (firmware built with make POLICY=dir, or "
+                        "dhlearn mcu-sim --policy); only the goal and heartbeats cross the link")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -86,15 +91,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         key = None
         if args.key is not None:
-            from dhlearn.protocol.signing import KeyError_, load_key
-
             try:
                 key = load_key(args.key)
             except KeyError_ as e:
                 raise DeployError(str(e)) from None
-        res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
-                     hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
-                     echo=None if args.quiet else print)
+        if args.on_mcu:
+            # lazy: numpy stays out of `dhlearn --help`
+            from dhlearn.deploy_goal import deploy_on_mcu
+
+            res = deploy_on_mcu(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
+                                hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
+                                echo=None if args.quiet else print)
+        else:
+            res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
+                         hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
+                         echo=None if args.quiet else print)
     except DeployError as e:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
         return EXIT_CODES["refused"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 
 NAME = "export"
@@ -56,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"ONNX Runtime vs torch on {meta['check']['states']} states: max |dq_target| {d['q_target_next']:.1e} rad, "
           f"|dp| {d['tool_position']:.1e} m")
     if args.target == "c":
-        import shutil
-
+        # lazy: torch and onnx (the export) stay out of `dhlearn --help`
         from dhlearn.policy.export import load_run, random_states
         from dhlearn.policy.export_c import CExportError, check_c_parity, export_c
 

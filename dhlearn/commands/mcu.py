@@ -8,6 +8,7 @@ import sys
 import time
 
 from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.protocol._generated import GRIPPER_TOLERANCE_M, RANGE_TOLERANCE_RAD
 from dhlearn.protocol.messages import FaultFlags, StatusFlags
 
 NAME = "mcu"
@@ -99,8 +100,6 @@ def _finite(name: str, v: float, lo: float, hi: float, *, lo_open: bool = False)
 
 def check_arguments(args: argparse.Namespace, cfg) -> None:  # type: ignore[no-untyped-def]
     """Every numeric option, before the port is opened (raises ValueError naming the option)."""
-    from dhlearn.protocol._generated import GRIPPER_TOLERANCE_M, RANGE_TOLERANCE_RAD
-
     _finite("--timeout", args.timeout, 0.0, MAX_TIMEOUT_S, lo_open=True)
     if not 1 <= args.baud <= 100_000_000:
         raise ValueError(f"--baud must be 1..100000000, got {args.baud}")

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import signal
 import sys
 import time
+from typing import Any, Callable
 
 from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.protocol.signing import KeyError_, load_key
 
 NAME = "mcu-sim"
 HELP = "run the simulated microcontroller on a pty (path printed on line 1) or a TCP port"
@@ -45,12 +48,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(pty only; built with make -C firmware if --elf is not given; the robot and rates are "
                         "those compiled in)")
     p.add_argument("--elf", metavar="PATH", help="with --firmware qemu: the firmware image to run")
+    p.add_argument("--policy", metavar="ONNX",
+                   help="with --firmware python: an exported policy.onnx (policy.json beside it) run on the simulated "
+                        "MCU in goals-only mode (SET_GOAL; ONNX Runtime); its limits hash must be the robot's. For "
+                        "the C firmware: --elf of a build with make -C firmware POLICY=dir")
 
 
 def is_loopback(host: str) -> bool:
     """True for 127.0.0.0/8, ::1 and 'localhost'."""
-    import ipaddress
-
     if host == "localhost":
         return True
     try:
@@ -61,17 +66,31 @@ def is_loopback(host: str) -> bool:
 
 def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ignore[no-untyped-def]
     """The firmware the simulator runs (one place to extend: other settings, another true robot)."""
+    # lazy: the simulator loads numpy; `dhlearn --help` must not
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
 
     settings = FirmwareSettings(
         servo_rate_hz=args.servo_rate, state_rate_hz=args.rate, watchdog_periods=args.watchdog_periods,
     )
-    return Firmware(cfg, settings, now=time.monotonic(), key=key)
+    policy: Callable[[Any, Any, Any], Any] | None = None
+    if getattr(args, "policy", None):
+        # lazy: ONNX Runtime only when a policy is asked for
+        from dhlearn.policy.runtime import PolicyRuntime
+
+        rt = PolicyRuntime(args.policy)
+        if rt.meta.limits_hash() != cfg.limits_hash() or rt.n != cfg.n_joints:
+            raise ValueError(f"{args.policy}: the policy's limits hash 0x{rt.meta.limits_hash():08x} ({rt.n} joints) is not "
+                             f"{cfg.source}'s 0x{cfg.limits_hash():08x} ({cfg.n_joints} joints): refused")
+
+        def step(q, q_target, goal):  # type: ignore[no-untyped-def]
+            return rt.step(q, q_target, goal).q_target_next
+        policy = step
+    return Firmware(cfg, settings, now=time.monotonic(), key=key, policy=policy)
 
 
 def run(args: argparse.Namespace) -> int:
+    # lazy: the transport loads the simulator (numpy); `dhlearn --help` must not
     from dhlearn.mcu.transport import serve_pty, serve_tcp
-    from dhlearn.protocol.signing import KeyError_, load_key
 
     def fail(msg: str, code: int = 2) -> int:
         print(f"dhlearn mcu-sim: {msg}", file=sys.stderr)
@@ -80,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
     if args.tcp is not None and not 0 <= args.tcp <= 65535:
         return fail(f"--tcp PORT must be 0..65535, got {args.tcp}")
     if args.firmware == "qemu":
+        if args.policy:
+            return fail("--policy runs on the Python simulator; for the C firmware give --elf of a "
+                        "make -C firmware POLICY=dir build (dhlearn export --target c)")
+        # lazy: dhlearn.mcu loads numpy; `dhlearn --help` must not
         from dhlearn.mcu.qemu import run_cli
 
         return run_cli(args)

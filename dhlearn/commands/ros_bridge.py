@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 import time
 
 from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.protocol.signing import KeyError_, load_key
 from dhlearn.ros import RosUnavailable, require_ros
 
 NAME = "ros-bridge"
@@ -66,15 +68,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_robot_config(args.robot)
     except (ConfigError, OSError) as e:
         return fail(str(e), 2)
-    import math
-
     for name, v, lo in (("--rate", args.rate, 0.0), ("--timeout", args.timeout, 0.0), ("--connect-timeout", args.connect_timeout, -1e-9)):
         if v is not None and not (math.isfinite(v) and v > lo and v <= 3600):
             return fail(f"{name} must be a finite number of {'Hz' if name == '--rate' else 's'} in range, got {v!r}", 2)
     key = None
     if args.key is not None:
-        from dhlearn.protocol.signing import KeyError_, load_key
-
         try:
             key = load_key(args.key)
         except KeyError_ as e:

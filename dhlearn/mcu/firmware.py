@@ -23,7 +23,12 @@ executable specification of the C firmware: the behaviour is docs/protocol.md, v
   limits by more than ``range_tolerance`` -> NACK and the previous target stays; otherwise
   clamped into the limits with :func:`dhlearn.actuator.clamp_targets`;
 - a JOINT_STATE stream at ``state_rate_hz``, and one JOINT_STATE in reply to every accepted
-  SET_JOINT_TARGETS and GET_STATE.
+  SET_JOINT_TARGETS and GET_STATE;
+- goals-only mode (with ``policy``, e.g. the exported ONNX step; INFO flag POLICY_ON_MCU): an
+  accepted SET_GOAL (ENABLED, finite, within :func:`dhlearn.config.reach_bound`) holds, then runs
+  ``policy(q, q_target, goal) -> q_target_next`` at once and every control period (on the servo
+  tick grid), output checked like a target (non-finite: hold and leave the mode; clamped into
+  the limits); any hold, or an accepted SET_JOINT_TARGETS, ends the mode.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from typing import Callable
 import numpy as np
 
 from dhlearn.actuator import clamp_targets, track_targets
-from dhlearn.config import RobotConfig
+from dhlearn.config import RobotConfig, reach_bound
 from dhlearn.protocol._generated import (
     DEFAULT_SERVO_RATE_HZ,
     DEFAULT_STATE_RATE_HZ,
@@ -67,6 +72,7 @@ from dhlearn.protocol.messages import (
     MessageError,
     MsgType,
     Nack,
+    SetGoal,
     SetGripper,
     SetJointTargets,
     StatusFlags,
@@ -75,7 +81,10 @@ from dhlearn.protocol.messages import (
 )
 from dhlearn.protocol.signing import Signer
 
-__all__ = ["FIRMWARE_VERSION", "FirmwareSettings", "FirmwareCounters", "Firmware"]
+__all__ = ["FIRMWARE_VERSION", "FirmwareSettings", "FirmwareCounters", "Firmware", "PolicyFn"]
+
+# the on-board policy: q (n,) rad, q_target (n,) rad, goal (3,) m -> q_target_next (n,) rad
+PolicyFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 FIRMWARE_VERSION = (0, 3, 0)
 _AT_TARGET = 1e-9  # rad (or m): closer than this counts as arrived (MOVING flag)
@@ -117,6 +126,9 @@ class FirmwareCounters:
     sessions_opened: int = 0
     sessions_ended: int = 0  # by HELLO, END_SESSION, watchdog or link loss
     applied: int = 0  # every command that changed state or fed the watchdog (for the fuzz)
+    goals_applied: int = 0  # accepted SET_GOAL
+    policy_steps: int = 0  # on-board policy steps run (goals-only mode)
+    policy_refused: int = 0  # policy outputs that were not finite (held, mode left)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -133,12 +145,14 @@ class Firmware:
         key: the shared signing key (bytes); None: signing off (signed frames are refused).
         entropy: ``entropy(k) -> k random bytes`` for session ids (default ``os.urandom``; a C
             firmware uses a hardware RNG or a flash boot counter with a timer, see the spec).
+        policy: the on-board policy for goals-only mode (:data:`PolicyFn`; its limits hash is
+            the caller's to check, as the C build does); None: SET_GOAL is refused NO_POLICY.
     """
 
     def __init__(
         self, config: RobotConfig, settings: FirmwareSettings | None = None, *, now: float = 0.0,
         q0: "np.ndarray | None" = None, key: bytes | None = None,
-        entropy: Callable[[int], bytes] = os.urandom,
+        entropy: Callable[[int], bytes] = os.urandom, policy: PolicyFn | None = None,
     ) -> None:
         if config.n_joints > MAX_JOINTS:
             raise ValueError(f"{config.n_joints} joints do not fit a frame (max {MAX_JOINTS})")
@@ -188,6 +202,12 @@ class Firmware:
         rate = self.settings.state_rate_hz
         self._state_period = 1.0 / rate if rate > 0 else math.inf
         self._next_state = self._t0 + self._state_period
+        self.reach = reach_bound(config)  # m: SET_GOAL's bound
+        self._policy = policy
+        self._goal_mode = False
+        self._goal = np.zeros(3)
+        self._control_ticks = max(1, round(self.settings.servo_rate_hz * config.control.dt))
+        self._next_control_k = 0
 
     # ------------------------------------------------------------------ read-only views
     @property
@@ -234,6 +254,8 @@ class Firmware:
             s |= StatusFlags.TARGET_CLAMPED
         if self._signer is not None:
             s |= StatusFlags.SIGNING
+        if self._goal_mode:
+            s |= StatusFlags.GOAL_MODE
         return s
 
     @property
@@ -279,10 +301,36 @@ class Firmware:
         self._end_session()
         return out
 
+    @property
+    def goal_mode(self) -> bool:
+        return self._goal_mode
+
     # ------------------------------------------------------------------ physics
     def _advance(self, t: float) -> None:
-        """Servo ticks up to time t: tick k happens at t0 + k / servo_rate."""
+        """Servo ticks up to time t: tick k happens at t0 + k / servo_rate; in goals-only
+        mode the policy steps at its control ticks on the way, in order."""
         k = math.floor((t - self._t0) * self.settings.servo_rate_hz + 1e-9)
+        while self._goal_mode and self._next_control_k <= k:
+            self._advance_to(self._next_control_k)
+            self._policy_step()
+            self._next_control_k += self._control_ticks
+        self._advance_to(k)
+
+    def _policy_step(self) -> None:
+        """One policy step at the present tick; its output is checked like a target."""
+        assert self._policy is not None
+        self.counters.policy_steps += 1
+        try:
+            nxt = np.asarray(self._policy(self._q.copy(), self._target.copy(), self._goal.copy()), dtype=np.float64).reshape(-1)
+        except Exception:  # noqa: BLE001 - a failing policy is a refused output: hold, never move
+            nxt = np.full(self.n, math.nan)
+        if nxt.shape != (self.n,) or not np.all(np.isfinite(nxt)):
+            self.counters.policy_refused += 1
+            self._hold()
+            return
+        self._target = clamp_targets(nxt, self.lower, self.upper)
+
+    def _advance_to(self, k: int) -> None:
         n = k - self._tick
         if n <= 0:
             return
@@ -297,6 +345,7 @@ class Firmware:
         self._tick = k
 
     def _hold(self) -> None:
+        self._goal_mode = False  # every hold ends goals-only mode
         self._target = self._q.copy()
         self._grip_target = self._grip.copy()
         self._qd = np.zeros(self.n)
@@ -346,7 +395,8 @@ class Firmware:
             protocol_version=PROTOCOL_VERSION, fw_major=FIRMWARE_VERSION[0], fw_minor=FIRMWARE_VERSION[1],
             fw_patch=FIRMWARE_VERSION[2], n_joints=self.n, hello_ok=hello_ok, max_frame=MAX_FRAME,
             limits_hash=self.limits_hash, servo_rate_hz=s.servo_rate_hz, state_rate_hz=s.state_rate_hz,
-            watchdog_ms=self._watchdog_ms, flags=int(InfoFlags.SIGNING_REQUIRED) if self._signer else 0,
+            watchdog_ms=self._watchdog_ms,
+            flags=(int(InfoFlags.SIGNING_REQUIRED) if self._signer else 0) | (int(InfoFlags.POLICY_ON_MCU) if self._policy else 0),
             implementation=Implementation.PYTHON_SIM, session_id=self._session if hello_ok else 0,
         )
 
@@ -459,6 +509,8 @@ class Firmware:
             self._ack(frame, msg.counter, out)
         elif isinstance(msg, SetGripper):
             self._on_gripper(frame, msg, out)
+        elif isinstance(msg, SetGoal):
+            self._on_goal(frame, msg, out)
         else:  # pragma: no cover - every host type is handled above (ESTOP before decoding)
             self._nack(frame, ErrorCode.UNKNOWN_TYPE, 0, out)
 
@@ -491,6 +543,7 @@ class Firmware:
         q_t = np.array(msg.positions, dtype=np.float64)
         clamped = clamp_targets(q_t, self.lower, self.upper)
         self._clamped = bool(np.any(clamped != q_t))
+        self._goal_mode = False  # the host takes over
         self._target = clamped
         self._last_target_counter = msg.counter
         self.counters.targets_applied += 1
@@ -498,6 +551,34 @@ class Firmware:
         self._send(self._joint_state(), out)
         if msg.flags & ACK_REQUESTED:
             self._ack(frame, msg.counter, out)
+
+    def _on_goal(self, frame: Frame, msg: SetGoal, out: bytearray) -> None:
+        g = (float(msg.x), float(msg.y), float(msg.z))
+        for i, v in enumerate(g):
+            if not math.isfinite(v):
+                self._nack(frame, ErrorCode.NOT_FINITE, i, out)
+                return
+        if math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) > self.reach:
+            self._nack(frame, ErrorCode.OUT_OF_RANGE, 0, out)
+            return
+        refusal = self._motion_refusal()
+        if refusal is not None:
+            self._nack(frame, refusal, 0, out)
+            return
+        if self._policy is None:
+            self._nack(frame, ErrorCode.NO_POLICY, 0, out)
+            return
+        self._goal = np.asarray(g, dtype=np.float64)
+        self.counters.goals_applied += 1
+        self._feed_watchdog()
+        self._ack(frame, msg.counter, out)
+        if not self._goal_mode:  # the first step now, from the position held (the env's q_target = q)
+            self._goal_mode = True
+            self._clamped = False
+            self._next_control_k = self._tick + self._control_ticks
+            self._target = self._q.copy()
+            self._qd = np.zeros(self.n)
+            self._policy_step()
 
     def _on_gripper(self, frame: Frame, msg: SetGripper, out: bytearray) -> None:
         g = float(msg.opening)

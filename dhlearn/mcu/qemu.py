@@ -33,6 +33,11 @@ from collections import deque
 from pathlib import Path
 from typing import Callable
 
+from dhlearn.mcu.transport import open_pty
+from dhlearn.protocol import cobs
+from dhlearn.protocol._generated import PROTOCOL_VERSION, JointState, MsgType, Nack
+from dhlearn.protocol.crc import crc32
+
 __all__ = [
     "FIRMWARE_DIR",
     "QEMU_MACHINE",
@@ -223,10 +228,6 @@ class QemuFirmware:
         """GET_STATE until a JOINT_STATE echoes the ping's seq (or a NACK names it); then drop
         whatever else arrived, so that the first client sees only fresh frames. Built on the
         generated schema layer (GET_STATE needs no session)."""
-        from dhlearn.protocol import cobs
-        from dhlearn.protocol._generated import PROTOCOL_VERSION, JointState, MsgType, Nack
-        from dhlearn.protocol.crc import crc32
-
         assert self.fd is not None
         buf = bytearray()
         seq = 0x4000  # far from a host's usual start, and harmless: GET_STATE changes nothing
@@ -295,8 +296,6 @@ class QemuFirmware:
         """Relay QEMU's pty to a new pty (raw, held open) until ``should_stop()`` or QEMU exits;
         ``on_ready(path)`` gets the new pty's path. Frames a client does not read are dropped
         whole beyond ``max_backlog`` bytes (as mcu-sim does). Returns the relay's counters."""
-        from dhlearn.mcu.transport import open_pty
-
         assert self.fd is not None, "start() first"
         master, slave, path = open_pty()
         counters = {"bytes_to_mcu": 0, "bytes_from_mcu": 0, "frames_dropped": 0}

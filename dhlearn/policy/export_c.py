@@ -22,10 +22,14 @@ Parity with ONNX Runtime is checked by the caller (tests/test_firmware.py) on re
 from __future__ import annotations
 
 import json
+import subprocess
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dhlearn.actuator import track_targets
 
 __all__ = ["CExportError", "CStep", "export_c", "fold_batch1", "run_c_step", "check_c_parity", "closed_loop"]
 
@@ -54,8 +58,7 @@ _ALIAS = {"Reshape", "Squeeze", "Unsqueeze", "Flatten", "Identity"}
 
 def fold_batch1(onnx_path: Path):  # type: ignore[no-untyped-def]
     """The graph with batch 1 and every shape computation folded by ONNX Runtime (ModelProto)."""
-    import tempfile
-
+    # lazy: onnx and ONNX Runtime are needed only to export
     import onnx
     import onnxruntime as ort
 
@@ -93,7 +96,7 @@ def _lit(v: Any, ctype: str) -> str:
 
 class _Emitter:
     def __init__(self, model) -> None:  # type: ignore[no-untyped-def]
-        from onnx import numpy_helper
+        from onnx import numpy_helper  # lazy: onnx is needed only to export
 
         self.m = model
         self.consts: dict[str, np.ndarray] = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
@@ -168,7 +171,7 @@ class _Emitter:
 
     # ---------------------------------------------------------------- nodes
     def node(self, n) -> None:  # type: ignore[no-untyped-def]
-        from onnx import helper
+        from onnx import helper  # lazy: onnx is needed only to export
 
         op = n.op_type
         attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
@@ -454,9 +457,6 @@ class CStep:
     ``(q_target_next, tool_position, action)``. Use as a context manager (removes the folder)."""
 
     def __init__(self, c_dir: str | Path, cc: str = "gcc", sanitize: bool = True) -> None:
-        import subprocess
-        import tempfile
-
         self._tmp = tempfile.TemporaryDirectory()
         main = Path(self._tmp.name) / "main.c"
         main.write_text(_PARITY_MAIN)
@@ -472,8 +472,6 @@ class CStep:
             raise CExportError(f"the generated C does not compile: {r.stderr[-2000:]}")
 
     def __call__(self, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        import subprocess
-
         rows = np.concatenate([q, q_target, goal], axis=1).astype(np.float32)
         text = "\n".join(" ".join(float(v).hex() for v in row) for row in rows) + "\n"
         r = subprocess.run([str(self.exe)], input=text, capture_output=True, text=True)
@@ -506,8 +504,6 @@ def closed_loop(step, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray, v_m
     env's actuator model (:func:`dhlearn.actuator.track_targets`, one control period ``dt`` per
     step), all goals at once: (B, n), (B, n), (B, 3) -> ``success`` (B,) (the tool came within
     ``tol_m``), ``final_distance`` (B,) m, ``q`` (B, n) final positions. float32 like the MCU."""
-    from dhlearn.actuator import track_targets
-
     q, qt, g = (np.asarray(a, dtype=np.float32) for a in (q, q_target, goal))
     v = np.asarray(v_max, dtype=np.float32)
     success = np.zeros(len(q), dtype=bool)
@@ -527,7 +523,7 @@ def closed_loop(step, q: np.ndarray, q_target: np.ndarray, goal: np.ndarray, v_m
 
 def check_c_parity(onnx_path: str | Path, c_dir: str | Path, states: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[str, float]:
     """Max |C - ONNX Runtime| over the given states, per output."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # lazy: ONNX Runtime is needed only to check
 
     q, qt, g = (np.asarray(a, dtype=np.float32) for a in states)
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])

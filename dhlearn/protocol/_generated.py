@@ -64,6 +64,7 @@ __all__ = [
     "EndSession",
     "SetJointTargets",
     "SetGripper",
+    "SetGoal",
     "Info",
     "JointState",
     "Ack",
@@ -108,6 +109,7 @@ class MsgType(enum.IntEnum):
     END_SESSION = 0x08
     SET_JOINT_TARGETS = 0x10
     SET_GRIPPER = 0x11
+    SET_GOAL = 0x12
     INFO = 0x81
     JOINT_STATE = 0x82
     ACK = 0x83
@@ -136,6 +138,7 @@ class ErrorCode(enum.IntEnum):
     STALE_TIMESTAMP = 19  # signature timestamp not greater than the last one accepted
     SIGNATURE_UNEXPECTED = 20  # a signed frame to an MCU that has no key
     BAD_VALUE = 21  # a field outside its defined values (e.g. an unknown state)
+    NO_POLICY = 22  # SET_GOAL to an MCU that carries no policy (INFO flag POLICY_ON_MCU unset)
 
 
 class McuState(enum.IntEnum):
@@ -159,6 +162,7 @@ class StatusFlags(enum.IntFlag):
     GRIPPER_MOVING = 0x04  # the gripper is not at its target
     TARGET_CLAMPED = 0x08  # the last accepted target had values clamped into the limits
     SIGNING = 0x10  # the MCU has a key: every frame but ESTOP must be signed
+    GOAL_MODE = 0x20  # goals-only mode: the on-board policy drives the joints toward the last accepted goal
 
 
 class FaultFlags(enum.IntFlag):
@@ -175,6 +179,7 @@ class TargetFlags(enum.IntFlag):
 class InfoFlags(enum.IntFlag):
     NONE = 0
     SIGNING_REQUIRED = 0x01  # the MCU has a key: sign every frame (ESTOP excepted)
+    POLICY_ON_MCU = 0x02  # the MCU carries an exported policy for its own limits hash (self-test passed): SET_GOAL accepted
 
 
 ACK_REQUESTED = int(TargetFlags.ACK_REQUESTED)
@@ -439,6 +444,34 @@ class SetGripper:
 
 
 @dataclass(frozen=True)
+class SetGoal:
+    """SET_GOAL (0x12, host to mcu): Goals-only mode: the on-board policy drives the arm to the tool-point goal, one step per control period, until a hold (DISABLE, ESTOP, watchdog, session end) or a SET_JOINT_TARGETS. Needs ENABLED and POLICY_ON_MCU; the watchdog still needs the host's HEARTBEATs.
+
+    Payload 20 bytes: session_id u32@0, counter u32@4, x f32@8, y f32@12, z f32@16."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SET_GOAL
+    SESSION: ClassVar[bool] = True
+    FIXED_LEN: ClassVar[int] = 20
+    PER_JOINT: ClassVar[int] = 0
+    _S: ClassVar[struct.Struct] = struct.Struct("<IIfff")
+    session_id: int
+    counter: int
+    x: float  # m
+    y: float  # m
+    z: float  # m
+
+    def pack(self) -> bytes:
+        return self._S.pack(self.session_id, self.counter, self.x, self.y, self.z)
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "SetGoal":
+        if len(payload) != cls.FIXED_LEN:
+            raise MessageError(ErrorCode.BAD_LENGTH, f"SetGoal payload is {len(payload)} bytes, expected {cls.FIXED_LEN}")
+        vals = cls._S.unpack(payload)
+        return cls(session_id=vals[0], counter=vals[1], x=vals[2], y=vals[3], z=vals[4])
+
+
+@dataclass(frozen=True)
 class Info(InfoMixin):
     """INFO (0x81, mcu to host): Answer to HELLO.
 
@@ -472,7 +505,7 @@ class Info(InfoMixin):
         if len(payload) != cls.FIXED_LEN:
             raise MessageError(ErrorCode.BAD_LENGTH, f"Info payload is {len(payload)} bytes, expected {cls.FIXED_LEN}")
         vals = cls._S.unpack(payload)
-        if vals[11] & ~0x01:
+        if vals[11] & ~0x03:
             raise MessageError(ErrorCode.RESERVED_BITS, f"Info.flags (offset 18) has reserved bits set: {vals[11]:#04x}", 18)
         if vals[12] not in Implementation._value2member_map_:
             raise MessageError(ErrorCode.BAD_VALUE, f"Info.implementation (offset 19) = {vals[12]} is not a Implementation", 19)
@@ -521,7 +554,7 @@ class JointState(JointStateMixin):
             raise MessageError(ErrorCode.RESERVED_BITS, f"JointState.faults (offset 10) has reserved bits set: {vals[3]:#04x}", 10)
         if vals[5] not in McuState._value2member_map_:
             raise MessageError(ErrorCode.BAD_VALUE, f"JointState.state (offset 14) = {vals[5]} is not a McuState", 14)
-        if vals[6] & ~0x1f:
+        if vals[6] & ~0x3f:
             raise MessageError(ErrorCode.RESERVED_BITS, f"JointState.status (offset 15) has reserved bits set: {vals[6]:#04x}", 15)
         if vals[8]:
             raise MessageError(ErrorCode.RESERVED_BITS, "JointState.reserved (offset 17) must be zero", 17)
@@ -600,6 +633,7 @@ MESSAGE_CLASSES: dict[int, type] = {
     0x08: EndSession,
     0x10: SetJointTargets,
     0x11: SetGripper,
+    0x12: SetGoal,
     0x81: Info,
     0x82: JointState,
     0x83: Ack,

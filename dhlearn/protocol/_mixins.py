@@ -27,14 +27,14 @@ class JointStateMixin:
     @property
     def q(self):  # type: ignore[no-untyped-def]
         """positions as a float64 NumPy array: (n,) rad."""
-        import numpy as np
+        import numpy as np  # lazy: the messages are imported by `dhlearn --help`, which loads no numpy
 
         return np.asarray(self.positions, dtype=np.float64)
 
     @property
     def qd(self):  # type: ignore[no-untyped-def]
         """velocities as a float64 NumPy array: (n,) rad/s."""
-        import numpy as np
+        import numpy as np  # lazy: the messages are imported by `dhlearn --help`, which loads no numpy
 
         return np.asarray(self.velocities, dtype=np.float64)
 
@@ -54,7 +54,7 @@ class NackMixin:
 
     @property
     def error(self) -> str:
-        from dhlearn.protocol._generated import ErrorCode
+        from dhlearn.protocol._generated import ErrorCode  # lazy: _generated imports this module (a cycle)
 
         try:
             return ErrorCode(self.code).name

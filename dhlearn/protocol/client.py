@@ -49,6 +49,7 @@ from dhlearn.protocol.messages import (
     Message,
     MessageError,
     Nack,
+    SetGoal,
     SetGripper,
     SetJointTargets,
     decode_message,
@@ -411,6 +412,16 @@ class McuClient:
         if not math.isfinite(g):
             raise ValueError(f"gripper opening must be finite, got {opening!r}")
         return self._command(SetGripper(**self._tag(), opening=g), timeout)
+
+    def set_goal(self, goal: Sequence[float] | np.ndarray, timeout: float | None = None) -> Ack:
+        """SET_GOAL: goals-only mode, the MCU's own policy drives the tool point to ``goal``
+        (3,) m (docs/protocol.md 6.5); waits for the ACK. The watchdog still needs
+        :meth:`heartbeat` every few control periods."""
+        self._require_handshake()
+        g = [float(v) for v in np.asarray(goal, dtype=np.float64).reshape(-1)]
+        if len(g) != 3 or not all(math.isfinite(v) for v in g):
+            raise ValueError(f"the goal must be 3 finite numbers (x y z, m), got {goal!r}")
+        return self._command(SetGoal(**self._tag(), x=g[0], y=g[1], z=g[2]), timeout)
 
     def set_joint_targets(self, q: Sequence[float] | np.ndarray, *, wait_ack: bool = False,
                           timeout: float | None = None) -> int:

@@ -22,12 +22,21 @@ files on disk without writing anything.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
+import struct
+import subprocess
 import sys
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from dhlearn.config import load_robot_config, reach_bound
+from dhlearn.protocol import cobs
+from dhlearn.protocol.limits import limits_hash
+from dhlearn.protocol.signing import Signer
 
 __all__ = ["SCHEMA_PATH", "ROOT", "load_schema", "Layout", "layouts", "render_all", "write_all", "stale_files", "main"]
 
@@ -537,15 +546,12 @@ def _c_message(lo: Layout, schema: dict[str, Any]) -> list[str]:
 
 
 def robot_constants(robot: str = ROBOT) -> dict[str, Any]:
-    from dhlearn.config import load_robot_config
-    from dhlearn.protocol.limits import limits_hash
-
     cfg = load_robot_config(robot)
     schema = load_schema()
     fw = schema["firmware"]
     h = limits_hash(cfg.lower, cfg.upper, cfg.velocity)
     wd_ms = fw["watchdog_periods"] * 1000.0 / cfg.control.rate_hz
-    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "fw": fw}
+    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "fw": fw, "reach_m": reach_bound(cfg)}
 
 
 def render_c_robot(robot: str = ROBOT) -> str:
@@ -579,7 +585,8 @@ def render_c_robot(robot: str = ROBOT) -> str:
          f"#define DHL_ROBOT_RANGE_TOLERANCE_RAD {float(fw['range_tolerance_rad'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_TOLERANCE_M {float(fw['gripper_tolerance_m'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_MAX_OPENING_M {float(cfg.gripper.max_opening)!r}f",
-         f"#define DHL_ROBOT_GRIPPER_SPEED_M_S {float(cfg.gripper.speed)!r}f", ""]
+         f"#define DHL_ROBOT_GRIPPER_SPEED_M_S {float(cfg.gripper.speed)!r}f",
+         f"#define DHL_ROBOT_REACH_M {float(rc['reach_m'])!r}f  /* dhlearn.config.reach_bound: SET_GOAL's bound */", ""]
     L.append("/* joint names: " + ", ".join(cfg.joint_names) + " */")
     L += arr(cfg.lower, "double", "DHL_ROBOT_LOWER_F64", "lower limits, rad (float64, as hashed)")
     L += arr(cfg.upper, "double", "DHL_ROBOT_UPPER_F64", "upper limits, rad (float64, as hashed)")
@@ -695,11 +702,8 @@ def render_vectors() -> str:
     """Byte-exact frames of every message type, encoded with the generated classes and the
     framing rules of docs/protocol.md section 2 (written out here, so the vectors do not depend
     on the package's framing code)."""
-    import struct
-
+    # lazy: the module this generator writes; read only after it is written (write_all)
     from dhlearn.protocol import _generated as M
-    from dhlearn.protocol import cobs
-    from dhlearn.protocol.signing import Signer
 
     def encode_body(msg_type: int, seq: int, payload: bytes, version: int = M.PROTOCOL_VERSION,
                     signer: Any = None, timestamp: int | None = None) -> bytes:
@@ -724,6 +728,7 @@ def render_vectors() -> str:
         ("end_session", "END_SESSION", M.EndSession(session_id=sess, counter=ctr + 4), 7, None),
         ("set_joint_targets", "SET_JOINT_TARGETS, ACK requested", M.SetJointTargets(session_id=sess, counter=ctr + 5, flags=M.ACK_REQUESTED, positions=q), 8, None),
         ("set_gripper", "SET_GRIPPER 0.0625 m", M.SetGripper(session_id=sess, counter=ctr + 6, opening=0.0625), 9, None),
+        ("set_goal", "SET_GOAL (0.25, 0.125, -0.375) m", M.SetGoal(session_id=sess, counter=ctr + 7, x=0.25, y=0.125, z=-0.375), 10, None),
         ("info", "INFO answering a matching HELLO",
          M.Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0, n_joints=6, hello_ok=1, max_frame=M.MAX_FRAME,
                 limits_hash=0x138ED6CB, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0,
@@ -790,8 +795,6 @@ def render_vectors() -> str:
 
 
 def _crc(b: bytes) -> bytes:
-    import zlib
-
     return (zlib.crc32(b) & 0xFFFFFFFF).to_bytes(4, "little")
 
 
@@ -800,8 +803,6 @@ def _with_crc(b: bytes) -> bytes:
 
 
 def _fields_json(msg: Any) -> dict[str, Any]:
-    import dataclasses
-
     out: dict[str, Any] = {}
     for f in dataclasses.fields(msg):
         v = getattr(msg, f.name)
@@ -855,8 +856,6 @@ def _write(root: Path, rel: str, text: str) -> bool:
 def write_all(root: Path = ROOT) -> list[str]:
     """Write every stale file; returns their paths. The vectors are rendered in a fresh
     interpreter, after ``_generated.py`` is written, so they use the new classes."""
-    import subprocess
-
     written = [rel for rel, text in render_all(root, vectors=False).items() if _write(root, rel, text)]
     code = "import sys; from dhlearn.protocol.codegen import render_vectors; sys.stdout.write(render_vectors())"
     env = dict(__import__("os").environ, PYTHONPATH=str(root) + ":" + __import__("os").environ.get("PYTHONPATH", ""))

@@ -39,6 +39,7 @@ from dhlearn.protocol._generated import (
     MessageError,
     MsgType,
     Nack,
+    SetGoal,
     SetGripper,
     SetJointTargets,
     StatusFlags,
@@ -66,6 +67,7 @@ __all__ = [
     "GetState",
     "EndSession",
     "SetJointTargets",
+    "SetGoal",
     "SetGripper",
     "Info",
     "JointState",
@@ -83,7 +85,7 @@ __all__ = [
 ]
 
 Message = Union[
-    Hello, Heartbeat, Enable, Disable, Estop, Clear, GetState, EndSession, SetJointTargets, SetGripper,
+    Hello, Heartbeat, Enable, Disable, Estop, Clear, GetState, EndSession, SetJointTargets, SetGripper, SetGoal,
     Info, JointState, Ack, Nack,
 ]
 

@@ -72,6 +72,7 @@ enums:
     END_SESSION: 0x08
     SET_JOINT_TARGETS: 0x10
     SET_GRIPPER: 0x11
+    SET_GOAL: 0x12
     INFO: 0x81
     JOINT_STATE: 0x82
     ACK: 0x83
@@ -98,6 +99,7 @@ enums:
     STALE_TIMESTAMP:   {value: 19, doc: "signature timestamp not greater than the last one accepted"}
     SIGNATURE_UNEXPECTED: {value: 20, doc: "a signed frame to an MCU that has no key"}
     BAD_VALUE:         {value: 21, doc: "a field outside its defined values (e.g. an unknown state)"}
+    NO_POLICY:         {value: 22, doc: "SET_GOAL to an MCU that carries no policy (INFO flag POLICY_ON_MCU unset)"}
   McuState:
     DISABLED: {value: 0, doc: "motors hold position; targets refused (boot state)"}
     ENABLED:  {value: 1, doc: "joints track the last accepted target"}
@@ -116,6 +118,7 @@ flags:
     GRIPPER_MOVING: {bit: 2, doc: "the gripper is not at its target"}
     TARGET_CLAMPED: {bit: 3, doc: "the last accepted target had values clamped into the limits"}
     SIGNING:        {bit: 4, doc: "the MCU has a key: every frame but ESTOP must be signed"}
+    GOAL_MODE:      {bit: 5, doc: "goals-only mode: the on-board policy drives the joints toward the last accepted goal"}
   FaultFlags:
     WATCHDOG: {bit: 0, doc: "the session watchdog tripped while ENABLED (latched)"}
     ESTOP:    {bit: 1, doc: "an e-stop was received (latched)"}
@@ -123,6 +126,7 @@ flags:
     ACK_REQUESTED: {bit: 0, doc: "also answer an accepted SET_JOINT_TARGETS with ACK"}
   InfoFlags:
     SIGNING_REQUIRED: {bit: 0, doc: "the MCU has a key: sign every frame (ESTOP excepted)"}
+    POLICY_ON_MCU:    {bit: 1, doc: "the MCU carries an exported policy for its own limits hash (self-test passed): SET_GOAL accepted"}
 
 messages:
   - name: HELLO
@@ -192,6 +196,15 @@ messages:
     fields:
       - {name: flags,   type: u8, reserved: true, doc: "reserved, zero"}
       - {name: opening, type: f32, unit: m, scale: 1, doc: "opening target, 0 .. gripper.max_opening"}
+  - name: SET_GOAL
+    dir: host_to_mcu
+    session: true
+    reply: ACK / NACK
+    doc: "Goals-only mode: the on-board policy drives the arm to the tool-point goal, one step per control period, until a hold (DISABLE, ESTOP, watchdog, session end) or a SET_JOINT_TARGETS. Needs ENABLED and POLICY_ON_MCU; the watchdog still needs the host's HEARTBEATs."
+    fields:
+      - {name: x, type: f32, unit: m, scale: 1, doc: "goal of the tool point in the base frame; x, y, z finite (NOT_FINITE, detail = axis) and |goal| <= the arm's reach bound (OUT_OF_RANGE)"}
+      - {name: y, type: f32, unit: m, scale: 1}
+      - {name: z, type: f32, unit: m, scale: 1}
   - name: INFO
     dir: mcu_to_host
     reply: ""

@@ -8,10 +8,18 @@
 #include "dhl_mcu.h"
 #ifdef DHL_HAVE_POLICY
 #include "policy_selftest.h"
-/* the exported policy compiled in (make POLICY=dir); 1 once its boot self-test passed. A mode
- * that runs it at the control rate on goals sent by the host needs a message the protocol
- * (v2) does not have yet. */
+#include "dhl_policy.h"
+/* the exported policy compiled in (make POLICY=dir); 1 once its boot self-test passed. Only
+ * then is it handed to the core, which runs it in goals-only mode (SET_GOAL) and says so in
+ * INFO (POLICY_ON_MCU). The build already refused a policy for other limits (policy_selftest.c). */
 int dhl_policy_ok;
+
+static void run_policy(void *ctx, const float *q, const float *q_target, const float *goal, float *q_target_next)
+{
+    (void)ctx;
+    float tool[3], action[DHL_POLICY_N_JOINTS];
+    dhl_policy_step(q, q_target, goal, q_target_next, tool, action);
+}
 #endif
 
 static dhl_mcu_t mcu;
@@ -35,6 +43,10 @@ int main(void)
     dhl_policy_ok = dhl_policy_selftest();
 #endif
     dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0, entropy, 0);
+#ifdef DHL_HAVE_POLICY
+    if (dhl_policy_ok)
+        dhl_mcu_set_policy(&mcu, run_policy, 0);
+#endif
     for (;;) {
         uint8_t buf[64];
         size_t n = 0;

@@ -41,6 +41,8 @@ const dhl_config_t dhl_board_config = {
     .watchdog_ms = DHL_ROBOT_WATCHDOG_MS,
     .fw_version = {FW_MAJOR, FW_MINOR, FW_PATCH},
     .implementation = DHL_BOARD_IMPLEMENTATION,
+    .control_period_us = (uint32_t)(1e6 / DHL_ROBOT_CONTROL_RATE_HZ + 0.5),
+    .reach_m = DHL_ROBOT_REACH_M,
     .key = KEY_PTR,
     .key_len = KEY_LEN,
 };

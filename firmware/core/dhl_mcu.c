@@ -11,17 +11,44 @@ _Static_assert(DHL_JOINT_STATE_MAX_LEN <= DHL_MAX_PAYLOAD, "the largest JOINT_ST
 
 /* ------------------------------------------------------------------ time and motion */
 
-static void advance(dhl_mcu_t *m, uint64_t t_us)
-{
-    uint64_t k = (t_us - m->t0_us) / m->servo_period_us; /* servo tick k happens at t0 + k * period */
-    dhl_axes_advance(&m->joints, k);
-    dhl_axes_advance(&m->grip, k);
-}
-
 static void hold(dhl_mcu_t *m)
 {
     dhl_axes_hold(&m->joints);
     dhl_axes_hold(&m->grip);
+    m->goal_mode = false; /* every hold ends goals-only mode */
+}
+
+/* One step of the on-board policy at the present servo tick: its output is checked like a
+ * target (every value finite, else hold and leave goals-only mode; clamped into the limits), so
+ * NaN never reaches the actuator. */
+static void policy_step(dhl_mcu_t *m)
+{
+    const dhl_config_t *c = m->cfg;
+    float next[DHL_MAX_JOINTS];
+    m->policy(m->policy_ctx, m->joints.q, m->joints.target, m->goal, next);
+    m->counters.policy_steps++;
+    for (uint8_t i = 0; i < c->n_joints; i++) {
+        if (!isfinite(next[i])) {
+            m->counters.policy_refused++;
+            hold(m);
+            return;
+        }
+        next[i] = dhl_clampf(next[i], c->lower[i], c->upper[i]);
+    }
+    dhl_axes_set_target(&m->joints, next);
+}
+
+static void advance(dhl_mcu_t *m, uint64_t t_us)
+{
+    uint64_t k = (t_us - m->t0_us) / m->servo_period_us; /* servo tick k happens at t0 + k * period */
+    while (m->goal_mode && m->next_control_k <= k) { /* the policy at its control ticks, caught up in order */
+        dhl_axes_advance(&m->joints, m->next_control_k);
+        dhl_axes_advance(&m->grip, m->next_control_k);
+        policy_step(m);
+        m->next_control_k += m->control_ticks;
+    }
+    dhl_axes_advance(&m->joints, k);
+    dhl_axes_advance(&m->grip, k);
 }
 
 static void feed_watchdog(dhl_mcu_t *m)
@@ -98,6 +125,8 @@ uint8_t dhl_mcu_status(const dhl_mcu_t *m)
         s |= DHL_STATUS_TARGET_CLAMPED;
     if (m->cfg->key_len)
         s |= DHL_STATUS_SIGNING;
+    if (m->goal_mode)
+        s |= DHL_STATUS_GOAL_MODE;
     return s;
 }
 
@@ -129,7 +158,8 @@ static void send_info(dhl_mcu_t *m, uint8_t hello_ok)
         .protocol_version = DHL_PROTOCOL_VERSION, .fw_major = c->fw_version[0], .fw_minor = c->fw_version[1],
         .fw_patch = c->fw_version[2], .n_joints = c->n_joints, .hello_ok = hello_ok, .max_frame = DHL_MAX_FRAME,
         .limits_hash = c->limits_hash, .servo_rate_hz = c->servo_rate_hz, .state_rate_hz = c->state_rate_hz,
-        .watchdog_ms = c->watchdog_ms, .flags = c->key_len ? DHL_INFO_SIGNING_REQUIRED : 0,
+        .watchdog_ms = c->watchdog_ms,
+        .flags = (uint8_t)((c->key_len ? DHL_INFO_SIGNING_REQUIRED : 0u) | (m->policy ? DHL_INFO_POLICY_ON_MCU : 0u)),
         .implementation = c->implementation, .session_id = hello_ok ? m->session : 0,
     };
     send_msg(m, DHL_MSG_INFO, p, dhl_info_pack(&i, p));
@@ -188,6 +218,7 @@ static void on_targets(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_joint_t
         clamped |= q[i] != t->positions[i];
     }
     m->clamped = clamped;
+    m->goal_mode = false; /* the host takes over */
     dhl_axes_set_target(&m->joints, q);
     m->last_target_counter = t->counter;
     m->counters.targets_applied++;
@@ -221,6 +252,42 @@ static void on_gripper(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_gripper
     send_ack(m, f, g->counter);
 }
 
+/* SET_GOAL (docs/protocol.md 6.5): goals-only mode, the policy on the MCU */
+static void on_goal(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_goal_t *g)
+{
+    const float v[3] = {g->x, g->y, g->z};
+    for (uint8_t i = 0; i < 3; i++) {
+        if (!isfinite(v[i])) {
+            send_nack(m, f, DHL_ERR_NOT_FINITE, i);
+            return;
+        }
+    }
+    if (sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) > m->cfg->reach_m) {
+        send_nack(m, f, DHL_ERR_OUT_OF_RANGE, 0);
+        return;
+    }
+    uint8_t refusal = motion_refusal(m);
+    if (refusal) {
+        send_nack(m, f, refusal, 0);
+        return;
+    }
+    if (!m->policy) {
+        send_nack(m, f, DHL_ERR_NO_POLICY, 0);
+        return;
+    }
+    memcpy(m->goal, v, sizeof v);
+    m->counters.goals_applied++;
+    feed_watchdog(m);
+    send_ack(m, f, g->counter);
+    if (!m->goal_mode) { /* the first step now, from the position held (the env's q_target = q) */
+        m->goal_mode = true;
+        m->clamped = false;
+        m->next_control_k = m->joints.k + m->control_ticks;
+        dhl_axes_hold(&m->joints);
+        policy_step(m);
+    }
+}
+
 static uint8_t signature_refusal(dhl_mcu_t *m, const dhl_frame_t *f)
 {
     const dhl_config_t *c = m->cfg;
@@ -250,6 +317,7 @@ typedef union {
     dhl_end_session_t end_session;
     dhl_set_joint_targets_t targets;
     dhl_set_gripper_t gripper;
+    dhl_set_goal_t goal;
 } host_msg_t;
 
 /* Unpacks f's payload with the generated code; returns 0 or the NACK code (and its detail). */
@@ -267,6 +335,7 @@ static uint8_t unpack(const dhl_frame_t *f, host_msg_t *u, uint8_t *detail)
     case DHL_MSG_END_SESSION: return dhl_end_session_unpack(&u->end_session, p, n, detail);
     case DHL_MSG_SET_JOINT_TARGETS: return dhl_set_joint_targets_unpack(&u->targets, p, n, detail);
     case DHL_MSG_SET_GRIPPER: return dhl_set_gripper_unpack(&u->gripper, p, n, detail);
+    case DHL_MSG_SET_GOAL: return dhl_set_goal_unpack(&u->goal, p, n, detail);
     default: return DHL_ERR_UNKNOWN_TYPE;
     }
 }
@@ -383,6 +452,9 @@ static void handle(dhl_mcu_t *m, const dhl_frame_t *f)
     case DHL_MSG_SET_GRIPPER:
         on_gripper(m, f, &u.gripper);
         break;
+    case DHL_MSG_SET_GOAL:
+        on_goal(m, f, &u.goal);
+        break;
     default: /* unreachable: dhl_is_host_type and unpack agree (ESTOP is handled first) */
         send_nack(m, f, DHL_ERR_UNKNOWN_TYPE, 0);
         break;
@@ -412,6 +484,15 @@ void dhl_mcu_init(dhl_mcu_t *m, const dhl_config_t *cfg, uint64_t now_us, dhl_se
     m->last_rx_seq = SEQ_NONE;
     m->wd_deadline_us = UINT64_MAX;
     m->next_state_us = cfg->state_rate_hz ? now_us + 1000000u / cfg->state_rate_hz : UINT64_MAX;
+    m->control_ticks = cfg->control_period_us / m->servo_period_us;
+    if (m->control_ticks == 0)
+        m->control_ticks = 1;
+}
+
+void dhl_mcu_set_policy(dhl_mcu_t *m, dhl_policy_fn policy, void *ctx)
+{
+    m->policy = policy;
+    m->policy_ctx = ctx;
 }
 
 uint64_t dhl_mcu_next_deadline(const dhl_mcu_t *m)

@@ -34,6 +34,8 @@ typedef struct {
     uint16_t watchdog_ms;         /* session watchdog */
     uint8_t fw_version[3];
     uint8_t implementation;       /* DHL_IMPL_*: INFO.implementation, from the board layer */
+    uint32_t control_period_us;   /* the robot's control period: the on-board policy's rate */
+    float reach_m;                /* SET_GOAL: |goal| beyond this is OUT_OF_RANGE */
     const uint8_t *key;           /* signing key, DHL_MIN_KEY_LEN..DHL_MAX_KEY_LEN bytes; NULL: none */
     size_t key_len;
 } dhl_config_t;
@@ -43,7 +45,12 @@ typedef struct {
     uint32_t targets_applied, gripper_applied, watchdog_trips, estops;
     uint32_t sessions_opened, sessions_ended;
     uint32_t applied; /* every command that changed state or fed the watchdog (the fuzz counts these) */
+    uint32_t goals_applied, policy_steps, policy_refused; /* goals-only mode (docs/protocol.md 6.5) */
 } dhl_counters_t;
+
+/* The on-board policy (goals-only mode): q, q_target (n,) rad, goal (3,) m -> q_target_next (n,)
+ * rad. The core checks its output (finite, else hold; clamped into the limits) before the actuator. */
+typedef void (*dhl_policy_fn)(void *ctx, const float *q, const float *q_target, const float *goal, float *q_target_next);
 
 typedef int (*dhl_send_fn)(void *ctx, const uint8_t *bytes, size_t n); /* 0: not sent (dropped whole) */
 typedef uint32_t (*dhl_entropy_fn)(void *ctx);                         /* 32 fresh bits */
@@ -73,6 +80,12 @@ typedef struct {
     uint16_t tx_seq, last_rx_seq;
     bool have_host_seq;
     uint16_t host_seq;
+    dhl_policy_fn policy;        /* NULL: no on-board policy (SET_GOAL is NACKed NO_POLICY) */
+    void *policy_ctx;
+    bool goal_mode;              /* the policy drives the joints toward goal (ends on any hold) */
+    float goal[3];               /* m */
+    uint32_t control_ticks;      /* servo ticks per control period */
+    uint64_t next_control_k;     /* servo tick of the next policy step */
     dhl_counters_t counters;
 } dhl_mcu_t;
 
@@ -91,5 +104,8 @@ uint64_t dhl_mcu_next_deadline(const dhl_mcu_t *m);
 void dhl_mcu_link_lost(dhl_mcu_t *m, uint64_t now_us);
 
 uint8_t dhl_mcu_status(const dhl_mcu_t *m);
+
+/* Compile-time board choice: an exported policy whose boot self-test passed (app/main.c). */
+void dhl_mcu_set_policy(dhl_mcu_t *m, dhl_policy_fn policy, void *ctx);
 
 #endif

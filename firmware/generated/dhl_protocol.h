@@ -54,6 +54,7 @@ extern "C" {
 #define DHL_MSG_END_SESSION 0x08u
 #define DHL_MSG_SET_JOINT_TARGETS 0x10u
 #define DHL_MSG_SET_GRIPPER 0x11u
+#define DHL_MSG_SET_GOAL 0x12u
 #define DHL_MSG_INFO 0x81u
 #define DHL_MSG_JOINT_STATE 0x82u
 #define DHL_MSG_ACK 0x83u
@@ -81,6 +82,7 @@ extern "C" {
 #define DHL_ERR_STALE_TIMESTAMP 19u  /* signature timestamp not greater than the last one accepted */
 #define DHL_ERR_SIGNATURE_UNEXPECTED 20u  /* a signed frame to an MCU that has no key */
 #define DHL_ERR_BAD_VALUE 21u  /* a field outside its defined values (e.g. an unknown state) */
+#define DHL_ERR_NO_POLICY 22u  /* SET_GOAL to an MCU that carries no policy (INFO flag POLICY_ON_MCU unset) */
 
 /* ---- McuState ---- */
 #define DHL_STATE_DISABLED 0u  /* motors hold position; targets refused (boot state) */
@@ -100,7 +102,8 @@ extern "C" {
 #define DHL_STATUS_GRIPPER_MOVING 0x04u  /* the gripper is not at its target */
 #define DHL_STATUS_TARGET_CLAMPED 0x08u  /* the last accepted target had values clamped into the limits */
 #define DHL_STATUS_SIGNING 0x10u  /* the MCU has a key: every frame but ESTOP must be signed */
-#define DHL_STATUS_DEFINED_MASK 0x1fu
+#define DHL_STATUS_GOAL_MODE 0x20u  /* goals-only mode: the on-board policy drives the joints toward the last accepted goal */
+#define DHL_STATUS_DEFINED_MASK 0x3fu
 
 /* ---- FaultFlags ---- */
 #define DHL_FAULT_WATCHDOG 0x01u  /* the session watchdog tripped while ENABLED (latched) */
@@ -113,7 +116,8 @@ extern "C" {
 
 /* ---- InfoFlags ---- */
 #define DHL_INFO_SIGNING_REQUIRED 0x01u  /* the MCU has a key: sign every frame (ESTOP excepted) */
-#define DHL_INFO_DEFINED_MASK 0x01u
+#define DHL_INFO_POLICY_ON_MCU 0x02u  /* the MCU carries an exported policy for its own limits hash (self-test passed): SET_GOAL accepted */
+#define DHL_INFO_DEFINED_MASK 0x03u
 
 /* ---- little-endian helpers ---- */
 static inline void dhl_put_u8(uint8_t *p, uint8_t v) { p[0] = v; }
@@ -385,6 +389,41 @@ static inline uint8_t dhl_set_gripper_unpack(dhl_set_gripper_t *m, const uint8_t
     return 0;
 }
 
+/* ---- SET_GOAL (0x12, host to mcu, session: yes): Goals-only mode: the on-board policy drives the arm to the tool-point goal, one step per control period, until a hold (DISABLE, ESTOP, watchdog, session end) or a SET_JOINT_TARGETS. Needs ENABLED and POLICY_ON_MCU; the watchdog still needs the host's HEARTBEATs. */
+#define DHL_SET_GOAL_FIXED_LEN 20u
+#define DHL_SET_GOAL_LEN 20u
+#define DHL_SET_GOAL_OFF_SESSION_ID 0u
+#define DHL_SET_GOAL_OFF_COUNTER 4u
+#define DHL_SET_GOAL_OFF_X 8u
+#define DHL_SET_GOAL_OFF_Y 12u
+#define DHL_SET_GOAL_OFF_Z 16u
+typedef struct {
+    uint32_t session_id;
+    uint32_t counter;
+    float x;  /* m */
+    float y;  /* m */
+    float z;  /* m */
+} dhl_set_goal_t;
+/* writes the payload into buf (at least DHL_SET_GOAL_LEN bytes); returns its length, 0 if n is out of range */
+static inline size_t dhl_set_goal_pack(const dhl_set_goal_t *m, uint8_t *buf) {
+    dhl_put_u32(buf + DHL_SET_GOAL_OFF_SESSION_ID, m->session_id);
+    dhl_put_u32(buf + DHL_SET_GOAL_OFF_COUNTER, m->counter);
+    dhl_put_f32(buf + DHL_SET_GOAL_OFF_X, m->x);
+    dhl_put_f32(buf + DHL_SET_GOAL_OFF_Y, m->y);
+    dhl_put_f32(buf + DHL_SET_GOAL_OFF_Z, m->z);
+    return DHL_SET_GOAL_LEN;
+}
+static inline uint8_t dhl_set_goal_unpack(dhl_set_goal_t *m, const uint8_t *buf, size_t len, uint8_t *detail) {
+    *detail = 0;
+    if (len != DHL_SET_GOAL_LEN) return DHL_ERR_BAD_LENGTH;
+    m->session_id = dhl_get_u32(buf + DHL_SET_GOAL_OFF_SESSION_ID);
+    m->counter = dhl_get_u32(buf + DHL_SET_GOAL_OFF_COUNTER);
+    m->x = dhl_get_f32(buf + DHL_SET_GOAL_OFF_X);
+    m->y = dhl_get_f32(buf + DHL_SET_GOAL_OFF_Y);
+    m->z = dhl_get_f32(buf + DHL_SET_GOAL_OFF_Z);
+    return 0;
+}
+
 /* ---- INFO (0x81, mcu to host, session: no): Answer to HELLO. */
 #define DHL_INFO_FIXED_LEN 24u
 #define DHL_INFO_LEN 24u
@@ -612,6 +651,7 @@ static inline int dhl_is_host_type(uint8_t t) {
     case DHL_MSG_END_SESSION:
     case DHL_MSG_SET_JOINT_TARGETS:
     case DHL_MSG_SET_GRIPPER:
+    case DHL_MSG_SET_GOAL:
         return 1;
     default:
         return 0;
@@ -627,6 +667,7 @@ static inline int dhl_is_session_type(uint8_t t) {
     case DHL_MSG_END_SESSION:
     case DHL_MSG_SET_JOINT_TARGETS:
     case DHL_MSG_SET_GRIPPER:
+    case DHL_MSG_SET_GOAL:
         return 1;
     default:
         return 0;

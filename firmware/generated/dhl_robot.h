@@ -23,6 +23,7 @@
 #define DHL_ROBOT_GRIPPER_TOLERANCE_M 0.002f
 #define DHL_ROBOT_GRIPPER_MAX_OPENING_M 0.08f
 #define DHL_ROBOT_GRIPPER_SPEED_M_S 0.1f
+#define DHL_ROBOT_REACH_M 0.557f  /* dhlearn.config.reach_bound: SET_GOAL's bound */
 
 /* joint names: j1, j2, j3, j4, j5, j6 */
 /* lower limits, rad (float64, as hashed) */

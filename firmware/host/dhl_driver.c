@@ -66,7 +66,7 @@ static size_t repack(const dhl_frame_t *f, uint8_t *out)
     size_t n = f->length;
     union {
         dhl_hello_t a; dhl_heartbeat_t b; dhl_enable_t c; dhl_disable_t e; dhl_estop_t g; dhl_clear_t h;
-        dhl_get_state_t i; dhl_end_session_t j; dhl_set_joint_targets_t k; dhl_set_gripper_t l; dhl_info_t m;
+        dhl_get_state_t i; dhl_end_session_t j; dhl_set_joint_targets_t k; dhl_set_gripper_t l; dhl_set_goal_t s; dhl_info_t m;
         dhl_joint_state_t o; dhl_ack_t q; dhl_nack_t r;
     } u;
 #define RP(T, F) return dhl_##T##_unpack(&u.F, p, n, &d) ? 0 : dhl_##T##_pack(&u.F, out)
@@ -81,6 +81,7 @@ static size_t repack(const dhl_frame_t *f, uint8_t *out)
     case DHL_MSG_END_SESSION: RP(end_session, j);
     case DHL_MSG_SET_JOINT_TARGETS: RP(set_joint_targets, k);
     case DHL_MSG_SET_GRIPPER: RP(set_gripper, l);
+    case DHL_MSG_SET_GOAL: RP(set_goal, s);
     case DHL_MSG_INFO: RP(info, m);
     case DHL_MSG_JOINT_STATE: RP(joint_state, o);
     case DHL_MSG_ACK: RP(ack, q);

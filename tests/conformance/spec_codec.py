@@ -21,9 +21,9 @@ SIG_LEN = 14
 
 # msg types (spec section 4)
 HELLO, HEARTBEAT, ENABLE, DISABLE, ESTOP, CLEAR, GET_STATE, END_SESSION = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08
-SET_JOINT_TARGETS, SET_GRIPPER = 0x10, 0x11
+SET_JOINT_TARGETS, SET_GRIPPER, SET_GOAL = 0x10, 0x11, 0x12
 INFO, JOINT_STATE, ACK, NACK = 0x81, 0x82, 0x83, 0x84
-SESSION_TYPES = {HEARTBEAT, ENABLE, DISABLE, CLEAR, END_SESSION, SET_JOINT_TARGETS, SET_GRIPPER}
+SESSION_TYPES = {HEARTBEAT, ENABLE, DISABLE, CLEAR, END_SESSION, SET_JOINT_TARGETS, SET_GRIPPER, SET_GOAL}
 HOST_TYPES = SESSION_TYPES | {HELLO, ESTOP, GET_STATE}
 
 # states, NACK codes, flags (spec sections 4, 8)
@@ -112,6 +112,10 @@ def p_targets(session_id: int, counter: int, q, flags: int = 0) -> bytes:  # typ
 
 def p_gripper(session_id: int, counter: int, opening: float, flags: int = 0) -> bytes:
     return p_session(session_id, counter) + struct.pack("<Bf", flags, opening)
+
+
+def p_goal(session_id: int, counter: int, x: float, y: float, z: float) -> bytes:
+    return p_session(session_id, counter) + struct.pack("<3f", x, y, z)
 
 
 @dataclass
@@ -203,6 +207,8 @@ def payload_from_fields(msg_type: int, f: dict) -> bytes:
         return p_targets(f["session_id"], f["counter"], f["positions"], f["flags"])
     if msg_type == SET_GRIPPER:
         return p_gripper(f["session_id"], f["counter"], f["opening"])
+    if msg_type == SET_GOAL:
+        return p_goal(f["session_id"], f["counter"], f["x"], f["y"], f["z"])
     if msg_type in SESSION_TYPES:
         return p_session(f["session_id"], f["counter"])
     if msg_type in (ESTOP, GET_STATE):
