@@ -8,6 +8,7 @@ import sys
 import time
 
 from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.protocol._generated import GRIPPER_TOLERANCE_M, RANGE_TOLERANCE_RAD
 from dhlearn.protocol.messages import FaultFlags, StatusFlags
 
 NAME = "mcu"
@@ -99,8 +100,6 @@ def _finite(name: str, v: float, lo: float, hi: float, *, lo_open: bool = False)
 
 def check_arguments(args: argparse.Namespace, cfg) -> None:  # type: ignore[no-untyped-def]
     """Every numeric option, before the port is opened (raises ValueError naming the option)."""
-    from dhlearn.protocol._generated import GRIPPER_TOLERANCE_M, RANGE_TOLERANCE_RAD
-
     _finite("--timeout", args.timeout, 0.0, MAX_TIMEOUT_S, lo_open=True)
     if not 1 <= args.baud <= 100_000_000:
         raise ValueError(f"--baud must be 1..100000000, got {args.baud}")
@@ -156,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
                 info = mcu.hello(cfg.limits_hash(), cfg.n_joints)
                 ok = (info.limits_hash == cfg.limits_hash() and info.n_joints == cfg.n_joints and info.hello_ok)
                 print(f"port      {args.port}")
+                print(f"answered  {info.implementation.name} (INFO.implementation, docs/protocol.md)")
                 print(f"firmware  {info.fw_version}   protocol {info.protocol_version}   joints {info.n_joints}   "
                       f"max frame {info.max_frame} B   signing {'required' if info.flags & 1 else 'off'}")
                 print(f"rates     servo {info.servo_rate_hz} Hz   state stream {info.state_rate_hz} Hz   "

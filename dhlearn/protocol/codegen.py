@@ -22,12 +22,21 @@ files on disk without writing anything.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
+import struct
+import subprocess
 import sys
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from dhlearn.config import load_robot_config, reach_bound
+from dhlearn.protocol import cobs
+from dhlearn.protocol.limits import limits_hash
+from dhlearn.protocol.signing import Signer
 
 __all__ = ["SCHEMA_PATH", "ROOT", "load_schema", "Layout", "layouts", "render_all", "write_all", "stale_files", "main"]
 
@@ -224,7 +233,7 @@ def render_python(schema: dict[str, Any]) -> str:
                     "from dataclasses import dataclass", "from typing import ClassVar", "",
                     "from dhlearn.protocol._mixins import InfoMixin, JointStateMixin, NackMixin, MessageError", ""]
     lays = layouts(schema)
-    names = list(c) + ["MsgType", "ErrorCode", "McuState", "StatusFlags", "FaultFlags", "TargetFlags", "InfoFlags",
+    names = list(c) + list(schema["enums"]) + ["StatusFlags", "FaultFlags", "TargetFlags", "InfoFlags",
                        "ACK_REQUESTED", "SESSION_TYPES", "MESSAGE_CLASSES", "HOST_TO_MCU", "MCU_TO_HOST", "MessageError"]
     names += [lo.class_name for lo in lays]
     L.append("__all__ = [")
@@ -234,7 +243,7 @@ def render_python(schema: dict[str, Any]) -> str:
     for k, v in c.items():
         L.append(f"{k} = {_py_literal(v)}")
     L.append("")
-    for ename in ("MsgType", "ErrorCode", "McuState"):
+    for ename in schema["enums"]:
         L += ["", f"class {ename}(enum.IntEnum):"]
         items = [(n, v, "") for n, v in schema["enums"]["MsgType"].items()] if ename == "MsgType" else _enum_items(schema["enums"][ename])
         for n, v, doc in items:
@@ -364,6 +373,10 @@ def _c_num(v: int | float, unsigned: bool = True) -> str:
     return f"{v}u" if unsigned and v >= 0 else str(v)
 
 
+# C macro prefix of each enum of the schema (MsgType: DHL_MSG_, written apart)
+_C_ENUM_PREFIX = {"ErrorCode": "DHL_ERR_", "McuState": "DHL_STATE_", "Implementation": "DHL_IMPL_"}
+
+
 def render_c_protocol(schema: dict[str, Any]) -> str:
     c = constants(schema)
     lays = layouts(schema)
@@ -386,7 +399,10 @@ def render_c_protocol(schema: dict[str, Any]) -> str:
     for n, v in schema["enums"]["MsgType"].items():
         L.append(f"#define DHL_MSG_{n} {int(v):#04x}u")
     L.append("")
-    for ename, prefix in (("ErrorCode", "DHL_ERR_"), ("McuState", "DHL_STATE_")):
+    for ename in schema["enums"]:
+        if ename == "MsgType":
+            continue
+        prefix = _C_ENUM_PREFIX[ename]
         L.append(f"/* ---- {ename} ---- */")
         for n, v, doc in _enum_items(schema["enums"][ename]):
             L.append(f"#define {prefix}{n} {v}u" + (f"  /* {doc} */" if doc else ""))
@@ -530,15 +546,12 @@ def _c_message(lo: Layout, schema: dict[str, Any]) -> list[str]:
 
 
 def robot_constants(robot: str = ROBOT) -> dict[str, Any]:
-    from dhlearn.config import load_robot_config
-    from dhlearn.protocol.limits import limits_hash
-
     cfg = load_robot_config(robot)
     schema = load_schema()
     fw = schema["firmware"]
     h = limits_hash(cfg.lower, cfg.upper, cfg.velocity)
     wd_ms = fw["watchdog_periods"] * 1000.0 / cfg.control.rate_hz
-    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "fw": fw}
+    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "fw": fw, "reach_m": reach_bound(cfg)}
 
 
 def render_c_robot(robot: str = ROBOT) -> str:
@@ -572,7 +585,8 @@ def render_c_robot(robot: str = ROBOT) -> str:
          f"#define DHL_ROBOT_RANGE_TOLERANCE_RAD {float(fw['range_tolerance_rad'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_TOLERANCE_M {float(fw['gripper_tolerance_m'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_MAX_OPENING_M {float(cfg.gripper.max_opening)!r}f",
-         f"#define DHL_ROBOT_GRIPPER_SPEED_M_S {float(cfg.gripper.speed)!r}f", ""]
+         f"#define DHL_ROBOT_GRIPPER_SPEED_M_S {float(cfg.gripper.speed)!r}f",
+         f"#define DHL_ROBOT_REACH_M {float(rc['reach_m'])!r}f  /* dhlearn.config.reach_bound: SET_GOAL's bound */", ""]
     L.append("/* joint names: " + ", ".join(cfg.joint_names) + " */")
     L += arr(cfg.lower, "double", "DHL_ROBOT_LOWER_F64", "lower limits, rad (float64, as hashed)")
     L += arr(cfg.upper, "double", "DHL_ROBOT_UPPER_F64", "upper limits, rad (float64, as hashed)")
@@ -637,6 +651,10 @@ def _md_tables(schema: dict[str, Any]) -> dict[str, str]:
     for n, v, doc in _enum_items(schema["enums"]["McuState"]):
         rows.append(f"| {v} | {n} | {doc} |")
     t["states"] = "\n".join(rows)
+    rows = ["| value | implementation | meaning |", "|---|---|---|"]
+    for n, v, doc in _enum_items(schema["enums"]["Implementation"]):
+        rows.append(f"| {v} | {n} | {doc} |")
+    t["implementations"] = "\n".join(rows)
     rows = ["| flag set | bit | name | meaning |", "|---|---|---|---|"]
     for fname, spec in schema["flags"].items():
         for n, v in spec.items():
@@ -684,11 +702,8 @@ def render_vectors() -> str:
     """Byte-exact frames of every message type, encoded with the generated classes and the
     framing rules of docs/protocol.md section 2 (written out here, so the vectors do not depend
     on the package's framing code)."""
-    import struct
-
+    # lazy: the module this generator writes; read only after it is written (write_all)
     from dhlearn.protocol import _generated as M
-    from dhlearn.protocol import cobs
-    from dhlearn.protocol.signing import Signer
 
     def encode_body(msg_type: int, seq: int, payload: bytes, version: int = M.PROTOCOL_VERSION,
                     signer: Any = None, timestamp: int | None = None) -> bytes:
@@ -713,9 +728,11 @@ def render_vectors() -> str:
         ("end_session", "END_SESSION", M.EndSession(session_id=sess, counter=ctr + 4), 7, None),
         ("set_joint_targets", "SET_JOINT_TARGETS, ACK requested", M.SetJointTargets(session_id=sess, counter=ctr + 5, flags=M.ACK_REQUESTED, positions=q), 8, None),
         ("set_gripper", "SET_GRIPPER 0.0625 m", M.SetGripper(session_id=sess, counter=ctr + 6, opening=0.0625), 9, None),
+        ("set_goal", "SET_GOAL (0.25, 0.125, -0.375) m", M.SetGoal(session_id=sess, counter=ctr + 7, x=0.25, y=0.125, z=-0.375), 10, None),
         ("info", "INFO answering a matching HELLO",
          M.Info(protocol_version=2, fw_major=0, fw_minor=2, fw_patch=0, n_joints=6, hello_ok=1, max_frame=M.MAX_FRAME,
-                limits_hash=0x138ED6CB, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0, session_id=sess), 0, None),
+                limits_hash=0x138ED6CB, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0,
+                implementation=M.Implementation.QEMU_MPS2_AN386, session_id=sess), 0, None),
         ("joint_state", "JOINT_STATE, 6 joints",
          M.JointState(t_us=1_234_567, last_target_counter=ctr + 5, last_rx_seq=8, faults=M.FaultFlags.NONE, rx_dropped=3,
                       state=M.McuState.ENABLED, status=M.StatusFlags.SESSION | M.StatusFlags.MOVING, gripper=0.0625,
@@ -778,8 +795,6 @@ def render_vectors() -> str:
 
 
 def _crc(b: bytes) -> bytes:
-    import zlib
-
     return (zlib.crc32(b) & 0xFFFFFFFF).to_bytes(4, "little")
 
 
@@ -788,8 +803,6 @@ def _with_crc(b: bytes) -> bytes:
 
 
 def _fields_json(msg: Any) -> dict[str, Any]:
-    import dataclasses
-
     out: dict[str, Any] = {}
     for f in dataclasses.fields(msg):
         v = getattr(msg, f.name)
@@ -843,8 +856,6 @@ def _write(root: Path, rel: str, text: str) -> bool:
 def write_all(root: Path = ROOT) -> list[str]:
     """Write every stale file; returns their paths. The vectors are rendered in a fresh
     interpreter, after ``_generated.py`` is written, so they use the new classes."""
-    import subprocess
-
     written = [rel for rel, text in render_all(root, vectors=False).items() if _write(root, rel, text)]
     code = "import sys; from dhlearn.protocol.codegen import render_vectors; sys.stdout.write(render_vectors())"
     env = dict(__import__("os").environ, PYTHONPATH=str(root) + ":" + __import__("os").environ.get("PYTHONPATH", ""))

@@ -31,6 +31,7 @@ from dhlearn.protocol._generated import (
     GetState,
     Heartbeat,
     Hello,
+    Implementation,
     Info,
     InfoFlags,
     JointState,
@@ -38,6 +39,7 @@ from dhlearn.protocol._generated import (
     MessageError,
     MsgType,
     Nack,
+    SetGoal,
     SetGripper,
     SetJointTargets,
     StatusFlags,
@@ -50,6 +52,7 @@ __all__ = [
     "MsgType",
     "ErrorCode",
     "McuState",
+    "Implementation",
     "StatusFlags",
     "FaultFlags",
     "TargetFlags",
@@ -64,6 +67,7 @@ __all__ = [
     "GetState",
     "EndSession",
     "SetJointTargets",
+    "SetGoal",
     "SetGripper",
     "Info",
     "JointState",
@@ -81,7 +85,7 @@ __all__ = [
 ]
 
 Message = Union[
-    Hello, Heartbeat, Enable, Disable, Estop, Clear, GetState, EndSession, SetJointTargets, SetGripper,
+    Hello, Heartbeat, Enable, Disable, Estop, Clear, GetState, EndSession, SetJointTargets, SetGripper, SetGoal,
     Info, JointState, Ack, Nack,
 ]
 
