@@ -485,7 +485,114 @@ def test_plan_and_measure_refuse_bad_requests(tmp_path, capsys):
     assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--true-robot", str(tmp_path / "other.yaml"),
                  "-o", str(tmp_path / "m.csv")]) == 2
     assert "must have paper6r's joints and limits" in capsys.readouterr().err
+    # an instrument without the MCU, or both an instrument and a simulated one
+    out = ["-o", str(tmp_path / "m.csv")]
+    assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--device", "/dev/null", *out]) == 2
+    assert "--device needs --port" in capsys.readouterr().err
+    assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--device", "/dev/null", "--port", "/dev/null",
+                 "--true-robot", str(tmp_path / "other.yaml"), *out]) == 2
+    assert "give --device DEVICE_PORT" in capsys.readouterr().err
+    # the tracker reads the Python simulator's joints: not the C firmware under QEMU
+    assert main(["mcu-sim", "--firmware", "qemu", "--true-robot", str(tmp_path / "other.yaml")]) == 2
+    assert "--true-robot needs --firmware python" in capsys.readouterr().err
     # an output folder that does not exist: refused before any work
     assert main(["calibrate", "plan", "30", "-o", str(tmp_path / "no" / "poses.csv")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert sorted(x.name for x in tmp_path.iterdir()) == ["other.yaml", "poses.csv"]
+
+
+# ----------------------------------------------------------------------------- the instrument protocol
+
+TRACKER_NOISE_M = 0.05e-3
+WIRE_TOL = 1e-9  # m: the instrument writes %.9e (10 digits) of coordinates up to ~2 m
+FAST_VELOCITY = 20.0  # rad/s: a paper6r with fast joints, so the test drives its poses in seconds
+
+
+def test_tracker_line_protocol(tmp_path):
+    """The instrument protocol of dhlearn.calibrate.tracker: replies, errors, and the client over TCP."""
+    from dhlearn.calibrate.tracker import IDENT, MAX_LINE, TrackerClient, TrackerError, TrackerServer
+
+    true = perturb_config(CFG, seed=2)
+    state = {"q": np.asarray(CFG.home) + 0.2, "qd": np.zeros(6)}
+    srv = TrackerServer(SimulatedDevice(true, noise_m=0.0, seed=4), lambda: (state["q"], state["qd"]))
+    exact_p, exact_R = SimulatedDevice(true, noise_m=0.0, seed=4).exact(state["q"][None])
+    assert srv.answer("ID") == IDENT
+    p = np.array([float(v) for v in srv.answer(" measure ").split()])
+    assert np.abs(p - exact_p[0]).max() < WIRE_TOL
+    assert len(srv.answer("MEASURE POSE").split()) == 7
+    assert srv.answer("FIRE").startswith("ERR unknown command")
+    # several lines in one read, a CR before LF, an overlong line dropped
+    out = srv._feed(bytearray(), b"ID\r\nID\n" + b"x" * (MAX_LINE + 1) + b"\nID\n").decode().splitlines()
+    assert out == [IDENT, IDENT, "ERR line too long", IDENT]
+    state["qd"] = np.full(6, 0.1)
+    assert srv.answer("MEASURE") == "ERR moving"
+    state["qd"] = np.zeros(6)
+    url = srv.start_tcp()
+    try:
+        with TrackerClient(url, timeout=2.0) as tr:
+            p, quat = tr.read(orientation=True)
+            assert np.abs(p - exact_p[0]).max() < WIRE_TOL and quat.shape == (4,)
+            state["qd"] = np.full(6, 0.1)
+            with pytest.raises(TrackerError, match="moving"):
+                tr.read()
+    finally:
+        srv.stop()
+
+
+def test_plan_move_measure_calibrate_with_mcu_sim_tracker(tmp_path, capsys):
+    """The issue's workflow on a pty, no hardware: `mcu-sim --true-robot` prints the MCU's pty and
+    its simulated tracker's; plan -> measure (--port, --device) -> calibrate; the calibrated model
+    then predicts what the tracker measures at new poses far better than the nominal one."""
+    import dataclasses
+
+    from dhlearn.calibrate.io import write_poses
+    from dhlearn.calibrate.output import write_robot_yaml
+    from dhlearn.calibrate.tracker import TrackerClient
+    from dhlearn.protocol.client import McuClient
+    from dhlearn.robot import Robot
+    from dhlearn.rotations import rpy_to_matrix
+
+    fast = dataclasses.replace(CFG, joints=tuple(dataclasses.replace(j, velocity=FAST_VELOCITY) for j in CFG.joints))
+    write_robot_yaml(tmp_path / "fast.yaml", fast)
+    true = perturb_config(fast, seed=1)
+    write_robot_yaml(tmp_path / "true.yaml", true)
+    robot = ["--robot", str(tmp_path / "fast.yaml")]
+    p = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", *robot, "--true-robot",
+                          str(tmp_path / "true.yaml"), "--device-noise", str(TRACKER_NOISE_M), "--device-seed", "5"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        r, _, _ = select.select([p.stdout], [], [], 60)
+        assert r, "mcu-sim printed no port"
+        port, device = p.stdout.readline().strip(), p.stdout.readline().strip()
+        assert port.startswith("/dev/") and device.startswith("/dev/") and port != device
+        assert main(["calibrate", "plan", "12", *robot, "-o", str(tmp_path / "poses.csv"), "--candidates", "300"]) == 0
+        assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), *robot, "--port", port, "--device", device,
+                     "-o", str(tmp_path / "m.csv")]) == 0
+        assert main(["calibrate", str(tmp_path / "m.csv"), *robot, "-o", str(tmp_path / "cal.yaml"),
+                     "--holdout", "0.2"]) == 0
+        # new poses: the arm driven there, the tracker asked, compared with each model's prediction
+        q_new = _random_q(fast, 4, seed=30) * 0.5
+        write_poses(tmp_path / "new.csv", q_new)
+        assert main(["calibrate", "measure", str(tmp_path / "new.csv"), *robot, "--port", port, "--device", device,
+                     "-o", str(tmp_path / "new_m.csv")]) == 0
+    finally:
+        p.terminate()
+        p.wait(10)
+    capsys.readouterr()
+    m = read_measurements(tmp_path / "m.csv", fast)
+    assert np.abs(m.q - np.loadtxt(tmp_path / "poses.csv", delimiter=",", skiprows=2)).max() < 1e-4
+    dev = SimulatedDevice(true, noise_m=0.0, seed=5)  # the tracker's frame (same seed), noise-free
+    noise = m.p - dev.exact(m.q)[0]  # the tracker read the true arm, with its noise
+    assert 0.5 * TRACKER_NOISE_M < noise.std() < 1.5 * TRACKER_NOISE_M
+    cal = load_robot_config(tmp_path / "cal.yaml")
+    fr = cal.calibration["device_frame"]
+    R, t = rpy_to_matrix(fr["rpy"]), np.asarray(fr["xyz"])
+    new = read_measurements(tmp_path / "new_m.csv", fast)
+    seen = (new.p - t) @ R  # the tracker's readings in the base frame, by the calibrated device frame
+    err = {}
+    for name, c in (("nominal", fast), ("calibrated", cal)):
+        x = Robot(c).fk(torch.as_tensor(new.q))[:, :3, 3].numpy()
+        err[name] = np.linalg.norm(x - seen, axis=1).max()
+    print(f"tracker noise {noise.std() * 1e3:.4f} mm per axis; max error at 4 new poses: "
+          f"nominal {err['nominal'] * 1e3:.3f} mm, calibrated {err['calibrated'] * 1e3:.4f} mm")
+    assert err["calibrated"] < 0.5e-3 and err["nominal"] > 1e-3, err

@@ -14,9 +14,11 @@ camera and marker). The workflow (docs/calibration.md):
 
   dhlearn calibrate plan N --robot ROBOT -o poses.csv
         N in-limit poses chosen for observability (D-optimal over the identification Jacobian)
-  dhlearn calibrate measure poses.csv --port PORT --true-robot TRUE.yaml -o measurements.csv
-        drive the arm over the MCU protocol to each pose, read the joints, read the (simulated)
-        device; without --port the simulated arm is read directly
+  dhlearn calibrate measure poses.csv --port PORT --device DEVICE_PORT -o measurements.csv
+        drive the arm over the MCU protocol to each pose, read the joints, ask the measuring
+        instrument (e.g. `dhlearn mcu-sim --true-robot TRUE.yaml`: the MCU's pty on line 1, its
+        simulated tracker's on line 2); or --true-robot TRUE.yaml instead of --device: a simulated
+        device in this process (without --port the simulated arm is read directly)
   dhlearn calibrate MEASUREMENTS.csv --robot ROBOT -o OUT.yaml [--report REPORT.json] [--frame base]
         identify alpha, a, d, theta_offset of every joint, the tool point and (unless --frame base)
         the device-to-base transform; write a full robot config OUT.yaml with a calibration record,
@@ -37,7 +39,8 @@ _FORM_HELP = {
     "fit": "Identify the DH table, tool point and device frame from a measurement CSV; write the calibrated "
            "robot YAML, a residual PNG and optionally a JSON report (docs/calibration.md).",
     "plan": "Propose N in-limit poses chosen for observability (D-optimal over the identification Jacobian).",
-    "measure": "Drive each pose over the MCU protocol (--port) and read the simulated device measuring the true arm.",
+    "measure": "Drive each pose over the MCU protocol (--port) and read the measuring instrument (--device) at each, "
+               "or a simulated device measuring the true arm (--true-robot).",
     "simulate": "Write a simulated built arm: the nominal one with random DH and tool errors, limits unchanged.",
 }
 
@@ -83,8 +86,13 @@ def _parser(form: str) -> argparse.ArgumentParser:
         p.add_argument("-o", "--output", required=True, type=Path, help="measurement CSV to write")
         p.add_argument("--port", default=None, help="MCU port (pty path, device or socket://host:port); "
                                                      "without it the simulated true arm is read directly")
-        p.add_argument("--true-robot", required=True,
-                       help="the simulated arm as built (YAML, e.g. from `dhlearn calibrate simulate`): the device measures it")
+        p.add_argument("--device", default=None, metavar="DEVICE_PORT",
+                       help="the measuring instrument's port (pty path, serial device or socket://host:port), "
+                            "speaking the instrument line protocol (docs/calibration.md), e.g. the simulated "
+                            "tracker of `dhlearn mcu-sim --true-robot` (line 2 of its output); needs --port")
+        p.add_argument("--true-robot", default=None,
+                       help="without --device: the simulated arm as built (YAML, e.g. from `dhlearn calibrate "
+                            "simulate`), measured by a simulated device in this process")
         p.add_argument("--device-noise", type=float, default=DEFAULT_NOISE_M, metavar="M",
                        help=f"device noise per axis (m, default {DEFAULT_NOISE_M:g})")
         p.add_argument("--device-seed", type=int, default=0, help="sets the device's frame and noise stream (default 0)")
@@ -191,32 +199,43 @@ def _plan(a: argparse.Namespace) -> int:
 
 
 def _measure(a: argparse.Namespace) -> int:
-    from dhlearn.calibrate.device import SimulatedDevice
     from dhlearn.calibrate.io import read_poses, write_measurements
+    from dhlearn.calibrate.measure import MeasureError, measure_over_mcu, simulated_reader, tracker_reader
+    from dhlearn.calibrate.tracker import TrackerClient, TrackerError
     from dhlearn.config import load_robot_config
+    from dhlearn.protocol.client import McuClient, McuError
 
     cfg = load_robot_config(a.robot)
-    true = load_robot_config(a.true_robot)
-    if true.n_joints != cfg.n_joints or true.lower != cfg.lower or true.upper != cfg.upper:
-        raise _BadInput(f"{a.true_robot}: the true arm must have {cfg.name}'s joints and limits")
+    if (a.device is None) == (a.true_robot is None):
+        raise _BadInput("give --device DEVICE_PORT (a measuring instrument) or --true-robot TRUE.yaml (a simulated one)")
+    if a.device is not None and a.port is None:
+        raise _BadInput("--device needs --port: the joint angles are read from the MCU")
+    dev = None
+    if a.true_robot is not None:
+        from dhlearn.calibrate.device import SimulatedDevice  # lazy: torch (the simulated device's FK)
+
+        true = load_robot_config(a.true_robot)
+        if true.n_joints != cfg.n_joints or true.lower != cfg.lower or true.upper != cfg.upper:
+            raise _BadInput(f"{a.true_robot}: the true arm must have {cfg.name}'s joints and limits")
+        dev = SimulatedDevice(true, noise_m=a.device_noise, noise_rad=a.device_noise_rad, seed=a.device_seed)
     _check_out(a.output)
     poses = read_poses(a.poses, cfg)
-    dev = SimulatedDevice(true, noise_m=a.device_noise, noise_rad=a.device_noise_rad, seed=a.device_seed)
     if a.port is None:
         m = dev.measure(poses.q, orientation=a.orientation)
     else:
-        from dhlearn.calibrate.measure import MeasureError, measure_over_mcu
-        from dhlearn.protocol.client import McuClient, McuError
-
         try:
             with McuClient(a.port, timeout=a.timeout) as mcu:
-                m = measure_over_mcu(mcu, cfg, poses.q, dev, orientation=a.orientation)
-        except (McuError, MeasureError) as e:
+                if dev is not None:
+                    m = measure_over_mcu(mcu, cfg, poses.q, simulated_reader(dev, a.orientation))
+                else:
+                    with TrackerClient(a.device, timeout=max(a.timeout, 1.0)) as tr:
+                        m = measure_over_mcu(mcu, cfg, poses.q, tracker_reader(tr, a.orientation))
+        except (McuError, MeasureError, TrackerError) as e:
             print(f"dhlearn calibrate measure: {e}; nothing written", file=sys.stderr)
             return 1
-    write_measurements(a.output, m.q, m.p, m.quat,
-                       comment=f"simulated device (seed {a.device_seed}, noise {a.device_noise:g} m per axis) "
-                               f"measuring {a.true_robot}" + (f" over {a.port}" if a.port else ""))
+    what = (f"the instrument at {a.device}" if a.device else
+            f"simulated device (seed {a.device_seed}, noise {a.device_noise:g} m per axis) measuring {a.true_robot}")
+    write_measurements(a.output, m.q, m.p, m.quat, comment=what + (f" over {a.port}" if a.port else ""))
     print(f"wrote {m.n_poses} measurements to {a.output}")
     return 0
 

@@ -25,6 +25,8 @@ examples:
   dhlearn mcu-sim --tcp 5760            # then: dhlearn mcu status --port socket://127.0.0.1:5760
   dhlearn mcu-sim --tcp 5760 --host 0.0.0.0 --key ~/.config/dhlearn/mcu.key
   dhlearn mcu-sim --firmware qemu       # the C firmware (firmware/) under QEMU mps2-an386, on a pty
+  dhlearn mcu-sim --true-robot true.yaml  # line 2: a simulated laser tracker measuring the built arm
+                                          # (dhlearn calibrate measure poses.csv --port L1 --device L2 ...)
 """
 
 
@@ -45,6 +47,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(pty only; built with make -C firmware if --elf is not given; the robot and rates are "
                         "those compiled in)")
     p.add_argument("--elf", metavar="PATH", help="with --firmware qemu: the firmware image to run")
+    p.add_argument("--true-robot", metavar="TRUE.yaml",
+                   help="the arm as built (its real geometry; same joints and limits as --robot): also start a "
+                        "simulated laser tracker measuring it, on a second pty printed on line 2 "
+                        "(the instrument line protocol of docs/calibration.md; for `dhlearn calibrate measure --device`)")
+    p.add_argument("--device-noise", type=float, default=0.05e-3, metavar="M",
+                   help="with --true-robot: the tracker's noise per axis (m, default 5e-05)")
+    p.add_argument("--device-seed", type=int, default=0,
+                   help="with --true-robot: sets the tracker's frame and noise stream (default 0)")
 
 
 def is_loopback(host: str) -> bool:
@@ -79,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.tcp is not None and not 0 <= args.tcp <= 65535:
         return fail(f"--tcp PORT must be 0..65535, got {args.tcp}")
+    if args.firmware == "qemu" and args.true_robot is not None:
+        return fail("--true-robot needs --firmware python: the tracker reads the simulator's joints in its process")
     if args.firmware == "qemu":
         from dhlearn.mcu.qemu import run_cli
 
@@ -90,6 +102,12 @@ def run(args: argparse.Namespace) -> int:
         key = load_key(args.key) if args.key is not None else None
         cfg = load_robot_config(args.robot)
         fw = make_firmware(args, cfg, key)
+        tracker = None
+        if args.true_robot is not None:
+            from dhlearn.calibrate.tracker import start_tracker  # lazy: numpy, torch later (the tracker's FK)
+
+            tracker = start_tracker(fw, cfg, args.true_robot, noise_m=args.device_noise, seed=args.device_seed,
+                                    tcp=args.tcp is not None)
     except (KeyError_, ConfigError, OSError, ValueError) as e:
         return fail(str(e))
     stop = {"flag": False}
@@ -102,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
 
     def ready(url: str) -> None:
         print(url, flush=True)
+        if tracker is not None:
+            print(tracker.url, flush=True)  # line 2: the simulated instrument
         if not args.quiet:
             print(f"mcu-sim: {cfg.name}, {cfg.n_joints} joints, limits hash 0x{fw.limits_hash:08x}, "
                   f"state stream {fw.settings.state_rate_hz} Hz, watchdog {fw.watchdog_timeout * 1000:.0f} ms, "
@@ -114,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
             counters = serve_pty(fw, on_ready=ready, should_stop=lambda: stop["flag"])
     except OSError as e:
         return fail(str(e), 1)
+    if tracker is not None:
+        tracker.stop()
     if not args.quiet:
         print(f"mcu-sim: stopped; firmware {fw.counters.as_dict()}; decoder {fw.decoder.stats.as_dict()}; "
               f"transport {counters}", file=sys.stderr)
