@@ -390,6 +390,38 @@ def test_ik_and_env_work_on_the_calibrated_arm(workflow):
     env.close()
 
 
+SEEDED_IK_RATE = 0.999  # the issue's target at IK_TOL
+
+
+def test_robot_ik_analytic_on_a_calibrated_arm_is_closed_form_seeded_lm(workflow, capsys):
+    """robot.ik(method="analytic") on the calibrated arm: its calibration record names paper6r,
+    whose closed form seeds LM (a handful of iterations, one seed), >= 99.9 % at 1e-5 m / rad."""
+    robot = dhlearn.load_robot(workflow / "cal.yaml")
+    q = robot.random_q(2000, torch.Generator().manual_seed(12))
+    T = robot.fk(q)
+    res = robot.ik(T, method="analytic", pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(res.converged.double().mean()) >= SEEDED_IK_RATE
+    assert bool(robot.within_limits(res.q).all())
+    ok = res.converged
+    assert float(res.pos_err[ok].max()) <= IK_TOL and float(res.rot_err[ok].max()) <= IK_TOL
+    # the check is independent of the solver's own errors: FK of the answer against the goal
+    dp = (robot.fk(res.q[ok])[:, :3, 3] - T[ok][:, :3, 3]).norm(dim=-1)
+    assert float(dp.max()) <= 1.01 * IK_TOL
+    # seeded: fewer iterations than LM from random seeds, most goals solved from the closed-form
+    # seed alone (measured: 86 %; the rest take LM's re-seeding)
+    plain = robot.ik(T[:200], pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(res.iterations[:200].double().mean()) < 0.6 * float(plain.iterations.double().mean())
+    assert float((res.seeds == 1).double().mean()) >= 0.75
+    # an arm without a calibration record and without the structure is still refused
+    with pytest.raises(ValueError, match="paper's"):
+        dhlearn.load_robot("ur5").ik(dhlearn.load_robot("ur5").fk(torch.zeros(1, 6, dtype=F64)), method="analytic")
+    # `dhlearn ik` on the calibrated YAML takes the seeded solver for a full pose
+    assert main(["ik", "--robot", str(workflow / "cal.yaml"), "--xyz", "0.3", "0.1", "-0.2", "--rpy", "0", "90", "0",
+                 "--deg"]) == 0
+    out = capsys.readouterr().out
+    assert "closed-form seeded lm" in out and "1 solution" in out
+
+
 def test_export_carries_geometry_hash_and_deploy_checks_it(workflow, tmp_path, capsys):
     from policy_helpers import make_resolved_rate_run
 

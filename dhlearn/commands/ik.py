@@ -152,9 +152,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _best(robot, target, is_pose: bool, args) -> dict:
-    # robot.ik: one goal goes to the C core (dhlearn.kinematics.fast) where it is built
-    res = robot.ik(target, pos_tol=args.pos_tol, rot_tol=args.rot_tol, seed=args.seed)
-    d = _describe(robot, res.q, target, is_pose, "lm")
+    # lazy: torch stays out of `dhlearn --help`
+    from dhlearn.ik.analytic import paper6r_geometry
+    from dhlearn.ik.seeded import nominal_closed_form
+
+    method = "lm"
+    if is_pose:
+        try:
+            paper6r_geometry(robot)
+        except ValueError:  # a calibrated arm: its nominal arm's closed form seeds LM
+            method = "analytic" if nominal_closed_form(robot) is not None else "lm"
+    # robot.ik: one LM goal goes to the C core (dhlearn.kinematics.fast) where it is built
+    res = robot.ik(target, pos_tol=args.pos_tol, rot_tol=args.rot_tol, seed=args.seed,
+                   **({"method": method} if method != "lm" else {}))
+    d = _describe(robot, res.q, target, is_pose, "lm" if method == "lm" else "closed-form seeded lm")
     d["converged"] = bool(res.converged)
     d["iterations"] = int(res.iterations)
     return d

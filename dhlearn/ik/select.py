@@ -7,9 +7,10 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from dhlearn.ik.analytic import analytic_ik
+from dhlearn.ik.analytic import analytic_ik, paper6r_geometry
 from dhlearn.ik.lm import DEFAULT_POS_TOL, DEFAULT_ROT_TOL, _errors, check_target, solve_lm
 from dhlearn.ik.result import IKResult
+from dhlearn.ik.seeded import nominal_closed_form, seeded_ik
 
 __all__ = ["solve_analytic"]
 
@@ -32,6 +33,10 @@ def solve_analytic(
     (which returns the closest in-limit configuration it finds), else they come back with
     ``converged=False`` and ``q`` = home.
 
+    A calibrated arm (no exact closed form) whose config's ``calibration:`` section names a
+    nominal arm with one goes to :func:`~dhlearn.ik.seeded.seeded_ik`: the nominal closed form
+    seeds LM (``q0`` and ``fallback`` are then unused: every target is solved by LM).
+
     Args:
         target: (..., 4, 4) tool poses (m).
         q0: (n,) or (..., n) reference configuration (rad).
@@ -39,6 +44,13 @@ def solve_analytic(
         :class:`IKResult`; ``iterations`` is 0 and ``seeds`` 1 for closed-form solutions.
     """
     check_target(target, pose_only=True)
+    try:
+        paper6r_geometry(robot)
+    except ValueError:
+        nominal = nominal_closed_form(robot)
+        if nominal is None:
+            raise
+        return seeded_ik(robot, target, nominal, pos_tol=pos_tol, rot_tol=rot_tol, **lm_kwargs)
     batch = target.shape[:-2]
     n = robot.n_joints
     dtype, device = target.dtype, target.device
