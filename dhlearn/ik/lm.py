@@ -13,8 +13,12 @@ convergence), so no step is ever rejected and no extra FK is spent on line searc
 
 Joint limits. Steps are free (clamping each step stalls the solver on the limits); when a seed
 converges, its angles are shifted by multiples of 2 pi into ``[lower, lower + 2 pi)``. If that
-lands inside the limits the target is solved; otherwise the seed found an out-of-limit branch
-and is re-seeded. Seeds that head for an out-of-limit branch are re-seeded early, as soon as they
+lands inside the limits the target is solved. A seed that converges just outside (within
+``_DUD_MARGIN``, measured to the nearer limit going either way round the circle) is moved onto
+the nearer limit and gets up to ``_AT_LIMIT_ITERS`` projected (clamped) LM steps there: a
+solution with a joint exactly at a limit is reached so, which free steps keep crossing (the
+same rule as the C core, csrc/fastkin.c). Otherwise the seed found an out-of-limit branch and
+is re-seeded. Seeds that head for an out-of-limit branch are re-seeded early, as soon as they
 are close to a solution and still far outside the limits. Only unsolved targets are re-seeded;
 solved targets leave the pool. When the pool gets small (a tail of hard targets), those targets
 get several seeds in parallel, since a small batch costs about the same per iteration.
@@ -43,6 +47,7 @@ _TWO_PI = 2.0 * math.pi
 _LAMBDA_MIN_F64 = 1e-9  # damping floor (m^2) in float64
 _LAMBDA_MIN_F32 = 1e-6  # and in float32, whose rounding is 1e-7 relative
 _DUD_MARGIN = 0.1  # rad outside the limits that marks a seed close to a solution as a dud
+_AT_LIMIT_ITERS = 10  # projected steps tried from a seed that converged just outside a limit (as csrc/fastkin.c)
 _NEAR_E = 1e-4  # m^2: squared weighted error below which a seed has chosen its solution branch
 _ROTATION_TOL = 1e-4  # how far |R^T R - I| may be from 0 for a target to count as a pose
 
@@ -99,6 +104,18 @@ def flatten_target(target: Tensor, dtype: torch.dtype | None = None) -> tuple[bo
 def _wrap_into(q: Tensor, lo: Tensor) -> Tensor:
     """Each angle's representative in [lo, lo + 2 pi)."""
     return lo + torch.remainder(q - lo, _TWO_PI)
+
+
+def _outside(qw: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """For wrapped angles qw (P, n) in [lo, lo + 2 pi): ``(over (P,), q_near (P, n))``: how far
+    (rad) the farthest joint is outside its limits, going either way round the circle to the
+    nearer limit (<= 0: inside; an angle just below ``lo`` wraps to just below ``lo + 2 pi`` and
+    is that little outside, not ``2 pi - span``), and qw with each joint outside moved onto that
+    nearer limit."""
+    above, below = qw - hi, lo + _TWO_PI - qw  # distances to hi going up, to lo going round
+    out = torch.minimum(above, below)  # <= 0 inside (above <= 0 there, below > 0)
+    near = torch.where(above <= below, hi, lo).expand_as(qw)
+    return out.amax(-1), torch.where(out > 0, near, qw)
 
 
 def _rot_log(R: Tensor) -> Tensor:
@@ -161,13 +178,15 @@ def _measure(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float):
 
 
 def _refine(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float, lo: Tensor, hi: Tensor,
-            pos_tol: float, rot_tol: float, iters: int, lambda_min: float):
+            pos_tol: float, rot_tol: float, iters: int, lambda_min: float, steps: Optional[list] = None):
     """Monotone projected LM from in-limit q (P, n): steps are clamped into the limits and kept
     only if they lower the error (else the damping grows), so the error never rises.
-    Returns ``(q (P, n), pe (P,), re (P,), converged (P,))``; q is within the limits."""
+    Returns ``(q (P, n), pe (P,), re (P,), converged (P,))``; q is within the limits. ``steps``,
+    if given, gets the number of iterations run appended."""
     J, dp, dw, pe, re, E = _measure(robot, q, goal, is_pose, rw)
     lam = torch.full_like(E, 1e-2)
-    for _ in range(iters):
+    k = 0
+    for k in range(iters):
         done = (pe <= pos_tol) & (re <= rot_tol)
         if bool(done.all()):
             break
@@ -182,6 +201,10 @@ def _refine(robot, q: Tensor, goal: Tensor, is_pose: bool, rw: float, lo: Tensor
         dw = torch.where(a1, dwn, dw) if dw is not None else None
         pe, re, E = torch.where(acc, pen, pe), torch.where(acc, ren, re), torch.where(acc, En, E)
         lam = torch.where(acc, (lam / 3.0).clamp_min(lambda_min), (lam * 4.0).clamp_max(1e6))
+    else:
+        k = iters
+    if steps is not None:
+        steps.append(k)
     conv = (pe <= pos_tol) & (re <= rot_tol)
     return q, pe, re, conv
 
@@ -312,7 +335,7 @@ class _Search:
             re = torch.zeros_like(pe)
             E = pe * pe
         qw = _wrap_into(self.q, self.lo)
-        over = (qw - self.hi).amax(-1)  # > 0: outside the limits by that much (rad)
+        over, q_near = _outside(qw, self.lo, self.hi)  # over > 0: outside the limits by that much (rad)
         inl = over <= 0
         self.iters_used += torch.bincount(gi, minlength=G)
         key = torch.where(inl, E, math.inf)
@@ -329,6 +352,9 @@ class _Search:
         if o.early_reseed:
             # close to a solution (its branch chosen) but outside the limits by more than the margin
             end |= (E < _NEAR_E) & (over > _DUD_MARGIN)
+        at_limit = conv & ~inl & (over <= _DUD_MARGIN)
+        if bool(at_limit.any()):
+            ok = self._try_at_limit(at_limit, ok, q_near, qw, pe, re)
         if bool(ok.any()):
             self._record_solutions(ok, qw, pe, re)
         if bool(end.any()):
@@ -337,6 +363,23 @@ class _Search:
         self._reseed_or_drop(end)
         if 0 < self.gi.numel() < o.tail_pool:
             self._widen_tail()
+
+    def _try_at_limit(self, at_limit: Tensor, ok: Tensor, q_near: Tensor, qw: Tensor, pe: Tensor,
+                      re: Tensor) -> Tensor:
+        """Seeds that converged just outside a limit: from their angles moved onto the nearer
+        limit, up to ``_AT_LIMIT_ITERS`` projected LM steps (:func:`_refine`). Those that converge
+        there become ok slots: ``qw``, ``pe``, ``re`` are overwritten in place for them; returns
+        the new ok mask (P,). The others end as converged seeds do (re-seeded)."""
+        idx = at_limit.nonzero().squeeze(-1)
+        steps: list[int] = []
+        qr, per, rer, cr = _refine(self.robot, q_near[idx], self.g_slot[idx], self.is_pose, self.rw, self.lo,
+                                   self.hi, self.o.pos_tol, self.o.rot_tol, _AT_LIMIT_ITERS, self.lambda_min, steps)
+        self.iters_used.index_add_(0, self.gi[idx], torch.full_like(idx, steps[0]))
+        win = idx[cr]
+        qw[win], pe[win], re[win] = qr[cr], per[cr], rer[cr]
+        ok = ok.clone()
+        ok[win] = True
+        return ok
 
     def _record_solutions(self, ok: Tensor, qw: Tensor, pe: Tensor, re: Tensor) -> None:
         """The first ok slot of each unsolved target solves it (deterministic)."""
