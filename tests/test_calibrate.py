@@ -195,6 +195,42 @@ def test_validation_reports_held_out_residuals(simulated):
     assert v["after"]["max_m"] >= v["after"]["rms_m"]
 
 
+def test_k_fold_validation_predicts_every_pose_from_the_other_folds(simulated, tmp_path, capsys):
+    _, _, meas, _ = simulated
+    K = 5
+    cal = calibrate(CFG, meas, folds=K, seed=2)
+    v = cal.validation
+    assert v["folds"] == K and v["n_test"] == 60 and len(v["per_fold"]) == K
+    assert [f["n_test"] for f in v["per_fold"]] == [12] * K and all(f["n_train"] == 48 for f in v["per_fold"])
+    assert v["after"]["rows"] == [int(r) for r in meas.rows]  # every pose once, in file order
+    assert v["before"]["rms_m"] > 2e-3 and v["after"]["rms_m"] < 2.5 * NOISE_M
+    # independent reference: refit fold 1 by hand (the same random split) and predict its poses
+    perm = np.random.default_rng(2).permutation(60)
+    test_idx = np.sort(np.array_split(perm, K)[0])
+    f1 = fit(CFG, meas.subset(np.setdiff1d(np.arange(60), test_idx)))
+    p_mod, _ = f1.geometry.predict(torch.as_tensor(meas.q[test_idx]))
+    e_ref = np.linalg.norm(p_mod.numpy() - meas.p[test_idx], axis=1)
+    assert np.allclose(np.asarray(v["after"]["per_pose_m"])[test_idx], e_ref, rtol=0, atol=1e-12)
+    assert abs(v["per_fold"][0]["rms_after_m"] - np.sqrt(np.mean(e_ref ** 2))) < 1e-12
+    # a fold's fit on fewer measured values (27) than candidate parameters (36) still selects
+    # the structural set (the QR sees every column)
+    assert fit(CFG, meas.subset(np.arange(9))).free == structural_parameters(CFG)
+    # the CLI: --folds K in the report and the YAML; bad K refused, nothing written
+    write_measurements(tmp_path / "m.csv", meas.q, meas.p)
+    args = ["calibrate", str(tmp_path / "m.csv"), "-o", str(tmp_path / "cal.yaml"), "--report", str(tmp_path / "r.json")]
+    assert main(args + ["--folds", "1"]) == 2
+    assert "--folds must be 0 (off) or 2 .. 60" in capsys.readouterr().err
+    write_measurements(tmp_path / "m12.csv", meas.q[:12], meas.p[:12])  # 2 folds of 12: 6 poses fit each
+    assert main(["calibrate", str(tmp_path / "m12.csv")] + args[2:] + ["--folds", "2"]) == 2
+    assert "6 poses left after holding out 6 for validation" in capsys.readouterr().err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["m.csv", "m12.csv"]
+    assert main(args + ["--folds", str(K)]) == 0
+    assert f"{K}-fold cross-validation (60 poses" in capsys.readouterr().out
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["heldout"]["folds"] == K and len(rep["heldout"]["per_fold"]) == K
+    assert load_robot_config(tmp_path / "cal.yaml").calibration["heldout"]["folds"] == K
+
+
 def test_plan_is_in_limits_and_more_observable_than_random():
     pl = plan_poses(CFG, 25, candidates=300, seed=0)
     q = pl.q.numpy()

@@ -141,7 +141,12 @@ def select_parameters(geom: Geometry, q: Tensor, *, frame: str = "device", orien
     zero = norms <= 1e-12 * big
     An = A / torch.where(zero, torch.ones_like(norms), norms)
     # |R_jj| of the QR in this column order is the new direction column j adds to those before it
-    new_dir = torch.linalg.qr(An[:, ~zero], mode="r").R.diagonal().abs()
+    Az = An[:, ~zero]
+    if Az.shape[0] < Az.shape[1]:
+        # fewer rows than columns (a few poses, e.g. a validation fold): zero rows change no
+        # inner product, and give R a diagonal entry (a new direction, maybe 0) for every column
+        Az = torch.cat((Az, Az.new_zeros(Az.shape[1] - Az.shape[0], Az.shape[1])))
+    new_dir = torch.linalg.qr(Az, mode="r").R.diagonal().abs()
     kept: list[int] = []
     dependent: list[int] = []
     nz = iter(new_dir.tolist())
@@ -184,7 +189,8 @@ def structural_parameters(config: Any, *, frame: str = "device", orientation: bo
 _STRUCTURAL: dict[tuple, tuple[str, ...]] = {}
 
 
-def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", held_out: int = 0) -> None:
+def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", held_out: int = 0,
+                     remedy: str = "--holdout 0") -> None:
     """Raise :class:`MeasurementError` unless the poses give more measured values (3 per pose, 6
     with orientation) than the arm has identifiable parameters (:func:`structural_parameters`).
     ``held_out``: poses of the file set aside for validation (named in the message)."""
@@ -196,7 +202,7 @@ def check_pose_count(config: Any, meas: Measurements, *, frame: str = "device", 
         return
     need = n_struct // k + 1
     whose = f"{n} poses" if not held_out else f"{n} poses left after holding out {held_out} for validation"
-    hint = "" if not held_out else " (or use --holdout 0)"
+    hint = "" if not held_out else f" (or use {remedy})"
     raise MeasurementError(
         f"{meas.source}: {whose} give {n * k} values for {n_struct} identifiable parameters of {config.name}: "
         f"measure at least {need + held_out} poses{hint}; {max(3 * need, 30)} or more for a good fit")
@@ -315,21 +321,63 @@ def pose_errors(g: Geometry, meas: Measurements) -> dict[str, Any]:
     return out
 
 
-def calibrate(config: Any, meas: Measurements, *, holdout: float = 0.25, seed: int = 0, **fit_kwargs: Any) -> Calibration:
-    """Validate on a held-out part, then fit on all poses.
+def _merge_errors(parts: list[tuple[np.ndarray, dict[str, Any]]], n: int) -> dict[str, Any]:
+    """:func:`pose_errors` dicts of disjoint pose subsets (index arrays) -> one over all n poses."""
+    e = np.empty(n)
+    rows = np.empty(n, dtype=np.int64)
+    rot = np.empty(n) if all("rot_rms_rad" in d for _, d in parts) else None
+    for idx, d in parts:
+        e[idx] = d["per_pose_m"]
+        rows[idx] = d["rows"]
+    out: dict[str, Any] = {"rms_m": float(np.sqrt(np.mean(e ** 2))), "max_m": float(e.max()),
+                           "per_pose_m": e.tolist(), "rows": rows.tolist()}
+    if rot is not None:  # per-pose orientation errors are not kept per fold: RMS of the folds' RMS, max of max
+        out["rot_rms_rad"] = float(np.sqrt(sum(d["rot_rms_rad"] ** 2 * len(i) for i, d in parts) / n))
+        out["rot_max_rad"] = float(max(d["rot_max_rad"] for _, d in parts))
+    return out
 
-    With ``0 < holdout < 1``, a random fraction ``holdout`` of the poses is set aside, the model
-    is fitted on the rest, and the held-out poses' errors before (nominal, device frame
-    registered on the training poses) and after are reported; the returned fit then uses every
-    pose. ``holdout = 0`` skips the validation.
+
+def calibrate(config: Any, meas: Measurements, *, holdout: float = 0.25, seed: int = 0, folds: int = 0,
+              **fit_kwargs: Any) -> Calibration:
+    """Validate on held-out poses, then fit on all poses.
+
+    With ``folds = K >= 2`` (k-fold cross-validation), the poses are split at random into K
+    folds of (nearly) equal size; each fold's errors come from the model fitted on the other
+    K - 1 folds, so every pose is predicted once by a model that did not see it. The
+    validation's ``before`` / ``after`` cover all poses (in file order), ``per_fold`` each fold.
+    Else, with ``0 < holdout < 1``, a random fraction ``holdout`` of the poses is set aside, the
+    model is fitted on the rest, and the held-out poses' errors before (nominal, device frame
+    registered on the training poses) and after are reported. ``holdout = 0`` (and no folds)
+    skips the validation. The returned fit always uses every pose.
     """
     if not 0 <= holdout < 1:
         raise ValueError(f"holdout must be in [0, 1), got {holdout}")
+    if folds == 1 or folds < 0 or folds > meas.n_poses:
+        raise ValueError(f"folds must be 0 (none) or 2 .. {meas.n_poses} (the number of poses), got {folds}")
     val: dict[str, Any] = {}
     frame = fit_kwargs.get("frame", "device")
     check_pose_count(config, meas, frame=frame)
-    if holdout > 0:
-        perm = np.random.default_rng(seed).permutation(meas.n_poses)
+    perm = np.random.default_rng(seed).permutation(meas.n_poses)
+    if folds >= 2:
+        parts_before, parts_after, per_fold = [], [], []
+        for k, test_idx in enumerate(np.array_split(perm, folds)):
+            test_idx = np.sort(test_idx)
+            train_idx = np.setdiff1d(np.arange(meas.n_poses), test_idx)
+            test, train = meas.subset(test_idx), meas.subset(train_idx)
+            check_pose_count(config, train, frame=frame, held_out=len(test_idx), remedy="fewer --folds")
+            ft = fit(config, train, check_count=False, **fit_kwargs)
+            b, a = pose_errors(ft.start, test), pose_errors(ft.geometry, test)
+            parts_before.append((test_idx, b))
+            parts_after.append((test_idx, a))
+            per_fold.append({"fold": k + 1, "n_train": train.n_poses, "n_test": test.n_poses,
+                             "rms_before_m": b["rms_m"], "max_before_m": b["max_m"],
+                             "rms_after_m": a["rms_m"], "max_after_m": a["max_m"]})
+        val = {
+            "folds": folds, "seed": seed, "n_train": int(min(f["n_train"] for f in per_fold)),
+            "n_test": meas.n_poses, "before": _merge_errors(parts_before, meas.n_poses),
+            "after": _merge_errors(parts_after, meas.n_poses), "per_fold": per_fold,
+        }
+    elif holdout > 0:
         n_test = max(1, int(round(holdout * meas.n_poses)))
         test, train = meas.subset(np.sort(perm[:n_test])), meas.subset(np.sort(perm[n_test:]))
         check_pose_count(config, train, frame=frame, held_out=n_test)

@@ -104,7 +104,7 @@ def calibration_section(nominal_source: str, nominal_hash: str, cal: Calibration
         sec["device_frame"] = {k: [_round(v, 12) for v in vs] for k, vs in _device_frame(f.geometry).items()}
     v = cal.validation
     if v:
-        sec["heldout"] = {"n_train": v["n_train"], "n_test": v["n_test"],
+        sec["heldout"] = {**({"folds": v["folds"]} if v.get("folds") else {}), "n_train": v["n_train"], "n_test": v["n_test"],
                           "rms_before_m": _round(v["before"]["rms_m"]), "max_before_m": _round(v["before"]["max_m"]),
                           "rms_after_m": _round(v["after"]["rms_m"]), "max_after_m": _round(v["after"]["max_m"])}
     return sec

@@ -68,7 +68,10 @@ def _parser(form: str) -> argparse.ArgumentParser:
                        help="device: the device's frame is unknown and estimated (default); base: it reports in the base frame")
         p.add_argument("--holdout", type=float, default=0.25,
                        help="fraction of poses held out for validation (default 0.25; 0: none)")
-        p.add_argument("--seed", type=int, default=0, help="seed of the held-out split (default 0)")
+        p.add_argument("--folds", type=int, default=0, metavar="K",
+                       help="k-fold cross-validation instead of --holdout: every pose predicted by the model fitted "
+                            "on the other K-1 folds (K >= 2; default 0: off)")
+        p.add_argument("--seed", type=int, default=0, help="seed of the held-out split or the folds (default 0)")
         p.add_argument("--loss", choices=LOSSES, default="linear", help="per-pose loss (default linear; huber, soft_l1: robust)")
         p.add_argument("--loss-scale", type=float, default=DEFAULT_LOSS_SCALE, metavar="M",
                        help=f"robust loss scale (m, default {DEFAULT_LOSS_SCALE:g})")
@@ -147,7 +150,9 @@ def _fit(a: argparse.Namespace) -> int:
     meas = read_measurements(a.measurements, cfg)
     if not 0 <= a.holdout < 1:
         raise _BadInput(f"--holdout must be in [0, 1), got {a.holdout}")
-    cal = calibrate(cfg, meas, holdout=a.holdout, seed=a.seed, frame=a.frame, loss=a.loss,
+    if a.folds == 1 or a.folds < 0 or a.folds > meas.n_poses:
+        raise _BadInput(f"--folds must be 0 (off) or 2 .. {meas.n_poses} (the poses in {a.measurements}), got {a.folds}")
+    cal = calibrate(cfg, meas, holdout=a.holdout, seed=a.seed, folds=a.folds, frame=a.frame, loss=a.loss,
                     loss_scale=a.loss_scale, rot_weight=a.rot_weight)
     f = cal.fit
     errs = {"before": pose_errors(f.start, meas), "after": pose_errors(f.geometry, meas)}
@@ -159,7 +164,8 @@ def _fit(a: argparse.Namespace) -> int:
 
     RobotConfig.from_dict(yaml.safe_load(text), str(a.output))  # what is written must load
     v = cal.validation
-    shown = (v["before"], v["after"], "held-out") if v else (errs["before"], errs["after"], "fitted")
+    shown = (v["before"], v["after"], "cross-validated" if v.get("folds") else "held-out") if v else \
+        (errs["before"], errs["after"], "fitted")
     write_atomic_text(a.output, text)
     plot_residuals(png, shown[0], shown[1], f"{cfg.name}: tool-point error per {shown[2]} pose ({a.measurements})")
     if a.report is not None:
@@ -168,7 +174,11 @@ def _fit(a: argparse.Namespace) -> int:
     mm = 1e3
     print(f"calibrated {cfg.name} from {meas.n_poses} poses in {f.wall_s:.2f} s ({f.iterations} iterations): "
           f"{len(f.free)} parameters identified, {len(f.held)} held at nominal, condition number {f.condition:.3g}")
-    if v:
+    if v and v.get("folds"):
+        print(f"{v['folds']}-fold cross-validation ({v['n_test']} poses, each predicted by a fit on the other folds): "
+              f"RMS {v['before']['rms_m'] * mm:.4f} -> {v['after']['rms_m'] * mm:.4f} mm, "
+              f"max {v['before']['max_m'] * mm:.4f} -> {v['after']['max_m'] * mm:.4f} mm")
+    elif v:
         print(f"held-out ({v['n_test']} poses): RMS {v['before']['rms_m'] * mm:.4f} -> {v['after']['rms_m'] * mm:.4f} mm, "
               f"max {v['before']['max_m'] * mm:.4f} -> {v['after']['max_m'] * mm:.4f} mm")
     print(f"all poses (fit):   RMS {errs['before']['rms_m'] * mm:.4f} -> {errs['after']['rms_m'] * mm:.4f} mm, "
