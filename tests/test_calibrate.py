@@ -615,8 +615,6 @@ def test_plan_move_measure_calibrate_with_mcu_sim_tracker(tmp_path, capsys):
 
     from dhlearn.calibrate.io import write_poses
     from dhlearn.calibrate.output import write_robot_yaml
-    from dhlearn.calibrate.tracker import TrackerClient
-    from dhlearn.protocol.client import McuClient
     from dhlearn.robot import Robot
     from dhlearn.rotations import rpy_to_matrix
 

@@ -42,18 +42,11 @@ def test_cli_help_loads_no_numpy():
     assert r.stdout.split() == ["False", "False"]
 
 
-# dhlearn/calibrate and its command are still being written by their own engineer (its lazy imports are theirs to
-# sort out); every other package is checked
-NOT_YET_CHECKED = ("dhlearn/calibrate/", "dhlearn/commands/calibrate.py")
-
-
 def test_every_function_level_import_says_why():
     """A lazy import is for a heavy optional dependency and carries a comment: on its own line, on
     the line above its block, or at the end of the line."""
     bare = []
     for path in sorted((ROOT / "dhlearn").rglob("*.py")):
-        if str(path.relative_to(ROOT)).startswith(NOT_YET_CHECKED):
-            continue
         lines = path.read_text().splitlines()
         for fn in ast.walk(ast.parse("\n".join(lines))):
             if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):

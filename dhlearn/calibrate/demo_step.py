@@ -11,10 +11,24 @@ the model error over the workspace to ``<out>/calibration``.
 
 from __future__ import annotations
 
+import contextlib
+import io as _io
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from dhlearn.calibrate.device import SimulatedDevice, perturb_config
+from dhlearn.calibrate.identify import start_geometry
+from dhlearn.calibrate.io import write_measurements, write_poses
+from dhlearn.calibrate.model import Geometry
+from dhlearn.calibrate.output import write_robot_yaml
+from dhlearn.calibrate.plan import plan_poses
+from dhlearn.cli import main
+from dhlearn.config import load_robot_config
+from dhlearn.kinematics import rpy_to_matrix
+from dhlearn.robot import Robot
 
 __all__ = ["run_step", "N_POSES", "NOISE_M", "CHECK_RMS_M", "REACH_TOL_M", "REACH_SUCCESS"]
 
@@ -27,6 +41,7 @@ REACH_SUCCESS = 0.99
 
 
 def _plot(path: Path, p_base: np.ndarray, e_before: np.ndarray, e_after: np.ndarray, title: str) -> Path:
+    # lazy: matplotlib (heavy, optional), only when a figure is drawn
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
@@ -49,17 +64,6 @@ def _plot(path: Path, p_base: np.ndarray, e_before: np.ndarray, e_after: np.ndar
 
 def run_step(robot: str, out: Path, seed: int = 0) -> tuple[bool, list[tuple[str, str]], list[Path]]:
     """Run the workflow; returns ``(passed, summary rows, files written)``."""
-    import contextlib
-    import io as _io
-
-    from dhlearn.calibrate.device import SimulatedDevice, perturb_config
-    from dhlearn.calibrate.io import write_measurements, write_poses
-    from dhlearn.calibrate.output import write_robot_yaml
-    from dhlearn.calibrate.plan import plan_poses
-    from dhlearn.cli import main
-    from dhlearn.config import load_robot_config
-    from dhlearn.robot import Robot
-
     d = Path(out) / "calibration"
     d.mkdir(parents=True, exist_ok=True)
     nominal = load_robot_config(robot)
@@ -77,20 +81,12 @@ def run_step(robot: str, out: Path, seed: int = 0) -> tuple[bool, list[tuple[str
     if rc != 0:
         return False, [("error", f"dhlearn calibrate failed ({rc}): {log.getvalue().strip()[-300:]}")], []
     cal_cfg = load_robot_config(d / "calibrated.yaml")
-    import json
-
     report = json.loads((d / "report.json").read_text())
-    from dhlearn.calibrate.model import Geometry
-
     dev_frame = report["device_frame"]
-    from dhlearn.kinematics import rpy_to_matrix
-
     R = rpy_to_matrix(torch.tensor(dev_frame["rpy"], dtype=torch.float64))
     t = torch.tensor(dev_frame["xyz"], dtype=torch.float64)
     g_after = Geometry.from_config(cal_cfg, R, t)
     # "before": the nominal model with the device frame registered to the same measurements
-    from dhlearn.calibrate.identify import start_geometry
-
     g_before = start_geometry(nominal, m)
     rng = np.random.default_rng(seed + 7)
     lo, hi = np.asarray(nominal.lower), np.asarray(nominal.upper)

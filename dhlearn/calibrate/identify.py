@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dhlearn.calibrate.geometry import geometry_hash
 from dhlearn.calibrate.io import MeasurementError, Measurements
 from dhlearn.calibrate.model import (DEVICE_PARAMS, TOOL_ROT_PARAMS, Geometry, param_names, quat_to_matrix,
                                      rigid_fit)
@@ -173,8 +174,6 @@ def select_parameters(geom: Geometry, q: Tensor, *, frame: str = "device", orien
 def structural_parameters(config: Any, *, frame: str = "device", orientation: bool = False) -> list[str]:
     """The parameters that a rich pose set identifies for this arm (:data:`STRUCTURE_POSES`
     random in-limit poses, a fixed seed): what any pose set can at best determine."""
-    from dhlearn.calibrate.geometry import geometry_hash
-
     # keyed on what the answer depends on (a config with a calibration mapping is not hashable)
     key = (geometry_hash(config), tuple(config.lower), tuple(config.upper), frame, orientation)
     if key not in _STRUCTURAL:

@@ -154,7 +154,6 @@ class Geometry:
         N, n = q.shape[0], self.n_joints
         zero = torch.zeros_like(p)
         R_tool = R[:, -1] @ self.tool_R.to(q)
-        cols: list[tuple[Tensor, Tensor]] = []
         # device frame: p_dev = exp([w]) R_dev p + t
         p_rot = p @ self.dev_R.T
         eye = torch.eye(3, dtype=q.dtype).expand(N, 3, 3)

@@ -17,6 +17,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dhlearn.calibrate.identify import Calibration, FitResult
 from dhlearn.calibrate.model import DEVICE_PARAMS, Geometry
 from dhlearn.kinematics import matrix_to_rpy
@@ -148,6 +150,7 @@ def write_report(path: str | Path, report: dict[str, Any]) -> None:
 
 def plot_residuals(path: str | Path, before: dict[str, Any], after: dict[str, Any], title: str) -> Path:
     """PNG: per-pose tool-point error before and after calibration (mm), and their histograms."""
+    # lazy: matplotlib (heavy, optional), only when a figure is drawn
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -163,8 +166,6 @@ def plot_residuals(path: str | Path, before: dict[str, Any], after: dict[str, An
     ax1.set_ylabel("|model - measured| (mm)")
     ax1.legend(fontsize=8)
     ax1.grid(True, which="both", alpha=0.3)
-    import numpy as np
-
     bins = np.logspace(np.log10(max(min(a + b), 1e-4)), np.log10(max(a + b)), 30)
     ax2.hist(b, bins=bins, alpha=0.6, label="nominal")
     ax2.hist(a, bins=bins, alpha=0.6, label="calibrated")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -52,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _parser(form: str) -> argparse.ArgumentParser:
+    # lazy: the defaults' modules load torch, which `dhlearn --help` must not
     from dhlearn.calibrate.device import DEFAULT_NOISE_M
     from dhlearn.calibrate.identify import DEFAULT_LOSS_SCALE, DEFAULT_ROT_WEIGHT, LOSSES
 
@@ -126,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     if form not in FORMS:
         form, rest = "fit", [form] + rest
     ns = _parser(form).parse_args(rest)
-    from dhlearn.calibrate.io import MeasurementError
+    from dhlearn.calibrate.io import MeasurementError  # lazy: numpy, not for `dhlearn --help`
 
     try:
         return {"fit": _fit, "plan": _plan, "measure": _measure, "simulate": _simulate}[form](ns)
@@ -136,10 +138,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fit(a: argparse.Namespace) -> int:
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
+    import yaml
+
     from dhlearn.calibrate.identify import calibrate, pose_errors
     from dhlearn.calibrate.io import read_measurements
-    from dhlearn.calibrate.output import (calibrated_config, calibration_section, plot_residuals, report_dict,
-                                          robot_yaml_text, write_atomic_text, write_report)
+    from dhlearn.calibrate.output import calibrated_config, calibration_section, plot_residuals, report_dict
+    from dhlearn.calibrate.output import robot_yaml_text, write_atomic_text, write_report
     from dhlearn.config import RobotConfig, load_robot_config
 
     cfg = load_robot_config(a.robot)
@@ -160,8 +165,6 @@ def _fit(a: argparse.Namespace) -> int:
     section = calibration_section(str(cfg.source), cfg.config_hash(), cal, str(a.measurements), a.frame, errs)
     text = robot_yaml_text(new, section, header=f"{cfg.name} calibrated by `dhlearn calibrate` from {a.measurements}; "
                                                 f"nominal: {cfg.source}")
-    import yaml
-
     RobotConfig.from_dict(yaml.safe_load(text), str(a.output))  # what is written must load
     v = cal.validation
     shown = (v["before"], v["after"], "cross-validated" if v.get("folds") else "held-out") if v else \
@@ -188,6 +191,7 @@ def _fit(a: argparse.Namespace) -> int:
 
 
 def _plan(a: argparse.Namespace) -> int:
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.identify import structural_parameters
     from dhlearn.calibrate.io import write_poses
     from dhlearn.calibrate.plan import plan_poses
@@ -209,6 +213,7 @@ def _plan(a: argparse.Namespace) -> int:
 
 
 def _measure(a: argparse.Namespace) -> int:
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.io import read_poses, write_measurements
     from dhlearn.calibrate.measure import MeasureError, measure_over_mcu, simulated_reader, tracker_reader
     from dhlearn.calibrate.tracker import TrackerClient, TrackerError
@@ -251,8 +256,7 @@ def _measure(a: argparse.Namespace) -> int:
 
 
 def _simulate(a: argparse.Namespace) -> int:
-    import math
-
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.device import perturb_config
     from dhlearn.calibrate.output import write_robot_yaml
     from dhlearn.config import load_robot_config
