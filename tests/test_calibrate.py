@@ -443,11 +443,17 @@ def test_robot_ik_analytic_on_a_calibrated_arm_is_closed_form_seeded_lm(workflow
     # the check is independent of the solver's own errors: FK of the answer against the goal
     dp = (robot.fk(res.q[ok])[:, :3, 3] - T[ok][:, :3, 3]).norm(dim=-1)
     assert float(dp.max()) <= 1.01 * IK_TOL
-    # seeded: fewer iterations than LM from random seeds, most goals solved from the closed-form
-    # seed alone (measured: 86 %; the rest take LM's re-seeding)
+    # seeded: fewer iterations than LM from random seeds, and the closed-form seed alone (LM
+    # allowed that one seed) solves nearly every goal (measured: 98.75 %; the rest take LM's
+    # re-seeding; `seeds` counts the tail's parallel seeds too, so it does not show this)
     plain = robot.ik(T[:200], pos_tol=IK_TOL, rot_tol=IK_TOL)
     assert float(res.iterations[:200].double().mean()) < 0.6 * float(plain.iterations.double().mean())
-    assert float((res.seeds == 1).double().mean()) >= 0.75
+    from dhlearn.calibrate.ik import closed_form_seed, nominal_closed_form
+    from dhlearn.ik import solve_lm
+
+    q0, _ = closed_form_seed(robot, nominal_closed_form(robot), T)
+    alone = solve_lm(robot, T, q0=q0, max_seeds=1, refine_iters=0, pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(alone.converged.double().mean()) >= 0.98
     # an arm without a calibration record and without the structure is still refused
     with pytest.raises(ValueError, match="paper's"):
         dhlearn.load_robot("ur5").ik(dhlearn.load_robot("ur5").fk(torch.zeros(1, 6, dtype=F64)), method="analytic")
