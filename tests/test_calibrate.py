@@ -195,6 +195,42 @@ def test_validation_reports_held_out_residuals(simulated):
     assert v["after"]["max_m"] >= v["after"]["rms_m"]
 
 
+def test_k_fold_validation_predicts_every_pose_from_the_other_folds(simulated, tmp_path, capsys):
+    _, _, meas, _ = simulated
+    K = 5
+    cal = calibrate(CFG, meas, folds=K, seed=2)
+    v = cal.validation
+    assert v["folds"] == K and v["n_test"] == 60 and len(v["per_fold"]) == K
+    assert [f["n_test"] for f in v["per_fold"]] == [12] * K and all(f["n_train"] == 48 for f in v["per_fold"])
+    assert v["after"]["rows"] == [int(r) for r in meas.rows]  # every pose once, in file order
+    assert v["before"]["rms_m"] > 2e-3 and v["after"]["rms_m"] < 2.5 * NOISE_M
+    # independent reference: refit fold 1 by hand (the same random split) and predict its poses
+    perm = np.random.default_rng(2).permutation(60)
+    test_idx = np.sort(np.array_split(perm, K)[0])
+    f1 = fit(CFG, meas.subset(np.setdiff1d(np.arange(60), test_idx)))
+    p_mod, _ = f1.geometry.predict(torch.as_tensor(meas.q[test_idx]))
+    e_ref = np.linalg.norm(p_mod.numpy() - meas.p[test_idx], axis=1)
+    assert np.allclose(np.asarray(v["after"]["per_pose_m"])[test_idx], e_ref, rtol=0, atol=1e-12)
+    assert abs(v["per_fold"][0]["rms_after_m"] - np.sqrt(np.mean(e_ref ** 2))) < 1e-12
+    # a fold's fit on fewer measured values (27) than candidate parameters (36) still selects
+    # the structural set (the QR sees every column)
+    assert fit(CFG, meas.subset(np.arange(9))).free == structural_parameters(CFG)
+    # the CLI: --folds K in the report and the YAML; bad K refused, nothing written
+    write_measurements(tmp_path / "m.csv", meas.q, meas.p)
+    args = ["calibrate", str(tmp_path / "m.csv"), "-o", str(tmp_path / "cal.yaml"), "--report", str(tmp_path / "r.json")]
+    assert main(args + ["--folds", "1"]) == 2
+    assert "--folds must be 0 (off) or 2 .. 60" in capsys.readouterr().err
+    write_measurements(tmp_path / "m12.csv", meas.q[:12], meas.p[:12])  # 2 folds of 12: 6 poses fit each
+    assert main(["calibrate", str(tmp_path / "m12.csv")] + args[2:] + ["--folds", "2"]) == 2
+    assert "6 poses left after holding out 6 for validation" in capsys.readouterr().err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["m.csv", "m12.csv"]
+    assert main(args + ["--folds", str(K)]) == 0
+    assert f"{K}-fold cross-validation (60 poses" in capsys.readouterr().out
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["heldout"]["folds"] == K and len(rep["heldout"]["per_fold"]) == K
+    assert load_robot_config(tmp_path / "cal.yaml").calibration["heldout"]["folds"] == K
+
+
 def test_plan_is_in_limits_and_more_observable_than_random():
     pl = plan_poses(CFG, 25, candidates=300, seed=0)
     q = pl.q.numpy()
@@ -390,6 +426,44 @@ def test_ik_and_env_work_on_the_calibrated_arm(workflow):
     env.close()
 
 
+SEEDED_IK_RATE = 0.999  # the issue's target at IK_TOL
+
+
+def test_robot_ik_analytic_on_a_calibrated_arm_is_closed_form_seeded_lm(workflow, capsys):
+    """robot.ik(method="analytic") on the calibrated arm: its calibration record names paper6r,
+    whose closed form seeds LM (a handful of iterations, one seed), >= 99.9 % at 1e-5 m / rad."""
+    robot = dhlearn.load_robot(workflow / "cal.yaml")
+    q = robot.random_q(2000, torch.Generator().manual_seed(12))
+    T = robot.fk(q)
+    res = robot.ik(T, method="analytic", pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(res.converged.double().mean()) >= SEEDED_IK_RATE
+    assert bool(robot.within_limits(res.q).all())
+    ok = res.converged
+    assert float(res.pos_err[ok].max()) <= IK_TOL and float(res.rot_err[ok].max()) <= IK_TOL
+    # the check is independent of the solver's own errors: FK of the answer against the goal
+    dp = (robot.fk(res.q[ok])[:, :3, 3] - T[ok][:, :3, 3]).norm(dim=-1)
+    assert float(dp.max()) <= 1.01 * IK_TOL
+    # seeded: fewer iterations than LM from random seeds, and the closed-form seed alone (LM
+    # allowed that one seed) solves nearly every goal (measured: 98.75 %; the rest take LM's
+    # re-seeding; `seeds` counts the tail's parallel seeds too, so it does not show this)
+    plain = robot.ik(T[:200], pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(res.iterations[:200].double().mean()) < 0.6 * float(plain.iterations.double().mean())
+    from dhlearn.calibrate.ik import closed_form_seed, nominal_closed_form
+    from dhlearn.ik import solve_lm
+
+    q0, _ = closed_form_seed(robot, nominal_closed_form(robot), T)
+    alone = solve_lm(robot, T, q0=q0, max_seeds=1, refine_iters=0, pos_tol=IK_TOL, rot_tol=IK_TOL)
+    assert float(alone.converged.double().mean()) >= 0.98
+    # an arm without a calibration record and without the structure is still refused
+    with pytest.raises(ValueError, match="paper's"):
+        dhlearn.load_robot("ur5").ik(dhlearn.load_robot("ur5").fk(torch.zeros(1, 6, dtype=F64)), method="analytic")
+    # `dhlearn ik` on the calibrated YAML takes the seeded solver for a full pose
+    assert main(["ik", "--robot", str(workflow / "cal.yaml"), "--xyz", "0.3", "0.1", "-0.2", "--rpy", "0", "90", "0",
+                 "--deg"]) == 0
+    out = capsys.readouterr().out
+    assert "closed-form seeded lm" in out and "1 solution" in out
+
+
 def test_export_carries_geometry_hash_and_deploy_checks_it(workflow, tmp_path, capsys):
     from policy_helpers import make_resolved_rate_run
 
@@ -485,7 +559,112 @@ def test_plan_and_measure_refuse_bad_requests(tmp_path, capsys):
     assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--true-robot", str(tmp_path / "other.yaml"),
                  "-o", str(tmp_path / "m.csv")]) == 2
     assert "must have paper6r's joints and limits" in capsys.readouterr().err
+    # an instrument without the MCU, or both an instrument and a simulated one
+    out = ["-o", str(tmp_path / "m.csv")]
+    assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--device", "/dev/null", *out]) == 2
+    assert "--device needs --port" in capsys.readouterr().err
+    assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), "--device", "/dev/null", "--port", "/dev/null",
+                 "--true-robot", str(tmp_path / "other.yaml"), *out]) == 2
+    assert "give --device DEVICE_PORT" in capsys.readouterr().err
+    # the tracker reads the Python simulator's joints: not the C firmware under QEMU
+    assert main(["mcu-sim", "--firmware", "qemu", "--true-robot", str(tmp_path / "other.yaml")]) == 2
+    assert "--true-robot needs --firmware python" in capsys.readouterr().err
     # an output folder that does not exist: refused before any work
     assert main(["calibrate", "plan", "30", "-o", str(tmp_path / "no" / "poses.csv")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert sorted(x.name for x in tmp_path.iterdir()) == ["other.yaml", "poses.csv"]
+
+
+# ----------------------------------------------------------------------------- the instrument protocol
+
+TRACKER_NOISE_M = 0.05e-3
+WIRE_TOL = 1e-9  # m: the instrument writes %.9e (10 digits) of coordinates up to ~2 m
+FAST_VELOCITY = 20.0  # rad/s: a paper6r with fast joints, so the test drives its poses in seconds
+
+
+def test_tracker_line_protocol(tmp_path):
+    """The instrument protocol of dhlearn.calibrate.tracker: replies, errors, and the client over TCP."""
+    from dhlearn.calibrate.tracker import IDENT, MAX_LINE, TrackerClient, TrackerError, TrackerServer
+
+    true = perturb_config(CFG, seed=2)
+    state = {"q": np.asarray(CFG.home) + 0.2, "qd": np.zeros(6)}
+    srv = TrackerServer(SimulatedDevice(true, noise_m=0.0, seed=4), lambda: (state["q"], state["qd"]))
+    exact_p, exact_R = SimulatedDevice(true, noise_m=0.0, seed=4).exact(state["q"][None])
+    assert srv.answer("ID") == IDENT
+    p = np.array([float(v) for v in srv.answer(" measure ").split()])
+    assert np.abs(p - exact_p[0]).max() < WIRE_TOL
+    assert len(srv.answer("MEASURE POSE").split()) == 7
+    assert srv.answer("FIRE").startswith("ERR unknown command")
+    # several lines in one read, a CR before LF, an overlong line dropped
+    out = srv._feed(bytearray(), b"ID\r\nID\n" + b"x" * (MAX_LINE + 1) + b"\nID\n").decode().splitlines()
+    assert out == [IDENT, IDENT, "ERR line too long", IDENT]
+    state["qd"] = np.full(6, 0.1)
+    assert srv.answer("MEASURE") == "ERR moving"
+    state["qd"] = np.zeros(6)
+    url = srv.start_tcp()
+    try:
+        with TrackerClient(url, timeout=2.0) as tr:
+            p, quat = tr.read(orientation=True)
+            assert np.abs(p - exact_p[0]).max() < WIRE_TOL and quat.shape == (4,)
+            state["qd"] = np.full(6, 0.1)
+            with pytest.raises(TrackerError, match="moving"):
+                tr.read()
+    finally:
+        srv.stop()
+
+
+def test_plan_move_measure_calibrate_with_mcu_sim_tracker(tmp_path, capsys):
+    """The issue's workflow on a pty, no hardware: `mcu-sim --true-robot` prints the MCU's pty and
+    its simulated tracker's; plan -> measure (--port, --device) -> calibrate; the calibrated model
+    then predicts what the tracker measures at new poses far better than the nominal one."""
+    import dataclasses
+
+    from dhlearn.calibrate.io import write_poses
+    from dhlearn.calibrate.output import write_robot_yaml
+    from dhlearn.robot import Robot
+    from dhlearn.rotations import rpy_to_matrix
+
+    fast = dataclasses.replace(CFG, joints=tuple(dataclasses.replace(j, velocity=FAST_VELOCITY) for j in CFG.joints))
+    write_robot_yaml(tmp_path / "fast.yaml", fast)
+    true = perturb_config(fast, seed=1)
+    write_robot_yaml(tmp_path / "true.yaml", true)
+    robot = ["--robot", str(tmp_path / "fast.yaml")]
+    p = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", *robot, "--true-robot",
+                          str(tmp_path / "true.yaml"), "--device-noise", str(TRACKER_NOISE_M), "--device-seed", "5"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        r, _, _ = select.select([p.stdout], [], [], 60)
+        assert r, "mcu-sim printed no port"
+        port, device = p.stdout.readline().strip(), p.stdout.readline().strip()
+        assert port.startswith("/dev/") and device.startswith("/dev/") and port != device
+        assert main(["calibrate", "plan", "12", *robot, "-o", str(tmp_path / "poses.csv"), "--candidates", "300"]) == 0
+        assert main(["calibrate", "measure", str(tmp_path / "poses.csv"), *robot, "--port", port, "--device", device,
+                     "-o", str(tmp_path / "m.csv")]) == 0
+        assert main(["calibrate", str(tmp_path / "m.csv"), *robot, "-o", str(tmp_path / "cal.yaml"),
+                     "--holdout", "0.2"]) == 0
+        # new poses: the arm driven there, the tracker asked, compared with each model's prediction
+        q_new = _random_q(fast, 4, seed=30) * 0.5
+        write_poses(tmp_path / "new.csv", q_new)
+        assert main(["calibrate", "measure", str(tmp_path / "new.csv"), *robot, "--port", port, "--device", device,
+                     "-o", str(tmp_path / "new_m.csv")]) == 0
+    finally:
+        p.terminate()
+        p.wait(10)
+    capsys.readouterr()
+    m = read_measurements(tmp_path / "m.csv", fast)
+    assert np.abs(m.q - np.loadtxt(tmp_path / "poses.csv", delimiter=",", skiprows=2)).max() < 1e-4
+    dev = SimulatedDevice(true, noise_m=0.0, seed=5)  # the tracker's frame (same seed), noise-free
+    noise = m.p - dev.exact(m.q)[0]  # the tracker read the true arm, with its noise
+    assert 0.5 * TRACKER_NOISE_M < noise.std() < 1.5 * TRACKER_NOISE_M
+    cal = load_robot_config(tmp_path / "cal.yaml")
+    fr = cal.calibration["device_frame"]
+    R, t = rpy_to_matrix(fr["rpy"]), np.asarray(fr["xyz"])
+    new = read_measurements(tmp_path / "new_m.csv", fast)
+    seen = (new.p - t) @ R  # the tracker's readings in the base frame, by the calibrated device frame
+    err = {}
+    for name, c in (("nominal", fast), ("calibrated", cal)):
+        x = Robot(c).fk(torch.as_tensor(new.q))[:, :3, 3].numpy()
+        err[name] = np.linalg.norm(x - seen, axis=1).max()
+    print(f"tracker noise {noise.std() * 1e3:.4f} mm per axis; max error at 4 new poses: "
+          f"nominal {err['nominal'] * 1e3:.3f} mm, calibrated {err['calibrated'] * 1e3:.4f} mm")
+    assert err["calibrated"] < 0.5e-3 and err["nominal"] > 1e-3, err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -14,9 +15,11 @@ camera and marker). The workflow (docs/calibration.md):
 
   dhlearn calibrate plan N --robot ROBOT -o poses.csv
         N in-limit poses chosen for observability (D-optimal over the identification Jacobian)
-  dhlearn calibrate measure poses.csv --port PORT --true-robot TRUE.yaml -o measurements.csv
-        drive the arm over the MCU protocol to each pose, read the joints, read the (simulated)
-        device; without --port the simulated arm is read directly
+  dhlearn calibrate measure poses.csv --port PORT --device DEVICE_PORT -o measurements.csv
+        drive the arm over the MCU protocol to each pose, read the joints, ask the measuring
+        instrument (e.g. `dhlearn mcu-sim --true-robot TRUE.yaml`: the MCU's pty on line 1, its
+        simulated tracker's on line 2); or --true-robot TRUE.yaml instead of --device: a simulated
+        device in this process (without --port the simulated arm is read directly)
   dhlearn calibrate MEASUREMENTS.csv --robot ROBOT -o OUT.yaml [--report REPORT.json] [--frame base]
         identify alpha, a, d, theta_offset of every joint, the tool point and (unless --frame base)
         the device-to-base transform; write a full robot config OUT.yaml with a calibration record,
@@ -37,7 +40,8 @@ _FORM_HELP = {
     "fit": "Identify the DH table, tool point and device frame from a measurement CSV; write the calibrated "
            "robot YAML, a residual PNG and optionally a JSON report (docs/calibration.md).",
     "plan": "Propose N in-limit poses chosen for observability (D-optimal over the identification Jacobian).",
-    "measure": "Drive each pose over the MCU protocol (--port) and read the simulated device measuring the true arm.",
+    "measure": "Drive each pose over the MCU protocol (--port) and read the measuring instrument (--device) at each, "
+               "or a simulated device measuring the true arm (--true-robot).",
     "simulate": "Write a simulated built arm: the nominal one with random DH and tool errors, limits unchanged.",
 }
 
@@ -49,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _parser(form: str) -> argparse.ArgumentParser:
+    # lazy: the defaults' modules load torch, which `dhlearn --help` must not
     from dhlearn.calibrate.device import DEFAULT_NOISE_M
     from dhlearn.calibrate.identify import DEFAULT_LOSS_SCALE, DEFAULT_ROT_WEIGHT, LOSSES
 
@@ -65,7 +70,10 @@ def _parser(form: str) -> argparse.ArgumentParser:
                        help="device: the device's frame is unknown and estimated (default); base: it reports in the base frame")
         p.add_argument("--holdout", type=float, default=0.25,
                        help="fraction of poses held out for validation (default 0.25; 0: none)")
-        p.add_argument("--seed", type=int, default=0, help="seed of the held-out split (default 0)")
+        p.add_argument("--folds", type=int, default=0, metavar="K",
+                       help="k-fold cross-validation instead of --holdout: every pose predicted by the model fitted "
+                            "on the other K-1 folds (K >= 2; default 0: off)")
+        p.add_argument("--seed", type=int, default=0, help="seed of the held-out split or the folds (default 0)")
         p.add_argument("--loss", choices=LOSSES, default="linear", help="per-pose loss (default linear; huber, soft_l1: robust)")
         p.add_argument("--loss-scale", type=float, default=DEFAULT_LOSS_SCALE, metavar="M",
                        help=f"robust loss scale (m, default {DEFAULT_LOSS_SCALE:g})")
@@ -83,8 +91,13 @@ def _parser(form: str) -> argparse.ArgumentParser:
         p.add_argument("-o", "--output", required=True, type=Path, help="measurement CSV to write")
         p.add_argument("--port", default=None, help="MCU port (pty path, device or socket://host:port); "
                                                      "without it the simulated true arm is read directly")
-        p.add_argument("--true-robot", required=True,
-                       help="the simulated arm as built (YAML, e.g. from `dhlearn calibrate simulate`): the device measures it")
+        p.add_argument("--device", default=None, metavar="DEVICE_PORT",
+                       help="the measuring instrument's port (pty path, serial device or socket://host:port), "
+                            "speaking the instrument line protocol (docs/calibration.md), e.g. the simulated "
+                            "tracker of `dhlearn mcu-sim --true-robot` (line 2 of its output); needs --port")
+        p.add_argument("--true-robot", default=None,
+                       help="without --device: the simulated arm as built (YAML, e.g. from `dhlearn calibrate "
+                            "simulate`), measured by a simulated device in this process")
         p.add_argument("--device-noise", type=float, default=DEFAULT_NOISE_M, metavar="M",
                        help=f"device noise per axis (m, default {DEFAULT_NOISE_M:g})")
         p.add_argument("--device-seed", type=int, default=0, help="sets the device's frame and noise stream (default 0)")
@@ -115,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     if form not in FORMS:
         form, rest = "fit", [form] + rest
     ns = _parser(form).parse_args(rest)
-    from dhlearn.calibrate.io import MeasurementError
+    from dhlearn.calibrate.io import MeasurementError  # lazy: numpy, not for `dhlearn --help`
 
     try:
         return {"fit": _fit, "plan": _plan, "measure": _measure, "simulate": _simulate}[form](ns)
@@ -125,10 +138,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fit(a: argparse.Namespace) -> int:
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
+    import yaml
+
     from dhlearn.calibrate.identify import calibrate, pose_errors
     from dhlearn.calibrate.io import read_measurements
-    from dhlearn.calibrate.output import (calibrated_config, calibration_section, plot_residuals, report_dict,
-                                          robot_yaml_text, write_atomic_text, write_report)
+    from dhlearn.calibrate.output import calibrated_config, calibration_section, plot_residuals, report_dict
+    from dhlearn.calibrate.output import robot_yaml_text, write_atomic_text, write_report
     from dhlearn.config import RobotConfig, load_robot_config
 
     cfg = load_robot_config(a.robot)
@@ -139,7 +155,9 @@ def _fit(a: argparse.Namespace) -> int:
     meas = read_measurements(a.measurements, cfg)
     if not 0 <= a.holdout < 1:
         raise _BadInput(f"--holdout must be in [0, 1), got {a.holdout}")
-    cal = calibrate(cfg, meas, holdout=a.holdout, seed=a.seed, frame=a.frame, loss=a.loss,
+    if a.folds == 1 or a.folds < 0 or a.folds > meas.n_poses:
+        raise _BadInput(f"--folds must be 0 (off) or 2 .. {meas.n_poses} (the poses in {a.measurements}), got {a.folds}")
+    cal = calibrate(cfg, meas, holdout=a.holdout, seed=a.seed, folds=a.folds, frame=a.frame, loss=a.loss,
                     loss_scale=a.loss_scale, rot_weight=a.rot_weight)
     f = cal.fit
     errs = {"before": pose_errors(f.start, meas), "after": pose_errors(f.geometry, meas)}
@@ -147,11 +165,10 @@ def _fit(a: argparse.Namespace) -> int:
     section = calibration_section(str(cfg.source), cfg.config_hash(), cal, str(a.measurements), a.frame, errs)
     text = robot_yaml_text(new, section, header=f"{cfg.name} calibrated by `dhlearn calibrate` from {a.measurements}; "
                                                 f"nominal: {cfg.source}")
-    import yaml
-
     RobotConfig.from_dict(yaml.safe_load(text), str(a.output))  # what is written must load
     v = cal.validation
-    shown = (v["before"], v["after"], "held-out") if v else (errs["before"], errs["after"], "fitted")
+    shown = (v["before"], v["after"], "cross-validated" if v.get("folds") else "held-out") if v else \
+        (errs["before"], errs["after"], "fitted")
     write_atomic_text(a.output, text)
     plot_residuals(png, shown[0], shown[1], f"{cfg.name}: tool-point error per {shown[2]} pose ({a.measurements})")
     if a.report is not None:
@@ -160,7 +177,11 @@ def _fit(a: argparse.Namespace) -> int:
     mm = 1e3
     print(f"calibrated {cfg.name} from {meas.n_poses} poses in {f.wall_s:.2f} s ({f.iterations} iterations): "
           f"{len(f.free)} parameters identified, {len(f.held)} held at nominal, condition number {f.condition:.3g}")
-    if v:
+    if v and v.get("folds"):
+        print(f"{v['folds']}-fold cross-validation ({v['n_test']} poses, each predicted by a fit on the other folds): "
+              f"RMS {v['before']['rms_m'] * mm:.4f} -> {v['after']['rms_m'] * mm:.4f} mm, "
+              f"max {v['before']['max_m'] * mm:.4f} -> {v['after']['max_m'] * mm:.4f} mm")
+    elif v:
         print(f"held-out ({v['n_test']} poses): RMS {v['before']['rms_m'] * mm:.4f} -> {v['after']['rms_m'] * mm:.4f} mm, "
               f"max {v['before']['max_m'] * mm:.4f} -> {v['after']['max_m'] * mm:.4f} mm")
     print(f"all poses (fit):   RMS {errs['before']['rms_m'] * mm:.4f} -> {errs['after']['rms_m'] * mm:.4f} mm, "
@@ -170,6 +191,7 @@ def _fit(a: argparse.Namespace) -> int:
 
 
 def _plan(a: argparse.Namespace) -> int:
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.identify import structural_parameters
     from dhlearn.calibrate.io import write_poses
     from dhlearn.calibrate.plan import plan_poses
@@ -191,39 +213,50 @@ def _plan(a: argparse.Namespace) -> int:
 
 
 def _measure(a: argparse.Namespace) -> int:
-    from dhlearn.calibrate.device import SimulatedDevice
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.io import read_poses, write_measurements
+    from dhlearn.calibrate.measure import MeasureError, measure_over_mcu, simulated_reader, tracker_reader
+    from dhlearn.calibrate.tracker import TrackerClient, TrackerError
     from dhlearn.config import load_robot_config
+    from dhlearn.protocol.client import McuClient, McuError
 
     cfg = load_robot_config(a.robot)
-    true = load_robot_config(a.true_robot)
-    if true.n_joints != cfg.n_joints or true.lower != cfg.lower or true.upper != cfg.upper:
-        raise _BadInput(f"{a.true_robot}: the true arm must have {cfg.name}'s joints and limits")
+    if (a.device is None) == (a.true_robot is None):
+        raise _BadInput("give --device DEVICE_PORT (a measuring instrument) or --true-robot TRUE.yaml (a simulated one)")
+    if a.device is not None and a.port is None:
+        raise _BadInput("--device needs --port: the joint angles are read from the MCU")
+    dev = None
+    if a.true_robot is not None:
+        from dhlearn.calibrate.device import SimulatedDevice  # lazy: torch (the simulated device's FK)
+
+        true = load_robot_config(a.true_robot)
+        if true.n_joints != cfg.n_joints or true.lower != cfg.lower or true.upper != cfg.upper:
+            raise _BadInput(f"{a.true_robot}: the true arm must have {cfg.name}'s joints and limits")
+        dev = SimulatedDevice(true, noise_m=a.device_noise, noise_rad=a.device_noise_rad, seed=a.device_seed)
     _check_out(a.output)
     poses = read_poses(a.poses, cfg)
-    dev = SimulatedDevice(true, noise_m=a.device_noise, noise_rad=a.device_noise_rad, seed=a.device_seed)
     if a.port is None:
         m = dev.measure(poses.q, orientation=a.orientation)
     else:
-        from dhlearn.calibrate.measure import MeasureError, measure_over_mcu
-        from dhlearn.protocol.client import McuClient, McuError
-
         try:
             with McuClient(a.port, timeout=a.timeout) as mcu:
-                m = measure_over_mcu(mcu, cfg, poses.q, dev, orientation=a.orientation)
-        except (McuError, MeasureError) as e:
+                if dev is not None:
+                    m = measure_over_mcu(mcu, cfg, poses.q, simulated_reader(dev, a.orientation))
+                else:
+                    with TrackerClient(a.device, timeout=max(a.timeout, 1.0)) as tr:
+                        m = measure_over_mcu(mcu, cfg, poses.q, tracker_reader(tr, a.orientation))
+        except (McuError, MeasureError, TrackerError) as e:
             print(f"dhlearn calibrate measure: {e}; nothing written", file=sys.stderr)
             return 1
-    write_measurements(a.output, m.q, m.p, m.quat,
-                       comment=f"simulated device (seed {a.device_seed}, noise {a.device_noise:g} m per axis) "
-                               f"measuring {a.true_robot}" + (f" over {a.port}" if a.port else ""))
+    what = (f"the instrument at {a.device}" if a.device else
+            f"simulated device (seed {a.device_seed}, noise {a.device_noise:g} m per axis) measuring {a.true_robot}")
+    write_measurements(a.output, m.q, m.p, m.quat, comment=what + (f" over {a.port}" if a.port else ""))
     print(f"wrote {m.n_poses} measurements to {a.output}")
     return 0
 
 
 def _simulate(a: argparse.Namespace) -> int:
-    import math
-
+    # lazy: numpy, torch and yaml stay out of `dhlearn --help` (tests/test_imports.py)
     from dhlearn.calibrate.device import perturb_config
     from dhlearn.calibrate.output import write_robot_yaml
     from dhlearn.config import load_robot_config
