@@ -1,0 +1,369 @@
+"""Mutation testing of the modules that move or stop the arm and compute its numbers.
+
+Run through ``scripts/mutation.sh`` (see its header). For each module of
+``scripts/mutation_targets.txt`` (or the subset named on the command line) this
+
+1. copies the tree (tracked and untracked-but-not-ignored files, plus any built extension
+   ``*.so`` inside ``dhlearn/``) into ``.mutation/<module>/`` so the work tree is never touched;
+2. writes there a ``pyproject.toml`` whose ``[tool.mutmut]`` table is this repository's plus
+   ``only_mutate = [module]`` and ``pytest_add_cli_args_test_selection = [its test files]``;
+3. runs ``mutmut run`` in that copy (mutmut then runs each mutant against only the tests that
+   call the mutated function, with its per-mutant timeout);
+4. reads mutmut's verdicts, the diff of every mutant not killed, and writes
+   ``benchmarks/results/mutation.json`` (per module, kept across subset runs) and
+   ``benchmarks/results/mutation.md`` (the report).
+
+Every surviving (or timed-out / suspicious) mutant is matched against
+``scripts/mutation_notes.toml``, which explains why it is equivalent; an unmatched survivor is
+printed as UNEXPLAINED. Mutants that survived the module's first recorded run (the baseline
+before the new tests) and are killed now are named with the test that kills them, found by
+running the module's test files against that mutant with ``pytest -x``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGETS = ROOT / "scripts" / "mutation_targets.txt"
+NOTES = ROOT / "scripts" / "mutation_notes.toml"
+STAGE = ROOT / ".mutation"
+RESULTS_JSON = ROOT / "benchmarks" / "results" / "mutation.json"
+RESULTS_MD = ROOT / "benchmarks" / "results" / "mutation.md"
+
+# mutmut's exit-code verdicts (mutmut.stats.status_by_exit_code), grouped as the report counts them
+KILLED = {1, 3}
+SURVIVED = {0}
+TIMEOUT = {36, 24, -24, 152, 255}
+NO_TESTS = {5, 33}
+
+
+def read_targets() -> dict[str, list[str]]:
+    targets: dict[str, list[str]] = {}
+    for n, line in enumerate(TARGETS.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        module, *tests = line.split()
+        if not module.endswith(".py") or not tests:
+            sys.exit(f"{TARGETS.name}:{n}: want `module.py test-file ...`, got {line!r}")
+        targets[module] = tests
+    return targets
+
+
+def read_notes() -> list[dict]:
+    if not NOTES.exists():
+        return []
+    notes = tomllib.loads(NOTES.read_text()).get("equivalent", [])
+    for i, note in enumerate(notes):
+        missing = {"module", "function", "mutated", "why"} - set(note)
+        if missing:
+            sys.exit(f"{NOTES.name}: [[equivalent]] #{i + 1} lacks {sorted(missing)}")
+    return notes
+
+
+def toml_value(v) -> str:
+    # JSON strings, numbers, booleans and lists of them are valid TOML
+    return json.dumps(v)
+
+
+def stage_tree(module: str, tests: list[str]) -> Path:
+    """Copy the tree into .mutation/<slug>/ with the module's mutmut table; return the folder."""
+    slug = module.removesuffix(".py").replace("/", ".")
+    stage = STAGE / slug
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True, capture_output=True
+    ).stdout.decode().split("\0")
+    # a built C extension is ignored by git but is part of what the tests import
+    files += [str(p.relative_to(ROOT)) for p in (ROOT / "dhlearn").rglob("*.so")]
+    for rel in filter(None, files):
+        src = ROOT / rel
+        if not src.is_file() or rel.startswith(".mutation/"):
+            continue
+        dst = stage / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    table = dict(tomllib.loads(pyproject).get("tool", {}).get("mutmut", {}))
+    table["only_mutate"] = [module]
+    table["pytest_add_cli_args_test_selection"] = tests
+    # drop this repository's [tool.mutmut] table (up to the next table header) and append ours
+    kept = re.sub(r"(?ms)^\[tool\.mutmut\]\n.*?(?=^\[|\Z)", "", pyproject)
+    kept += "\n[tool.mutmut]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in table.items())
+    (stage / "pyproject.toml").write_text(kept)
+    return stage
+
+
+def mutmut_env() -> dict[str, str]:
+    env = dict(os.environ)
+    # mutmut puts its mutants/ copy first on sys.path; an inherited PYTHONPATH to the work tree
+    # would let the tests import the unmutated package instead
+    env.pop("PYTHONPATH", None)
+    # one thread per test process: the machine is 2 shared cores, and mutants run in parallel
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", MPLBACKEND="Agg", PYTHONHASHSEED="0")
+    return env
+
+
+def mutmut(stage: Path, *args: str, log=None, check=True) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mutmut", *args],
+        cwd=stage,
+        env=mutmut_env(),
+        check=check,
+        text=True,
+        stdout=log if log is not None else subprocess.PIPE,
+        stderr=subprocess.STDOUT if log is not None else subprocess.PIPE,
+    )
+
+
+def mutant_function(name: str, module: str) -> str:
+    """`dhlearn.x.y.x_fn__mutmut_3` -> `fn`; `dhlearn.x.y.xǁCǁm__mutmut_1` -> `C.m`."""
+    stem = name.split(module.removesuffix(".py").replace("/", ".") + ".", 1)[-1]
+    stem = stem.rsplit("__mutmut_", 1)[0]
+    if stem.startswith("xǁ"):
+        return ".".join(stem[2:].split("ǁ"))
+    return stem.removeprefix("x_")
+
+
+def parse_diff(diff: str, module: str, stage: Path) -> tuple[int | None, str, str]:
+    """-> (line in the module, the original line, the mutated line), from `mutmut show`."""
+    removed = [l[1:] for l in diff.splitlines() if l.startswith("-") and not l.startswith("---")]
+    added = [l[1:] for l in diff.splitlines() if l.startswith("+") and not l.startswith("+++")]
+    orig = "\n".join(s.strip() for s in removed) or "(nothing)"
+    new = "\n".join(s.strip() for s in added) or "(line removed)"
+    line = None
+    if removed:
+        src = (stage / module).read_text().splitlines()
+        hits = [i + 1 for i, s in enumerate(src) if s == removed[0]]
+        if len(hits) >= 1:
+            # several identical lines: the hunk header's offset picks the nearest
+            m = re.search(r"@@ -(\d+)", diff)
+            want = int(m.group(1)) if m else hits[0]
+            line = min(hits, key=lambda h: abs(h - want))
+    return line, orig, new
+
+
+def killer(stage: Path, tests: list[str], name: str) -> str:
+    """The first test (in file order) that fails with mutant `name` active."""
+    env = mutmut_env()
+    env["MUTANT_UNDER_TEST"] = name
+    out = subprocess.run(
+        [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", *tests],
+        cwd=stage / "mutants", env=env, text=True, capture_output=True,
+    ).stdout
+    m = re.search(r"^(?:FAILED|ERROR) (\S+)", out, re.M)
+    return m.group(1) if m else "(not reproduced outside mutmut)"
+
+
+def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, notes: list[dict]) -> dict:
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    if not (ROOT / module).exists():
+        return dict(module=module, date=date, status="not run", reason=f"{module} is not in the tree (not landed)")
+    present = [t for t in tests if (ROOT / t).exists()]
+    for t in sorted(set(tests) - set(present)):
+        print(f"mutation: {module}: test file {t} does not exist, skipped")
+    if not present:
+        return dict(module=module, date=date, status="not run", reason="none of its test files exists")
+
+    stage = stage_tree(module, present)
+    print(f"mutation: {module} against {' '.join(present)} (in {stage.relative_to(ROOT)})", flush=True)
+    t0 = time.monotonic()
+    with open(stage / "mutmut.log", "w") as log:
+        rc = mutmut(stage, "run", "--max-children", str(jobs), log=log, check=False).returncode
+    wall = time.monotonic() - t0
+    meta = stage / "mutants" / (module + ".meta")
+    if rc != 0 or not meta.exists():
+        tail = (stage / "mutmut.log").read_text()[-3000:]
+        return dict(module=module, date=date, status="failed", reason=f"mutmut exited {rc}", log_tail=tail,
+                    wall_s=round(wall, 1))
+
+    codes: dict[str, int | None] = json.loads(meta.read_text())["exit_code_by_key"]
+    counts = dict(tried=len(codes), killed=0, survived=0, timeout=0, no_tests=0, other=0)
+    survivors = []
+    for name, code in sorted(codes.items(), key=lambda kv: int(kv[0].rsplit("_", 1)[1]) if kv[0][-1].isdigit() else 0):
+        kind = ("killed" if code in KILLED else "survived" if code in SURVIVED else "timeout" if code in TIMEOUT
+                else "no_tests" if code in NO_TESTS else "other")
+        counts[kind] += 1
+        if kind in ("killed", "timeout"):
+            continue
+        diff = mutmut(stage, "show", name, check=False).stdout
+        line, orig, new = parse_diff(diff, module, stage)
+        fn = mutant_function(name, module)
+        entry = dict(name=name, kind=kind, code=code, function=fn, line=line, original=orig, mutated=new)
+        for note in notes:
+            if note["module"] == module and note["function"] == fn and note["mutated"].strip() == new:
+                entry["why"] = note["why"].strip()
+                break
+        survivors.append(entry)
+
+    # the baseline: the survivors of this module's first recorded run, kept across runs
+    baseline = (previous or {}).get("baseline_survivors")
+    if baseline is None:
+        baseline = [dict(function=s["function"], line=s["line"], original=s["original"], mutated=s["mutated"])
+                    for s in survivors if s["kind"] == "survived"]
+    now_alive = {(s["function"], s["mutated"]) for s in survivors}
+    killed_now = []
+    for b in baseline:
+        if (b["function"], b["mutated"]) in now_alive:
+            continue
+        name = find_mutant(stage, module, codes, b)
+        b = dict(b)
+        if name is None:
+            b["killed_by"] = "(mutant no longer generated: the code changed)"
+        elif codes[name] in TIMEOUT:
+            b["killed_by"] = "(times out now)"
+        else:
+            b["killed_by"] = killer(stage, present, name)
+        killed_now.append(b)
+
+    # a mutant no test reaches is a mutant not caught: it stays in the denominator
+    score = 100.0 * (counts["killed"] + counts["timeout"]) / counts["tried"] if counts["tried"] else 0.0
+    return dict(module=module, date=date, status="run", tests=present, wall_s=round(wall, 1), **counts,
+                score=round(score, 1), survivors=survivors, baseline_survivors=baseline,
+                baseline_killed=killed_now)
+
+
+def find_mutant(stage: Path, module: str, codes: dict, b: dict) -> str | None:
+    for name in codes:
+        if mutant_function(name, module) != b["function"]:
+            continue
+        _, _, new = parse_diff(mutmut(stage, "show", name, check=False).stdout, module, stage)
+        if new == b["mutated"]:
+            return name
+    return None
+
+
+def tool_version() -> str:
+    from importlib.metadata import version
+    return f"mutmut {version('mutmut')}"
+
+
+def machine() -> str:
+    sys.path.insert(0, str(ROOT))
+    from dhlearn.machine import machine_summary
+
+    return machine_summary()
+
+
+def load_average() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "?"
+
+
+def md_cell(s: str) -> str:
+    return s.replace("|", "\\|").replace("\n", " ⏎ ")
+
+
+def write_report(results: dict, run_info: dict) -> None:
+    RESULTS_JSON.write_text(json.dumps(dict(last_run=run_info, modules=results), indent=1, ensure_ascii=False) + "\n")
+    L = ["# Mutation testing", ""]
+    L += [f"Written by `scripts/mutation.sh` ({run_info['tool']}); last run {run_info['date']} on "
+          f"{run_info['machine']}, load average {run_info['load']} at start, {run_info['jobs']} mutant(s) at a time, "
+          f"wall time {run_info['wall_s']:.0f} s for {', '.join(run_info['modules'])}.", ""]
+    L += ["Each module's mutants run only against the test files listed (and, within those, only the tests "
+          "that call the mutated function). Score = (killed + timed out) / tried; a mutant in a function that none of the module's tests calls ("no tests") counts as not caught. "
+          "mutmut mutates code inside functions and methods; module-level constants are not mutated.", ""]
+    L += ["| module | tests | tried | killed | survived | timed out | no tests | score | wall s | date |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for module in sorted(results):
+        r = results[module]
+        if r["status"] != "run":
+            L.append(f"| {module} | — | — | — | — | — | — | {r['status']}: {md_cell(r['reason'])} | — | {r['date']} |")
+            continue
+        tests = ", ".join(Path(t).name for t in r["tests"])
+        L.append(f"| {module} | {tests} | {r['tried']} | {r['killed']} | {r['survived']} | {r['timeout']} | "
+                 f"{r['no_tests']} | {r['score']:.1f} % | {r['wall_s']:.0f} | {r['date']} |")
+    L += ["", "## Mutants not killed", ""]
+    L += ["Each with the reason it is equivalent (from `scripts/mutation_notes.toml`); "
+          "**UNEXPLAINED** marks one still to be killed or explained.", ""]
+    any_left = False
+    for module in sorted(results):
+        r = results[module]
+        for s in r.get("survivors", []):
+            any_left = True
+            where = f"{module}:{s['line']}" if s["line"] else module
+            why = s.get("why", "**UNEXPLAINED**")
+            L.append(f"- `{where}` ({s['function']}, {s['kind'].replace('_', ' ')}): `{md_cell(s['original'])}` → "
+                     f"`{md_cell(s['mutated'])}` — {why}")
+    if not any_left:
+        L.append("None.")
+    L += ["", "## Survivors of the first run, killed since", "",
+          "The mutants that survived each module's first recorded run (before the new tests), and the test "
+          "that kills each now (the first to fail with that mutant active).", ""]
+    any_killed = False
+    for module in sorted(results):
+        for b in results[module].get("baseline_killed", []):
+            any_killed = True
+            where = f"{module}:{b['line']}" if b["line"] else module
+            L.append(f"- `{where}` ({b['function']}): `{md_cell(b['original'])}` → `{md_cell(b['mutated'])}` — "
+                     f"killed by `{b['killed_by']}`")
+    if not any_killed:
+        L.append("None yet.")
+    RESULTS_MD.write_text("\n".join(L) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="scripts/mutation.sh",
+        description="Mutation testing (mutmut) of the modules in scripts/mutation_targets.txt, "
+        "each against its own test files; writes benchmarks/results/mutation.{md,json}.",
+    )
+    ap.add_argument("modules", nargs="*", help="module paths to run (default: every listed module)")
+    ap.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATION_JOBS", "2")),
+                    help="mutants run at a time (default 2, or $MUTATION_JOBS)")
+    ap.add_argument("--reset-baseline", action="store_true",
+                    help="forget the recorded first-run survivors of the modules run")
+    ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
+    args = ap.parse_args(argv)
+
+    targets = read_targets()
+    chosen = args.modules or list(targets)
+    unknown = [m for m in chosen if m not in targets]
+    if unknown:
+        ap.error(f"not in {TARGETS.relative_to(ROOT)}: {', '.join(unknown)} (known: {', '.join(targets)})")
+    notes = read_notes()
+
+    old = json.loads(RESULTS_JSON.read_text())["modules"] if RESULTS_JSON.exists() else {}
+    run_info = dict(date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), tool=tool_version(),
+                    machine=machine(), load=load_average(), jobs=args.jobs, modules=chosen)
+    t0 = time.monotonic()
+    for module in chosen:
+        prev = None if args.reset_baseline else old.get(module)
+        r = run_module(module, targets[module], args.jobs, prev, notes)
+        if r["status"] == "run":
+            print(f"mutation: {module}: {r['tried']} tried, {r['killed']} killed, {r['survived']} survived, "
+                  f"{r['timeout']} timed out, {r['no_tests']} without tests: {r['score']:.1f} % in {r['wall_s']:.0f} s")
+            for s in r["survivors"]:
+                tag = "" if "why" in s else "  UNEXPLAINED"
+                print(f"    {s['kind']}: {module}:{s['line']} {s['function']}: {s['original']!r} -> {s['mutated']!r}{tag}")
+        else:
+            print(f"mutation: {module}: {r['status']}: {r['reason']}")
+            if r.get("log_tail"):
+                print(r["log_tail"])
+        old[module] = r
+        if not args.keep and r["status"] == "run":
+            shutil.rmtree(STAGE / module.removesuffix(".py").replace("/", "."), ignore_errors=True)
+        run_info["wall_s"] = time.monotonic() - t0
+        write_report(old, run_info)
+    print(f"mutation: wrote {RESULTS_MD.relative_to(ROOT)} ({time.monotonic() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
