@@ -277,7 +277,7 @@ def write_report(results: dict, run_info: dict) -> None:
           f"{run_info['machine']}, load average {run_info['load']} at start, {run_info['jobs']} mutant(s) at a time, "
           f"wall time {run_info['wall_s']:.0f} s for {', '.join(run_info['modules'])}.", ""]
     L += ["Each module's mutants run only against the test files listed (and, within those, only the tests "
-          "that call the mutated function). Score = (killed + timed out) / tried; a mutant in a function that none of the module's tests calls ("no tests") counts as not caught. "
+          "that call the mutated function). Score = (killed + timed out) / tried; a mutant in a function that none of the module's tests calls ('no tests') counts as not caught. "
           "mutmut mutates code inside functions and methods; module-level constants are not mutated.", ""]
     L += ["| module | tests | tried | killed | survived | timed out | no tests | score | wall s | date |",
           "|---|---|---|---|---|---|---|---|---|---|"]
