@@ -130,6 +130,23 @@ def mutmut(stage: Path, *args: str, log=None, check=True) -> subprocess.Complete
     )
 
 
+_DIFF_HELPER = """
+import json, sys
+from mutmut.mutation.diff_apply import get_diff_for_mutant
+module, names = json.load(sys.stdin)
+json.dump({n: get_diff_for_mutant(n, path=module) for n in names}, sys.stdout)
+"""
+
+
+def diffs(stage: Path, module: str, names: list[str]) -> dict[str, str]:
+    """mutmut's diff (of the mutated function) of each mutant, in one process."""
+    if not names:
+        return {}
+    out = subprocess.run([sys.executable, "-c", _DIFF_HELPER], cwd=stage, env=mutmut_env(), check=True, text=True,
+                         input=json.dumps([module, names]), capture_output=True).stdout
+    return json.loads(out)
+
+
 def mutant_function(name: str, module: str) -> str:
     """`dhlearn.x.y.x_fn__mutmut_3` -> `fn`; `dhlearn.x.y.xǁCǁm__mutmut_1` -> `C.m`."""
     stem = name.split(module.removesuffix(".py").replace("/", ".") + ".", 1)[-1]
@@ -139,26 +156,35 @@ def mutant_function(name: str, module: str) -> str:
     return stem.removeprefix("x_")
 
 
-def parse_diff(diff: str, module: str, stage: Path) -> tuple[int | None, str, str]:
-    """-> (line in the module, the original line, the mutated line), from `mutmut show`."""
-    removed = [l[1:] for l in diff.splitlines() if l.startswith("-") and not l.startswith("---")]
-    added = [l[1:] for l in diff.splitlines() if l.startswith("+") and not l.startswith("+++")]
-    orig = "\n".join(s.strip() for s in removed) or "(nothing)"
-    new = "\n".join(s.strip() for s in added) or "(line removed)"
+def parse_diff(diff: str, module: str, stage: Path, function: str) -> tuple[int | None, str, str]:
+    """-> (line in the module, the original line(s), the mutated line(s)), from mutmut's diff of
+    the mutated function (whose hunk offsets count from the function's first line)."""
+    lines = diff.splitlines()
+    removed = [l[1:] for l in lines if l.startswith("-") and not l.startswith("---")]
+    added = [l[1:] for l in lines if l.startswith("+") and not l.startswith("+++")]
+    orig = "\n".join(x.strip() for x in removed) or "(nothing)"
+    new = "\n".join(x.strip() for x in added) or "(line removed)"
     line = None
-    if removed:
+    m = re.search(r"^@@ -(\d+)", diff, re.M)
+    if m and removed:
+        # offset of the first removed line inside the function
+        k = int(m.group(1)) - 1
+        for l in lines[[i for i, l in enumerate(lines) if l.startswith("@@")][0] + 1:]:
+            if l.startswith("-"):
+                break
+            k += 1
         src = (stage / module).read_text().splitlines()
-        hits = [i + 1 for i, s in enumerate(src) if s == removed[0]]
-        if len(hits) >= 1:
-            # several identical lines: the hunk header's offset picks the nearest
-            m = re.search(r"@@ -(\d+)", diff)
-            want = int(m.group(1)) if m else hits[0]
-            line = min(hits, key=lambda h: abs(h - want))
+        name = function.rsplit(".", 1)[-1]
+        starts = [i for i, x in enumerate(src) if re.match(rf"\s*(async\s+)?def {re.escape(name)}\(", x)]
+        for st in starts:
+            if st + k < len(src) and src[st + k] == removed[0]:
+                line = st + k + 1
+                break
     return line, orig, new
 
 
 def killer(stage: Path, tests: list[str], name: str) -> str:
-    """The first test (in file order) that fails with mutant `name` active."""
+    """The first test (in file order) of ``tests`` that fails with mutant ``name`` active, or ''."""
     env = mutmut_env()
     env["MUTANT_UNDER_TEST"] = name
     out = subprocess.run(
@@ -166,7 +192,21 @@ def killer(stage: Path, tests: list[str], name: str) -> str:
         cwd=stage / "mutants", env=env, text=True, capture_output=True,
     ).stdout
     m = re.search(r"^(?:FAILED|ERROR) (\S+)", out, re.M)
-    return m.group(1) if m else "(not reproduced outside mutmut)"
+    return m.group(1) if m else ""
+
+
+def killers(stage: Path, present: list[str], old_tests: list[str], names: list[str], jobs: int) -> list[str]:
+    """Name the killing test of each mutant: the test files new since the baseline first (a mutant
+    that survived the baseline can only die by a new or changed test), then all of them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    new = [t for t in present if t not in old_tests]
+
+    def one(name: str) -> str:
+        return (new and killer(stage, new, name)) or killer(stage, present, name) or "(not reproduced outside mutmut)"
+
+    with ThreadPoolExecutor(max(1, jobs)) as pool:
+        return list(pool.map(one, names))
 
 
 def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, notes: list[dict]) -> dict:
@@ -194,18 +234,20 @@ def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, 
     codes: dict[str, int | None] = json.loads(meta.read_text())["exit_code_by_key"]
     counts = dict(tried=len(codes), killed=0, survived=0, timeout=0, no_tests=0, other=0)
     survivors = []
+    alive = [n for n, c in codes.items() if c not in KILLED and c not in TIMEOUT]
+    diff_of = diffs(stage, module, alive)
     for name, code in sorted(codes.items(), key=lambda kv: int(kv[0].rsplit("_", 1)[1]) if kv[0][-1].isdigit() else 0):
         kind = ("killed" if code in KILLED else "survived" if code in SURVIVED else "timeout" if code in TIMEOUT
                 else "no_tests" if code in NO_TESTS else "other")
         counts[kind] += 1
         if kind in ("killed", "timeout"):
             continue
-        diff = mutmut(stage, "show", name, check=False).stdout
-        line, orig, new = parse_diff(diff, module, stage)
         fn = mutant_function(name, module)
+        line, orig, new = parse_diff(diff_of[name], module, stage, fn)
         entry = dict(name=name, kind=kind, code=code, function=fn, line=line, original=orig, mutated=new)
         for note in notes:
-            if note["module"] == module and note["function"] == fn and note["mutated"].strip() == new:
+            wanted = [note["mutated"]] if isinstance(note["mutated"], str) else note["mutated"]
+            if note["module"] == module and note["function"] == fn and new in [w.strip() for w in wanted]:
                 entry["why"] = note["why"].strip()
                 break
         survivors.append(entry)
@@ -216,33 +258,36 @@ def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, 
         baseline = [dict(function=s["function"], line=s["line"], original=s["original"], mutated=s["mutated"])
                     for s in survivors if s["kind"] == "survived"]
     now_alive = {(s["function"], s["mutated"]) for s in survivors}
-    killed_now = []
+    old_tests = (previous or {}).get("baseline_tests") or (previous or {}).get("tests") or present
+    killed_now, to_name = [], []
     for b in baseline:
         if (b["function"], b["mutated"]) in now_alive:
             continue
-        name = find_mutant(stage, module, codes, b)
+        name = find_mutant(stage, module, codes, b, diff_of)
         b = dict(b)
         if name is None:
             b["killed_by"] = "(mutant no longer generated: the code changed)"
         elif codes[name] in TIMEOUT:
             b["killed_by"] = "(times out now)"
         else:
-            b["killed_by"] = killer(stage, present, name)
+            to_name.append((b, name))
         killed_now.append(b)
+    for (b, _), test in zip(to_name, killers(stage, present, old_tests, [n for _, n in to_name], jobs)):
+        b["killed_by"] = test
 
     # a mutant no test reaches is a mutant not caught: it stays in the denominator
     score = 100.0 * (counts["killed"] + counts["timeout"]) / counts["tried"] if counts["tried"] else 0.0
     return dict(module=module, date=date, status="run", tests=present, wall_s=round(wall, 1), **counts,
-                score=round(score, 1), survivors=survivors, baseline_survivors=baseline,
+                score=round(score, 1), survivors=survivors, baseline_survivors=baseline, baseline_tests=old_tests,
                 baseline_killed=killed_now)
 
 
-def find_mutant(stage: Path, module: str, codes: dict, b: dict) -> str | None:
-    for name in codes:
-        if mutant_function(name, module) != b["function"]:
-            continue
-        _, _, new = parse_diff(mutmut(stage, "show", name, check=False).stdout, module, stage)
-        if new == b["mutated"]:
+def find_mutant(stage: Path, module: str, codes: dict, b: dict, cache: dict[str, str]) -> str | None:
+    """The mutant of this run that is baseline survivor ``b`` (same function, same mutated line)."""
+    names = [n for n in codes if mutant_function(n, module) == b["function"]]
+    cache.update(diffs(stage, module, [n for n in names if n not in cache]))
+    for name in names:
+        if parse_diff(cache[name], module, stage, b["function"])[2] == b["mutated"]:
             return name
     return None
 
