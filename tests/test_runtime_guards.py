@@ -66,7 +66,7 @@ def write_policy(folder: Path, *, inputs=("q", "q_target", "goal"), outputs=OUTP
         "outputs": _io(outputs),
         "observation": {},
         "action": {},
-        "onnx": {"sha256": digest} if digest is not None else {},
+        "onnx": {"file": "policy.onnx", "opset": 17, **({"sha256": digest} if digest is not None else {})},
     }
     (folder / "policy.json").write_text(json.dumps(meta))
     return path
