@@ -48,17 +48,29 @@ TIMEOUT = {36, 24, -24, 152, 255}
 NO_TESTS = {5, 33}
 
 
-def read_targets() -> dict[str, list[str]]:
-    targets: dict[str, list[str]] = {}
+def read_targets() -> dict[str, tuple[list[str], list[str]]]:
+    """module path -> (its test files, the functions to mutate; [] for all of them)."""
+    targets: dict[str, tuple[list[str], list[str]]] = {}
     for n, line in enumerate(TARGETS.read_text().splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
-        module, *tests = line.split()
+        target, *tests = line.split()
+        module, _, sel = target.partition("::")
         if not module.endswith(".py") or not tests:
-            sys.exit(f"{TARGETS.name}:{n}: want `module.py test-file ...`, got {line!r}")
-        targets[module] = tests
+            sys.exit(f"{TARGETS.name}:{n}: want `module.py[::fn,Class.method] test-file ...`, got {line!r}")
+        targets[module] = (tests, [f for f in sel.split(",") if f])
     return targets
+
+
+def mutant_globs(module: str, functions: list[str]) -> list[str]:
+    """mutmut's mutant names of the given functions (`fn`, `Class.method`), as globs."""
+    dotted = module.removesuffix(".py").replace("/", ".")
+    out = []
+    for f in functions:
+        cls, _, meth = f.rpartition(".")
+        out.append(f"{dotted}.xǁ{cls}ǁ{meth}__mutmut_*" if cls else f"{dotted}.x_{f}__mutmut_*")
+    return out
 
 
 def read_notes() -> list[dict]:
@@ -209,7 +221,8 @@ def killers(stage: Path, present: list[str], old_tests: list[str], names: list[s
         return list(pool.map(one, names))
 
 
-def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, notes: list[dict]) -> dict:
+def run_module(module: str, tests: list[str], functions: list[str], jobs: int, previous: dict | None,
+               notes: list[dict]) -> dict:
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     if not (ROOT / module).exists():
         return dict(module=module, date=date, status="not run", reason=f"{module} is not in the tree (not landed)")
@@ -223,7 +236,8 @@ def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, 
     print(f"mutation: {module} against {' '.join(present)} (in {stage.relative_to(ROOT)})", flush=True)
     t0 = time.monotonic()
     with open(stage / "mutmut.log", "w") as log:
-        rc = mutmut(stage, "run", "--max-children", str(jobs), log=log, check=False).returncode
+        rc = mutmut(stage, "run", "--max-children", str(jobs), *mutant_globs(module, functions), log=log,
+                    check=False).returncode
     wall = time.monotonic() - t0
     meta = stage / "mutants" / (module + ".meta")
     if rc != 0 or not meta.exists():
@@ -232,6 +246,8 @@ def run_module(module: str, tests: list[str], jobs: int, previous: dict | None, 
                     wall_s=round(wall, 1))
 
     codes: dict[str, int | None] = json.loads(meta.read_text())["exit_code_by_key"]
+    if functions:  # only the selected functions were run
+        codes = {k: v for k, v in codes.items() if mutant_function(k, module) in functions}
     counts = dict(tried=len(codes), killed=0, survived=0, timeout=0, no_tests=0, other=0)
     survivors = []
     alive = [n for n, c in codes.items() if c not in KILLED and c not in TIMEOUT]
@@ -332,7 +348,8 @@ def write_report(results: dict, run_info: dict) -> None:
             L.append(f"| {module} | — | — | — | — | — | — | {r['status']}: {md_cell(r['reason'])} | — | {r['date']} |")
             continue
         tests = ", ".join(Path(t).name for t in r["tests"])
-        L.append(f"| {module} | {tests} | {r['tried']} | {r['killed']} | {r['survived']} | {r['timeout']} | "
+        label = module + (f" ({', '.join(r['functions'])})" if r.get("functions") else "")
+        L.append(f"| {label} | {tests} | {r['tried']} | {r['killed']} | {r['survived']} | {r['timeout']} | "
                  f"{r['no_tests']} | {r['score']:.1f} % | {r['wall_s']:.0f} | {r['date']} |")
     L += ["", "## Mutants not killed", ""]
     L += ["Each with the reason it is equivalent (from `scripts/mutation_notes.toml`); "
@@ -390,7 +407,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     for module in chosen:
         prev = None if args.reset_baseline else old.get(module)
-        r = run_module(module, targets[module], args.jobs, prev, notes)
+        r = run_module(module, *targets[module], args.jobs, prev, notes)
+        if targets[module][1]:
+            r["functions"] = targets[module][1]
         if r["status"] == "run":
             print(f"mutation: {module}: {r['tried']} tried, {r['killed']} killed, {r['survived']} survived, "
                   f"{r['timeout']} timed out, {r['no_tests']} without tests: {r['score']:.1f} % in {r['wall_s']:.0f} s")
