@@ -261,3 +261,135 @@ def test_selection_batch_shapes_and_float32(paper):
     assert bool(res.converged.all())
     one = solve_analytic(paper, T[1, 2], fallback=False)
     assert one.q.shape == (6,) and one.converged.shape == ()
+
+
+# ---------------------------------------------------------------- the closed form's own guards
+
+import dhlearn.ik.analytic as analytic  # noqa: E402
+from dhlearn.ik.analytic import WristGeometry, paper6r_geometry, wrist_centre_branches, wrist_centre_ik  # noqa: E402
+
+ANALYTIC_TOL = 1e-9  # m / rotation entries: FK of a closed-form branch vs its target (float64)
+
+
+def fresh_paper():
+    return dhlearn.load_robot("paper6r")
+
+
+def test_geometry_is_read_from_the_robot(paper):
+    d2, a2, d4, off = paper6r_geometry(paper)
+    assert (d2, a2, d4) == (0.015, 0.312, 0.23)  # SPEC's DH table
+    assert off == (0.0,) * 6
+
+
+def test_other_structures_are_refused_with_a_message():
+    with pytest.raises(ValueError, match=r"needs the paper's 6R structure \(modified DH, 6 joints\); ur5 is standard "
+                                         r"with 6 joints: use robot\.ik \(gradient IK\)"):
+        paper6r_geometry(dhlearn.load_robot("ur5"))
+    differs = r"needs the paper's DH structure .* paper6r differs: use robot\.ik"
+    for name, j, value in (("alpha", 1, 0.0), ("a", 0, 0.1), ("a", 5, 0.1), ("d", 0, 0.1), ("d", 2, 0.1), ("d", 5, 0.1),
+                           ("a", 2, 0.0), ("a", 2, -0.312), ("d", 3, 0.0), ("d", 3, -0.23)):
+        r = fresh_paper()
+        with torch.no_grad():
+            getattr(r, name)[j] = value
+        with pytest.raises(ValueError, match=differs):
+            paper6r_geometry(r)
+
+
+@pytest.mark.parametrize("name, j", [("alpha", 1), ("alpha", 4), ("a", 1), ("d", 0), ("d", 4)])
+def test_structure_tolerance_at_and_past_its_bound(name, j):
+    """A DH entry within _GEOMETRY_TOL of the paper's structure is accepted; twice that is not."""
+    for delta, ok in ((0.5 * analytic._GEOMETRY_TOL, True), (2.0 * analytic._GEOMETRY_TOL, False)):
+        r = fresh_paper()
+        with torch.no_grad():
+            getattr(r, name)[j] += delta
+        if ok:
+            paper6r_geometry(r)
+        else:
+            with pytest.raises(ValueError, match="differs"):
+                paper6r_geometry(r)
+
+
+def test_float32_robot_buffers_are_compared_at_their_precision():
+    r = fresh_paper().float()
+    assert paper6r_geometry(r)[1] == pytest.approx(0.312, rel=1e-7)
+
+
+def test_wrist_geometry_refuses_a_joint_spanning_more_than_a_turn():
+    r = fresh_paper()
+    with torch.no_grad():
+        r.lower[0], r.upper[0] = -math.pi, math.pi  # exactly one turn: allowed
+    WristGeometry.of(r)
+    with torch.no_grad():
+        r.lower[1], r.upper[1] = -3.5, 3.5
+    with pytest.raises(ValueError, match=r"joint 2 of paper6r spans 7\.000 rad > 2 pi: the wrist-centre IK keeps one"):
+        WristGeometry.of(r)
+
+
+def test_wrist_geometry_row_bounds(paper):
+    g = WristGeometry.of(paper)
+    assert g.lower == tuple(paper.lower.tolist()[:3]) and g.upper == tuple(paper.upper.tolist()[:3])
+    b = g.row_bounds()
+    assert b.shape == (3, 8, 1) and b.dtype == F64
+    rows = (0, 0, 1, 1, 1, 1, 2, 2)
+    assert b[1, :, 0].tolist() == [g.lower[j] for j in rows] and b[2, :, 0].tolist() == [g.upper[j] for j in rows]
+    assert g.row_bounds(torch.float32).dtype == torch.float32
+    # a WristGeometry stands for its robot
+    p = paper.fk(paper.random_q(5, torch.Generator().manual_seed(11)))[:, :3, 3]
+    qa, va = wrist_centre_ik(paper, p)
+    qb, vb = wrist_centre_ik(g, p)
+    assert torch.equal(qa, qb) and torch.equal(va, vb)
+    x, out_of, reach = wrist_centre_branches(g, p, b)
+    assert x.shape == out_of.shape == (8, 5) and reach.shape == (5,) and bool(reach.all())
+
+
+def test_blocks_give_the_same_solutions_as_one_pass(paper, monkeypatch):
+    q = paper.random_q(11, torch.Generator().manual_seed(12)).to(F64)
+    T = paper.fk(q)
+    T[4, :3, 3] = torch.tensor([0.0, 0.0, 2.0], dtype=F64)  # one unreachable in the middle block
+    whole = analytic_ik(paper, T)
+    monkeypatch.setattr(analytic, "_BLOCK", 4)
+    blocked = analytic_ik(paper, T)
+    assert torch.equal(blocked.reachable, whole.reachable) and torch.equal(blocked.within_limits, whole.within_limits)
+    assert torch.allclose(blocked.q, whole.q, equal_nan=True, rtol=0, atol=0)
+    assert bool(torch.isnan(whole.q[4]).all()) and not bool(whole.reachable[4].any())
+    assert not bool(torch.isnan(whole.q[[0, 1, 2, 3, 5, 6, 7, 8, 9, 10]]).any())
+
+
+def test_workspace_boundary_at_and_one_step_past(paper):
+    """Elbow straight (s3 = -1): the wrist centre on the outer sphere is reachable; pushed out
+    by 1e-9 relative along the same direction, it is not."""
+    q = paper.home.clone().to(F64)
+    q[2] = -math.pi / 2
+    T = paper.fk(q)
+    sol = analytic_ik(paper, T)
+    assert bool(sol.reachable.all()) and bool(sol.within_limits.any())
+    assert (paper.fk(sol.q[sol.within_limits]) - T).abs().max() < ANALYTIC_TOL
+    # the wrist centre is the tool point for this arm (no tool, spherical wrist)
+    T_out = T.clone()
+    T_out[:3, 3] *= 1 + 1e-9
+    out = analytic_ik(paper, T_out)
+    assert not bool(out.reachable.any()) and bool(torch.isnan(out.q).all())
+
+
+def test_inside_the_shoulder_cylinder_is_unreachable(paper):
+    """The wrist centre must keep d2 from the column's axis: on the axis it cannot be reached."""
+    T = paper.fk(paper.home.to(F64)).clone()
+    T[:3, 3] = torch.tensor([0.0, 0.5 * float(paper.d[1]), 0.3], dtype=F64)
+    sol = analytic_ik(paper, T)
+    assert not bool(sol.reachable.any())
+
+
+def test_exactly_singular_wrist_sets_theta4_to_zero(paper):
+    q = paper.home.clone().to(F64)
+    q[3], q[4], q[5] = 0.7, 0.0, -0.4  # s5 = 0: only theta4 + theta6 is defined
+    T = paper.fk(q)
+    sol = analytic_ik(paper, T)
+    assert bool(sol.reachable.all())
+    ok = sol.within_limits
+    assert (paper.fk(sol.q[ok]) - T).abs().max() < ANALYTIC_TOL
+    wrist0 = sol.q[0::2][ok[0::2]]  # wrist branch 0 (s5 >= 0)
+    assert torch.allclose(wrist0[:, 3], torch.zeros_like(wrist0[:, 3]), atol=1e-12)
+    match = wrapped_distance(sol.q, q) < RECOVER_TOL
+    assert not bool(match.any())  # the original split of theta4 + theta6 cannot be recovered
+    assert bool((torch.remainder(sol.q[0::2][:, 3] + sol.q[0::2][:, 5] - 0.3 + math.pi, 2 * math.pi) - math.pi
+                 ).abs().min() < 1e-9)
