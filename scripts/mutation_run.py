@@ -84,6 +84,18 @@ def read_notes() -> list[dict]:
     return notes
 
 
+def annotate(entry: dict, module: str, notes: list[dict]) -> None:
+    """Attach the matching note's reason (same module, function and mutated line) to a survivor."""
+    entry.pop("why", None)
+    norm = lambda t: " ".join(t.split())  # noqa: E731 - spacing inside a line does not matter
+    for note in notes:
+        wanted = [note["mutated"]] if isinstance(note["mutated"], str) else note["mutated"]
+        if note["module"] == module and note["function"] == entry["function"] and \
+                norm(entry["mutated"]) in [norm(w) for w in wanted]:
+            entry["why"] = " ".join(note["why"].split())
+            return
+
+
 def toml_value(v) -> str:
     # JSON strings, numbers, booleans and lists of them are valid TOML
     return json.dumps(v)
@@ -261,18 +273,14 @@ def run_module(module: str, tests: list[str], functions: list[str], jobs: int, p
         fn = mutant_function(name, module)
         line, orig, new = parse_diff(diff_of[name], module, stage, fn)
         entry = dict(name=name, kind=kind, code=code, function=fn, line=line, original=orig, mutated=new)
-        for note in notes:
-            wanted = [note["mutated"]] if isinstance(note["mutated"], str) else note["mutated"]
-            if note["module"] == module and note["function"] == fn and new in [w.strip() for w in wanted]:
-                entry["why"] = note["why"].strip()
-                break
+        annotate(entry, module, notes)
         survivors.append(entry)
 
     # the baseline: the survivors of this module's first recorded run, kept across runs
     baseline = (previous or {}).get("baseline_survivors")
     if baseline is None:
         baseline = [dict(function=s["function"], line=s["line"], original=s["original"], mutated=s["mutated"])
-                    for s in survivors if s["kind"] == "survived"]
+                    for s in survivors if s["kind"] in ("survived", "no_tests")]
     now_alive = {(s["function"], s["mutated"]) for s in survivors}
     old_tests = (previous or {}).get("baseline_tests") or (previous or {}).get("tests") or present
     killed_now, to_name = [], []
@@ -391,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="mutants run at a time (default 2, or $MUTATION_JOBS)")
     ap.add_argument("--reset-baseline", action="store_true",
                     help="forget the recorded first-run survivors of the modules run")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: re-read scripts/mutation_notes.toml and rewrite the report from mutation.json")
     ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
     args = ap.parse_args(argv)
 
@@ -401,7 +411,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"not in {TARGETS.relative_to(ROOT)}: {', '.join(unknown)} (known: {', '.join(targets)})")
     notes = read_notes()
 
-    old = json.loads(RESULTS_JSON.read_text())["modules"] if RESULTS_JSON.exists() else {}
+    stored = json.loads(RESULTS_JSON.read_text()) if RESULTS_JSON.exists() else {"modules": {}}
+    old = stored["modules"]
+    if args.report_only:
+        for module, r in old.items():
+            for entry in r.get("survivors", []):
+                annotate(entry, module, notes)
+        write_report(old, stored["last_run"])
+        print(f"mutation: rewrote {RESULTS_MD.relative_to(ROOT)}")
+        return 0
     run_info = dict(date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), tool=tool_version(),
                     machine=machine(), load=load_average(), jobs=args.jobs, modules=chosen)
     t0 = time.monotonic()
