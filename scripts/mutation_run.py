@@ -201,7 +201,8 @@ def parse_diff(diff: str, module: str, stage: Path, function: str) -> tuple[int 
         name = function.rsplit(".", 1)[-1]
         starts = [i for i, x in enumerate(src) if re.match(rf"\s*(async\s+)?def {re.escape(name)}\(", x)]
         for st in starts:
-            if st + k < len(src) and src[st + k] == removed[0]:
+            # a method's diff is dedented: compare without the indentation
+            if st + k < len(src) and src[st + k].strip() == removed[0].strip():
                 line = st + k + 1
                 break
     return line, orig, new

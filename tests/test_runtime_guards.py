@@ -123,7 +123,8 @@ def test_missing_policy_file_is_named(tmp_path):
 
 def test_hash_mismatch_refused_unless_verification_is_off(tmp_path):
     path = write_policy(tmp_path, sha="0" * 64)
-    with pytest.raises(PolicyError, match=r"policy\.onnx: SHA-256 differs from .*policy\.json"):
+    with pytest.raises(PolicyError, match=r"policy\.onnx: SHA-256 differs from .*policy\.json: the graph and its "
+                                          r"metadata come from different exports$"):
         PolicyRuntime(path)
     PolicyRuntime(path, verify_hash=False)  # the caller's explicit choice
 
