@@ -1,0 +1,172 @@
+"""Every check deploy makes before ENABLE, each reached by a test of its own.
+
+In the end-to-end deploy tests the client's own handshake refuses a wrong limits hash first,
+so deploy's comparisons behind it (limits hash, watchdog longer than a control period) are never
+reached. Here a stub client answers the handshake with chosen values, and every refusal is
+checked to come before ENABLE (the stub fails the test if ENABLE is sent). Limits are tried at
+the limit and one step past it: the watchdog at exactly one period (refused) and one ms more,
+the goal exactly at the reach bound and one ulp beyond (straight up), each option at 0 and at
+the smallest positive value.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+from policy_stubs import LIMITS_HASH, RATE_HZ, REACH_M, write_policy
+
+from dhlearn.deploy import DeployError, deploy
+from dhlearn.policy.runtime import PolicyRuntime
+from dhlearn.protocol.client import HandshakeError, McuClient, McuError
+from dhlearn.protocol.messages import McuState
+
+PERIOD_MS = 1000.0 / RATE_HZ  # 50 ms
+
+
+class Reached(Exception):
+    """Raised by the stub at the first call after the checks under test: they passed."""
+
+
+class StubClient(McuClient):
+    """A client with no link: handshake answers ``info`` (or raises ``error``), get_state
+    answers ``state`` (or raises Reached), enable fails the test."""
+
+    def __init__(self, info=None, *, error: Exception | None = None, state=None):  # noqa: D107 - no link to open
+        self.port_url = "stub://mcu"
+        self.info, self.error, self.state = info, error, state
+        self.calls: list[str] = []
+
+    def handshake(self, config, timeout=None):  # type: ignore[no-untyped-def]
+        self.calls.append("handshake")
+        if self.error is not None:
+            raise self.error
+        return self.info
+
+    def get_state(self, timeout=None):  # type: ignore[no-untyped-def]
+        self.calls.append("get_state")
+        if self.state is None:
+            raise Reached()
+        return self.state
+
+    def enable(self, timeout=None):  # type: ignore[no-untyped-def]
+        self.calls.append("enable")
+        raise AssertionError("ENABLE sent although a check should have refused")
+
+    def close(self):  # pragma: no cover - deploy does not close a client it was handed
+        self.calls.append("close")
+
+
+def info(**kw):
+    base = dict(limits_hash=LIMITS_HASH, watchdog_ms=200, fw_version="0.0.0", servo_rate_hz=1000, state_rate_hz=0)
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+@pytest.fixture(scope="module")
+def runtime(tmp_path_factory) -> PolicyRuntime:
+    return PolicyRuntime(write_policy(tmp_path_factory.mktemp("deploy_guards")))
+
+
+GOAL = [0.1, 0.2, 0.3]
+
+
+def test_watchdog_of_exactly_one_period_is_refused_one_ms_more_passes(runtime):
+    c = StubClient(info(watchdog_ms=int(PERIOD_MS)))
+    with pytest.raises(DeployError, match=r"^the MCU's watchdog \(50 ms\) is not longer than a control period "
+                                          r"\(50 ms\): the loop could not keep it fed$"):
+        deploy(runtime, c, GOAL)
+    assert c.calls == ["handshake"]
+    c = StubClient(info(watchdog_ms=int(PERIOD_MS) + 1))
+    with pytest.raises(Reached):
+        deploy(runtime, c, GOAL)
+    assert c.calls == ["handshake", "get_state"]
+
+
+def test_watchdog_is_compared_with_the_period_actually_run(runtime):
+    """rate_hz given: the period is 1 / rate_hz, not the policy's."""
+    with pytest.raises(DeployError, match=r"watchdog \(100 ms\) is not longer than a control period \(100 ms\)"):
+        deploy(runtime, StubClient(info(watchdog_ms=100)), GOAL, rate_hz=10.0)
+    with pytest.raises(Reached):
+        deploy(runtime, StubClient(info(watchdog_ms=101)), GOAL, rate_hz=10.0)
+    with pytest.raises(Reached):
+        deploy(runtime, StubClient(info(watchdog_ms=21)), GOAL, rate_hz=50.0)
+
+
+def test_limits_hash_is_compared_even_when_the_handshake_let_it_through(runtime):
+    for other in (LIMITS_HASH + 1, LIMITS_HASH ^ 0x80000000, 0):
+        c = StubClient(info(limits_hash=other))
+        with pytest.raises(DeployError, match=rf"^MCU limits hash 0x{other:08x} != policy's 0x{LIMITS_HASH:08x}$"):
+            deploy(runtime, c, GOAL)
+        assert "enable" not in c.calls
+
+
+def test_handshake_refusal_names_the_policys_arm(runtime):
+    c = StubClient(error=HandshakeError("limits differ"))
+    with pytest.raises(DeployError, match=rf"^handshake refused: limits differ; the policy was exported for toy3 "
+                                          rf"\(limits hash 0x{LIMITS_HASH:08x}, .*policy\.json\)$"):
+        deploy(runtime, c, GOAL)
+    c = StubClient(error=McuError("timed out"))
+    with pytest.raises(DeployError, match=r"^no MCU answering on 'stub://mcu': timed out$"):
+        deploy(runtime, c, GOAL)
+
+
+@pytest.mark.parametrize("state, text", [(McuState.FAULT, r"the MCU's watchdog tripped \(no command for 200 ms\); it holds the arm"),
+                                         (McuState.ESTOP, r"the MCU is in e-stop \(latched\); it holds the arm")])
+def test_latched_fault_is_refused_before_enable(runtime, state, text):
+    c = StubClient(info(), state=SimpleNamespace(state=state))
+    with pytest.raises(DeployError, match=rf"^{text}; check the arm, then clear it \(dhlearn mcu clear --port stub://mcu\)"):
+        deploy(runtime, c, GOAL)
+    assert c.calls == ["handshake", "get_state"]
+
+
+def test_goal_at_the_reach_bound_straight_up_and_one_ulp_beyond(runtime):
+    with pytest.raises(Reached):
+        deploy(runtime, StubClient(info()), [0.0, 0.0, REACH_M])
+    past = math.nextafter(REACH_M, math.inf)
+    c = StubClient(info())
+    with pytest.raises(DeployError, match=rf"^goal \[0\.0, 0\.0, {past}\] m is 1\.000 m from the base, beyond the "
+                                          rf"arm's reach \(1\.000 m\)$"):
+        deploy(runtime, c, [0.0, 0.0, past])
+    assert c.calls == []  # refused before talking to the MCU
+
+
+@pytest.mark.parametrize("goal", [[0.1, 0.2], [0.1, 0.2, 0.3, 0.4], [0.1, math.nan, 0.2], [math.inf, 0, 0]])
+def test_goal_must_be_three_finite_numbers(runtime, goal):
+    c = StubClient(info())
+    with pytest.raises(DeployError, match=r"^the goal must be 3 finite numbers \(x y z, m\), got "):
+        deploy(runtime, c, goal)
+    assert c.calls == []
+
+
+@pytest.mark.parametrize("option", ["tol_m", "timeout_s", "link_timeout_s"])
+def test_positive_options_at_zero_and_the_smallest_positive(runtime, option):
+    c = StubClient(info())
+    with pytest.raises(DeployError, match=r"^tol_m, timeout_s and link_timeout_s must be > 0 and hold_periods >= 1$"):
+        deploy(runtime, c, GOAL, **{option: 0.0})
+    assert c.calls == []
+    with pytest.raises(DeployError, match="must be > 0"):
+        deploy(runtime, c, GOAL, **{option: -1.0})
+    with pytest.raises(Reached):
+        deploy(runtime, StubClient(info()), GOAL, **{option: 5e-324})
+
+
+def test_hold_periods_at_zero_and_one(runtime):
+    with pytest.raises(DeployError, match="hold_periods >= 1"):
+        deploy(runtime, StubClient(info()), GOAL, hold_periods=0)
+    with pytest.raises(Reached):
+        deploy(runtime, StubClient(info()), GOAL, hold_periods=1)
+
+
+@pytest.mark.parametrize("rate", [0.0, -20.0, math.nan, math.inf])
+def test_rate_must_be_finite_and_positive(runtime, rate):
+    c = StubClient(info())
+    with pytest.raises(DeployError, match=rf"^rate_hz must be > 0, got {rate!r}$"):
+        deploy(runtime, c, GOAL, rate_hz=rate)
+    assert c.calls == []
+
+
+def test_a_policy_that_cannot_load_is_a_deploy_error(tmp_path):
+    with pytest.raises(DeployError, match=r"no such policy file"):
+        deploy(tmp_path / "missing.onnx", StubClient(info()), GOAL)
