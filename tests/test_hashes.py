@@ -93,3 +93,55 @@ def test_reach_bound_is_the_sum_of_link_lengths_and_tool_offset():
     c2 = RobotConfig.from_dict(d)
     want2 = sum(abs(j.a) + abs(j.d) for j in c2.joints) + 0.05
     assert reach_bound(c2) == pytest.approx(want2, rel=1e-15)
+
+
+# ---------------------------------------------------------------- the geometry hash (calibration)
+
+from dhlearn.calibrate.geometry import geometry_hash, geometry_of  # noqa: E402
+
+
+def independent_geometry_hash(path) -> str:
+    """From the YAML's numbers: SHA-256 of the canonical JSON of convention, DH rows, tool."""
+    import json
+
+    data = yaml.safe_load(open(path))
+    tool = data.get("tool") or {}
+    doc = {
+        "convention": data["convention"],
+        "dh": [[float(j.get(k, 0.0)) for k in ("alpha", "a", "d", "theta_offset")] for j in data["joints"]],
+        "tool": {"xyz": [float(v) for v in tool.get("xyz", [0.0, 0.0, 0.0])],
+                 "rpy": [float(v) for v in tool.get("rpy", [0.0, 0.0, 0.0])]},
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+@pytest.mark.parametrize("name", ["paper6r", "ur5"])
+def test_geometry_hash_equals_the_independent_computation(name):
+    cfg = load_robot_config(name)
+    assert geometry_hash(cfg) == independent_geometry_hash(robot_config_path(name))
+    g = geometry_of(cfg)
+    assert g["convention"] == cfg.convention.value and len(g["dh"]) == cfg.n_joints
+    assert all(isinstance(v, float) for row in g["dh"] for v in row)
+
+
+@pytest.mark.parametrize("field", ["alpha", "a", "d", "theta_offset"])
+def test_geometry_hash_changes_with_one_ulp_of_any_dh_entry_and_not_with_limits(field):
+    cfg = load_robot_config("paper6r")
+    h = geometry_hash(cfg)
+    for j in range(cfg.n_joints):
+        v = cfg.to_dict()["joints"][j][field]
+        assert geometry_hash(_with(cfg, j, field, math.nextafter(v, math.inf))) != h, (j, field)
+    assert geometry_hash(_with(cfg, 2, "upper", 1.0)) == h
+
+
+@pytest.mark.parametrize("part, k", [("xyz", 0), ("xyz", 2), ("rpy", 1)])
+def test_geometry_hash_covers_the_tool_and_the_convention(part, k):
+    cfg = load_robot_config("paper6r")
+    d = cfg.to_dict()
+    tool = d.setdefault("tool", {"xyz": [0.0, 0.0, 0.0], "rpy": [0.0, 0.0, 0.0]})
+    tool[part] = list(tool[part])
+    tool[part][k] = 5e-324
+    assert geometry_hash(RobotConfig.from_dict(d)) != geometry_hash(cfg)
+    d2 = cfg.to_dict()
+    d2["convention"] = "standard"
+    assert geometry_hash(RobotConfig.from_dict(d2)) != geometry_hash(cfg)
