@@ -393,3 +393,66 @@ def test_exactly_singular_wrist_sets_theta4_to_zero(paper):
     assert not bool(match.any())  # the original split of theta4 + theta6 cannot be recovered
     assert bool((torch.remainder(sol.q[0::2][:, 3] + sol.q[0::2][:, 5] - 0.3 + math.pi, 2 * math.pi) - math.pi
                  ).abs().min() < 1e-9)
+
+
+# ---------------------------------------------------------------- solve_analytic's fallback and inputs
+
+
+def test_solve_analytic_takes_poses_only(paper):
+    with pytest.raises(ValueError, match=r"IK target must have shape \(\.\.\., 4, 4\) poses, got \(3,\)"):
+        solve_analytic(paper, torch.zeros(3, dtype=F64))
+    with pytest.raises(ValueError, match=r"poses, got \(2, 3\)"):
+        solve_analytic(paper, torch.zeros(2, 3, dtype=F64))
+
+
+def _unreachable_batch(paper, n_miss: int):
+    q = paper.random_q(5, torch.Generator().manual_seed(13)).to(F64)
+    T = paper.fk(q).clone()
+    for i in range(n_miss):
+        T[2 * i, :3, 3] = torch.tensor([0.0, 0.0, 5.0 + i], dtype=F64)  # straight up, far beyond reach
+    return q, T
+
+
+def test_fallback_is_on_by_default(paper):
+    q, T = _unreachable_batch(paper, 1)
+    res = solve_analytic(paper, T, q0=q)
+    assert int(res.iterations[0]) > 0 and not bool(res.converged[0])
+    assert not torch.equal(res.q[0], paper.home.to(F64))
+
+
+def test_fallback_with_several_misses(paper):
+    q, T = _unreachable_batch(paper, 3)
+    res = solve_analytic(paper, T, q0=q, seed=0)
+    assert res.converged.tolist() == [False, True, False, True, False]
+    assert bool((res.iterations[[0, 2, 4]] > 0).all()) and bool((res.iterations[[1, 3]] == 0).all())
+    assert bool(paper.within_limits(res.q).all())
+
+
+def test_no_lm_call_when_every_target_is_solved(paper, monkeypatch):
+    import dhlearn.ik.select as select
+
+    calls = []
+    real = select.solve_lm
+    monkeypatch.setattr(select, "solve_lm", lambda *a, **k: calls.append(1) or real(*a, **k))
+    q = paper.random_q(5, torch.Generator().manual_seed(14)).to(F64)
+    res = solve_analytic(paper, paper.fk(q), q0=q)
+    assert bool(res.converged.all()) and calls == []
+    _, T = _unreachable_batch(paper, 1)
+    solve_analytic(paper, T, q0=q)
+    assert calls == [1]
+
+
+def test_fallback_gets_the_tolerances_and_the_solver_settings(paper):
+    """A goal 0.5 mm beyond reach: converged with pos_tol = 1 mm (handed to LM), not with the
+    default; LM's own settings (max_seeds, max_iter) are handed on too."""
+    q = paper.home.clone().to(F64)
+    q[2] = -math.pi / 2  # elbow straight: the wrist centre on the workspace boundary
+    T = paper.fk(q).clone()
+    T[:3, 3] *= 1 + 0.0005 / float(T[:3, 3].norm())
+    T = T.unsqueeze(0)
+    strict = solve_analytic(paper, T, q0=q, seed=0)
+    assert not bool(strict.converged[0]) and float(strict.pos_err[0]) > 1e-4
+    loose = solve_analytic(paper, T, q0=q, pos_tol=1e-3, rot_tol=1e-2, seed=0)
+    assert bool(loose.converged[0]) and float(loose.pos_err[0]) <= 1e-3 and float(loose.rot_err[0]) <= 1e-2
+    few = solve_analytic(paper, T, q0=q, seed=0, max_seeds=1, max_iter=1, refine_iters=1)
+    assert int(few.seeds[0]) == 1 and int(few.iterations[0]) <= 2
