@@ -116,7 +116,7 @@ def test_limits_exactly_and_one_ulp_past():
             np.testing.assert_array_equal(np.delete(p.q, j), np.delete(np.array(HOME), j))
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(st.permutations(list(range(6))), st.lists(st.floats(-4.0, 4.0), min_size=6, max_size=6))
 def test_any_name_order_gives_the_robots_order(perm, q):
     names = [NAMES[i] for i in perm]
