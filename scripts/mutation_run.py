@@ -402,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="forget the recorded first-run survivors of the modules run")
     ap.add_argument("--report-only", action="store_true",
                     help="run nothing: re-read scripts/mutation_notes.toml and rewrite the report from mutation.json")
+    ap.add_argument("--not-run", metavar="REASON",
+                    help="run nothing: record the modules named as not run, for REASON (e.g. not landed yet)")
     ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
     args = ap.parse_args(argv)
 
@@ -420,6 +422,14 @@ def main(argv: list[str] | None = None) -> int:
                 annotate(entry, module, notes)
         write_report(old, stored["last_run"])
         print(f"mutation: rewrote {RESULTS_MD.relative_to(ROOT)}")
+        return 0
+    if args.not_run:
+        date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        for module in chosen:
+            keep = {k: v for k, v in old.get(module, {}).items() if k in ("baseline_survivors", "baseline_tests")}
+            old[module] = dict(module=module, date=date, status="not run", reason=args.not_run, **keep)
+        write_report(old, stored["last_run"])
+        print(f"mutation: recorded {', '.join(chosen)} as not run")
         return 0
     run_info = dict(date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), tool=tool_version(),
                     machine=machine(), load=load_average(), jobs=args.jobs, modules=chosen)
