@@ -465,3 +465,17 @@ def test_rotation_log_is_accurate_to_a_few_ulp_away_from_pi():
         w = axis * angle
         err = (rotation_log(exp_so3(w)) - w).abs().max().item()
         assert err < 1e-15, (angle, err)
+
+
+@pytest.mark.parametrize("shape", [(), (7,), (2, 3)])
+def test_pose_error_for_every_batch_rank(shape):
+    """Unbatched, one and two batch dimensions: the transpose must be of the last two axes."""
+    g = torch.Generator().manual_seed(12)
+    T = make_pose(torch.randn(shape + (3,), generator=g, dtype=F64), torch.randn(shape + (3,), generator=g, dtype=F64))
+    w = axis_angles(torch.rand(shape, generator=g, dtype=F64) * 2.0, seed=13)
+    T_goal = T.clone()
+    T_goal[..., :3, :3] = exp_so3(w) @ T[..., :3, :3]
+    dp, dw = pose_error(T, T_goal)
+    assert dw.shape == shape + (3,)
+    assert torch.allclose(dw, w, rtol=0, atol=LOG_TOL)
+    assert torch.all(dp == 0)
