@@ -12,6 +12,7 @@ the smallest positive value.
 from __future__ import annotations
 
 import math
+import re
 from types import SimpleNamespace
 
 import pytest
@@ -170,3 +171,29 @@ def test_rate_must_be_finite_and_positive(runtime, rate):
 def test_a_policy_that_cannot_load_is_a_deploy_error(tmp_path):
     with pytest.raises(DeployError, match=r"no such policy file"):
         deploy(tmp_path / "missing.onnx", StubClient(info()), GOAL)
+
+
+def test_geometry_check_agrees_differs_and_missing():
+    """check_geometry: the policy's geometry hash against the MCU's config (a calibrated arm
+    passes the limits hash but not this)."""
+    from dhlearn.calibrate.geometry import geometry_hash
+    from dhlearn.config import RobotConfig, load_robot_config
+    from dhlearn.deploy import check_geometry
+
+    cfg = load_robot_config("paper6r")
+    meta = SimpleNamespace(geometry_hash=geometry_hash(cfg), source="policy.json")
+    assert check_geometry(meta, cfg) is None and check_geometry(meta, cfg, strict=True) is None
+    d = cfg.to_dict()
+    d["joints"][2]["a"] = math.nextafter(d["joints"][2]["a"], 1.0)  # one ulp of a2: a calibrated arm
+    other = RobotConfig.from_dict(d, source="calibrated.yaml")
+    msg = check_geometry(meta, other)
+    want = (rf"^the policy was trained on geometry {geometry_hash(cfg)[:12]} but the MCU's config calibrated\.yaml has "
+            rf"{geometry_hash(other)[:12]} \(a different DH table or tool, e\.g\. a calibrated arm\): re-export or retrain on it$")
+    assert msg is not None and re.match(want, msg)
+    with pytest.raises(DeployError, match=want):
+        check_geometry(meta, other, strict=True)
+    old = SimpleNamespace(geometry_hash=None, source="old/policy.json")
+    none = r"^old/policy\.json carries no geometry hash \(exported before it existed\); cannot check it against calibrated\.yaml$"
+    assert re.match(none, check_geometry(old, other))
+    with pytest.raises(DeployError, match=none):
+        check_geometry(old, other, strict=True)

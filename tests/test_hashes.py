@@ -145,3 +145,30 @@ def test_geometry_hash_covers_the_tool_and_the_convention(part, k):
     d2 = cfg.to_dict()
     d2["convention"] = "standard"
     assert geometry_hash(RobotConfig.from_dict(d2)) != geometry_hash(cfg)
+
+
+def test_config_hash_is_sha256_of_the_canonical_json():
+    """Canonical: keys sorted, no spaces (``separators=(",", ":")``), so the hash does not
+    depend on key order or formatting."""
+    import json
+
+    for name in ("paper6r", "ur5"):
+        cfg = load_robot_config(name)
+        d = cfg.to_dict()
+        canonical = json.dumps(d, sort_keys=True, separators=(",", ":"))
+        assert ": " not in canonical and ", " not in canonical
+        assert cfg.config_hash() == hashlib.sha256(canonical.encode()).hexdigest()
+        # the same document with its keys in another order hashes the same
+        reordered = RobotConfig.from_dict(dict(reversed(list(d.items()))))
+        assert reordered.config_hash() == cfg.config_hash()
+
+
+def test_geometry_hash_takes_the_convention_as_enum_or_string():
+    """geometry_of reads any config-like object; a convention given as its string value (as in a
+    policy.json) hashes like the enum."""
+    from types import SimpleNamespace
+
+    cfg = load_robot_config("paper6r")
+    plain = SimpleNamespace(convention="modified", joints=cfg.joints, tool=cfg.tool)
+    assert geometry_of(plain)["convention"] == "modified"
+    assert geometry_hash(plain) == geometry_hash(cfg)
