@@ -172,3 +172,10 @@ def test_quaternion_to_matrix_equals_rodrigues(axis, angle):
     R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
     quat = [*(math.sin(angle / 2) * a), math.cos(angle / 2)]
     np.testing.assert_allclose(quaternion_to_matrix(quat), R, atol=1e-15)
+
+
+def test_goal_position_is_float64_and_named_to_four_decimals():
+    g = check_point_goal(CFG, [0, 0, 1 // 2])  # ints from a careless publisher
+    assert g.position.dtype == np.float64
+    with pytest.raises(RejectedMessage, match=r"^goal \[0\.3, 0\.4, 0\.5123\] m is 0\.716 m from the base"):
+        check_point_goal(CFG, [0.3, 0.4, 0.51234567])
