@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, metavar="PATH", help="write the result and trajectories to PATH (JSON)")
     p.add_argument("--realtime", action="store_true",
                    help="run the loop under SCHED_FIFO priority 20 (needs root or CAP_SYS_NICE): steadier periods on a busy host")
+    p.add_argument("--key", metavar="FILE", help="signing key file, if the MCU requires signed frames")
     p.add_argument("--robot", default=None, metavar="YAML",
                    help="the arm's config as the MCU runs it (e.g. a calibrated YAML): its geometry (DH table, tool) is "
                         "compared with the policy's; a difference is a warning, or a refusal with --strict")
@@ -81,8 +82,16 @@ def run(args: argparse.Namespace) -> int:
         print("dhlearn deploy: refused: --strict needs --robot (the MCU's config) to compare geometry with", file=sys.stderr)
         return EXIT_CODES["refused"]
     try:
+        key = None
+        if args.key is not None:
+            from dhlearn.protocol.signing import KeyError_, load_key
+
+            try:
+                key = load_key(args.key)
+            except KeyError_ as e:
+                raise DeployError(str(e)) from None
         res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
-                     hold_periods=args.hold, link_timeout_s=args.link_timeout,
+                     hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
                      echo=None if args.quiet else print)
     except DeployError as e:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
