@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +17,22 @@ __all__ = ["N", "LOWER", "UPPER", "OUTPUTS", "WIDTH", "REACH_M", "RATE_HZ", "LIM
 
 REACH_M = 1.0
 RATE_HZ = 20.0
-LIMITS_HASH = 1
 
 N = 3
 LOWER = [-1.0, -2.0, -0.5]
 UPPER = [1.0, 0.5, 2.0]
 OUTPUTS = ("q_target_next", "tool_position", "action")
 WIDTH = {"q": N, "q_target": N, "goal": 3, "q_target_next": N, "tool_position": 3, "action": N}
+
+
+def _limits_hash(lower, upper, velocity) -> int:
+    """docs/protocol.md section 8, written out: the first 4 bytes (little-endian u32) of SHA-256
+    over the little-endian float64 sequence n, lower_1, upper_1, velocity_1, ..."""
+    values = [float(len(lower))] + [x for row in zip(lower, upper, velocity) for x in row]
+    return int.from_bytes(hashlib.sha256(b"".join(struct.pack("<d", v) for v in values)).digest()[:4], "little")
+
+
+LIMITS_HASH = _limits_hash(LOWER, UPPER, [1.0] * N)
 
 
 def _io(names):

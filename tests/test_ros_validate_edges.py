@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from dhlearn.config import load_robot_config, reach_bound
 from dhlearn.ros.validate import (
+    LIMIT_MARGIN_RAD,
     MAX_TIME_FROM_START,
     MAX_TRAJECTORY_POINTS,
     QUATERNION_NORM_TOL,
@@ -116,14 +117,34 @@ def test_limits_exactly_and_one_ulp_past():
             np.testing.assert_array_equal(np.delete(p.q, j), np.delete(np.array(HOME), j))
 
 
+def test_limit_margin_exactly_and_one_ulp_past():
+    """Up to LIMIT_MARGIN_RAD past a limit the target is clamped (the MCU's rule); one ulp further
+    the whole trajectory is rejected, naming the joint."""
+    for j in range(6):
+        for lim, sign, toward in ((LO, -1.0, -math.inf), (HI, 1.0, math.inf)):
+            edge = lim[j] + sign * LIMIT_MARGIN_RAD
+            q = list(HOME)
+            q[j] = edge
+            (p,) = traj([(q, 0.0)])
+            assert p.clamped and p.q[j] == lim[j]
+            q[j] = math.nextafter(edge, toward)
+            with pytest.raises(RejectedMessage, match=rf"^point 1: joint {NAMES[j]} target .* rad is beyond its limits"):
+                traj([(HOME, 0.0), (q, 1.0)])
+
+
 @settings(max_examples=15, deadline=None)
 @given(st.permutations(list(range(6))), st.lists(st.floats(-4.0, 4.0), min_size=6, max_size=6))
 def test_any_name_order_gives_the_robots_order(perm, q):
     names = [NAMES[i] for i in perm]
     positions = [q[i] for i in perm]  # positions follow the message's names
+    qa = np.array(q)
+    if np.any((qa < LO - LIMIT_MARGIN_RAD) | (qa > HI + LIMIT_MARGIN_RAD)):
+        with pytest.raises(RejectedMessage, match="is beyond its limits"):
+            traj([(positions, 0.0)], names)
+        return
     (p,) = traj([(positions, 0.0)], names)
     np.testing.assert_array_equal(p.q, np.clip(q, LO, HI))
-    assert p.clamped == bool(np.any(np.clip(q, LO, HI) != np.array(q)))
+    assert p.clamped == bool(np.any(np.clip(q, LO, HI) != qa))
 
 
 # ---------------------------------------------------------------- Cartesian goals
