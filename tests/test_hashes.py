@@ -172,3 +172,27 @@ def test_geometry_hash_takes_the_convention_as_enum_or_string():
     plain = SimpleNamespace(convention="modified", joints=cfg.joints, tool=cfg.tool)
     assert geometry_of(plain)["convention"] == "modified"
     assert geometry_hash(plain) == geometry_hash(cfg)
+
+
+# ---------------------------------------------------------------- protocol.limits (protocol v2)
+
+from dhlearn.protocol.limits import limits_hash as protocol_limits_hash  # noqa: E402
+
+
+def test_protocol_limits_hash_is_the_documented_value_and_the_configs():
+    cfg = load_robot_config("paper6r")
+    assert protocol_limits_hash(cfg.lower, cfg.upper, cfg.velocity) == PAPER6R_LIMITS_HASH
+    ur5 = load_robot_config("ur5")
+    assert protocol_limits_hash(ur5.lower, ur5.upper, ur5.velocity) == ur5.limits_hash() == \
+        independent_limits_hash(robot_config_path("ur5"))
+    # one joint: the smallest sequence
+    assert protocol_limits_hash([-1.0], [1.0], [0.5]) == int.from_bytes(
+        hashlib.sha256(struct.pack("<4d", 1.0, -1.0, 1.0, 0.5)).digest()[:4], "little")
+
+
+@pytest.mark.parametrize("lo, hi, v", [([], [], []), ([0.0], [1.0, 2.0], [1.0]), ([0.0, 1.0], [1.0, 2.0], [1.0]),
+                                        ([0.0], [1.0], [])])
+def test_protocol_limits_hash_refuses_empty_or_ragged_limits(lo, hi, v):
+    with pytest.raises(ValueError, match=rf"^limits_hash needs n >= 1 lower, upper and velocity values, got "
+                                         rf"{len(lo)}, {len(hi)}, {len(v)}$"):
+        protocol_limits_hash(lo, hi, v)
