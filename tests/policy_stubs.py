@@ -40,7 +40,7 @@ def _io(names):
 
 
 def write_policy(folder: Path, *, inputs=("q", "q_target", "goal"), outputs=OUTPUTS, blob: bytes | None = None,
-                 sha: str | None | bool = True, nodes=None) -> Path:
+                 sha: str | None | bool = True, nodes=None, limits_hash: int | None = None) -> Path:
     """An identity policy: q_target_next = q_target, tool_position = goal, action = q - q_target.
 
     ``blob`` replaces the graph's bytes; ``sha`` True records the right SHA-256, a string records
@@ -67,7 +67,7 @@ def write_policy(folder: Path, *, inputs=("q", "q_target", "goal"), outputs=OUTP
         "format": "dhlearn-policy",
         "format_version": 1,
         "robot": {"name": "toy3", "n_joints": N, "joint_names": ["a", "b", "c"], "lower": LOWER, "upper": UPPER,
-                  "velocity": [1.0] * N, "limits_hash": LIMITS_HASH, "config_hash": "x", "reach_m": REACH_M},
+                  "velocity": [1.0] * N, "limits_hash": LIMITS_HASH if limits_hash is None else limits_hash, "config_hash": "x", "reach_m": REACH_M},
         "control": {"rate_hz": RATE_HZ},
         "inputs": _io(inputs),
         "outputs": _io(outputs),

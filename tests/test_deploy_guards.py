@@ -197,3 +197,16 @@ def test_geometry_check_agrees_differs_and_missing():
     assert re.match(none, check_geometry(old, other))
     with pytest.raises(DeployError, match=none):
         check_geometry(old, other, strict=True)
+
+
+def test_recorded_limits_hash_must_be_the_hash_of_the_recorded_limits(tmp_path):
+    """A policy.json whose limits were edited after export (the hash no longer matches them) is
+    refused before the MCU is asked anything."""
+    for wrong in (LIMITS_HASH ^ 1, 0):
+        rt = PolicyRuntime(write_policy(tmp_path / f"edited{wrong}", limits_hash=wrong))
+        c = StubClient(info(limits_hash=wrong))
+        with pytest.raises(DeployError, match=rf"policy\.json: robot\.limits_hash 0x{wrong:08x} is not the hash of its "
+                                              rf"robot\.lower/upper/velocity \(0x{LIMITS_HASH:08x}\): the limits were "
+                                              rf"edited after export; re-export$"):
+            deploy(rt, c, GOAL)
+        assert c.calls == []
