@@ -123,6 +123,12 @@ def stage_tree(module: str, tests: list[str]) -> Path:
 
     pyproject = (ROOT / "pyproject.toml").read_text()
     table = dict(tomllib.loads(pyproject).get("tool", {}).get("mutmut", {}))
+    # mutmut copies the package, tests/ and also_copy into mutants/: give it everything else the
+    # tests read beside the package (docs, firmware headers, configs, ...), whatever the tree holds
+    table["also_copy"] = sorted(
+        {p.name for p in stage.iterdir() if p.name not in ("dhlearn", "tests", "pyproject.toml", "mutmut.log")}
+        | set(table.get("also_copy", []))
+    )
     table["only_mutate"] = [module]
     table["pytest_add_cli_args_test_selection"] = tests
     # drop this repository's [tool.mutmut] table (up to the next table header) and append ours
