@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from dhlearn.config import load_robot_config, reach_bound
 from dhlearn.ros.validate import (
     LIMIT_MARGIN_RAD,
+    check_joint_target,
     MAX_TIME_FROM_START,
     MAX_TRAJECTORY_POINTS,
     QUATERNION_NORM_TOL,
@@ -200,3 +201,12 @@ def test_goal_position_is_float64_and_named_to_four_decimals():
     assert g.position.dtype == np.float64
     with pytest.raises(RejectedMessage, match=r"^goal \[0\.3, 0\.4, 0\.5123\] m is 0\.716 m from the base"):
         check_point_goal(CFG, [0.3, 0.4, 0.51234567])
+
+
+def test_single_joint_target_errors_name_the_joint_without_a_prefix():
+    q = np.array(HOME)
+    q[1] = HI[1] + 2 * LIMIT_MARGIN_RAD
+    with pytest.raises(RejectedMessage, match=r"^joint j2 target 1\.0672 rad is beyond its limits \[-2\.3562, 1\.0472\] rad "
+                                              r"by more than the MCU's margin \(0\.01 rad\)$"):
+        check_joint_target(CFG, q)
+    np.testing.assert_array_equal(check_joint_target(CFG, np.array(HOME)), HOME)
