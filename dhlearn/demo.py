@@ -7,8 +7,9 @@ Steps, in order (each a function of a :class:`DemoConfig` returning rows for the
 3. ``ik-query``: a tool pose (FK of ``DemoConfig.ik_q``) solved in closed form (8 branches) and by
    Levenberg-Marquardt (``robot.ik``); its position becomes the reach goal;
 4. ``export``: the shipped policy (``runs/reach_ppo``) to ``<out>/policy/policy.onnx`` + json;
-5. ``deploy``: the simulated microcontroller (``dhlearn mcu-sim``) started as a subprocess on a
-   pty, and the exported policy driving the arm to the goal over the protocol
+5. ``deploy``: the microcontroller (``dhlearn mcu-sim``: the C firmware under QEMU where its
+   toolchain is installed, else the Python simulator; ``DemoConfig.firmware``) started as a
+   subprocess on a pty, and the exported policy driving the arm to the goal over the protocol
    (:func:`dhlearn.deploy.deploy`);
 6. ``reach-png``: the arm at the start and the end of the reach, the tool's path, the goal, and
    the distance over time;
@@ -21,7 +22,11 @@ after it report their own missing inputs: nothing is faked.
 
 from __future__ import annotations
 
+import json
 import math
+import select
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +63,7 @@ class DemoConfig:
     run: Path = SHIPPED_RUN  # the training run exported and deployed
     ik_q: tuple[float, ...] = DEMO_IK_Q
     deploy_timeout: float = 10.0  # s
+    firmware: str = "auto"  # the deploy step's MCU: "python" (mcu-sim), "qemu" (the C firmware), "auto"
     context: dict[str, Any] = field(default_factory=dict)  # results passed between steps
 
 
@@ -71,6 +77,7 @@ class StepResult:
 
 def step_fk_check(cfg: DemoConfig) -> StepResult:
     """FK of dhlearn vs pytorch-kinematics on the generated URDF, float64 and float32."""
+    # lazy: pytorch-kinematics, torch, numpy only in the steps that use it (`dhlearn --help` imports this module)
     import pytorch_kinematics as pk
     import torch
 
@@ -114,6 +121,7 @@ def step_fk_check(cfg: DemoConfig) -> StepResult:
 
 def step_poses_png(cfg: DemoConfig) -> StepResult:
     """PNG of the arm in a few poses."""
+    # lazy: torch, numpy only in the steps that use it (`dhlearn --help` imports this module)
     import torch
 
     from dhlearn.robot import load_robot
@@ -137,6 +145,7 @@ def step_poses_png(cfg: DemoConfig) -> StepResult:
 
 def step_ik_query(cfg: DemoConfig) -> StepResult:
     """IK query: closed form (8 branches) and Levenberg-Marquardt for one tool pose; sets the reach goal."""
+    # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
     import torch
 
     from dhlearn.kinematics import pose_error
@@ -168,6 +177,7 @@ def step_ik_query(cfg: DemoConfig) -> StepResult:
         rows.append((f"IK {method}", "q = [" + ", ".join(f"{math.degrees(v):.1f}" for v in res.q.tolist())
                      + f"] deg, error {pe:.1e} m / {re:.1e} rad, {wall * 1e3:.1f} ms {'OK' if good else 'FAIL'}"))
     try:
+        # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
         from dhlearn.ik import analytic_ik
 
         sols = analytic_ik(robot, T)
@@ -182,12 +192,11 @@ def step_ik_query(cfg: DemoConfig) -> StepResult:
 
 def step_export(cfg: DemoConfig) -> StepResult:
     """Export the shipped policy to ONNX (observation, scaling, clipping inside) + metadata."""
-    import json
-
     run = Path(cfg.run)
     if not (run / "model.zip").exists():
         raise DemoStepError(f"no shipped policy at {run}/model.zip: train it with "
                             "`dhlearn train configs/train/reach_ppo.yaml` (about 10 min)")
+    # lazy: torch only in the steps that use it (`dhlearn --help` imports this module)
     from dhlearn.policy.export import export_policy
 
     onnx_path, meta_path = export_policy(run, cfg.out / "policy")
@@ -205,13 +214,20 @@ def step_export(cfg: DemoConfig) -> StepResult:
     return StepResult("export", d["q_target_next"] < 1e-5, rows, [onnx_path, meta_path])
 
 
-def _start_sim(robot: str):
-    """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
-    import select
-    import subprocess
-    import sys
+def _firmware_choice(cfg: DemoConfig) -> str:
+    """"auto": the C firmware under QEMU where its toolchain is installed and the robot is the one
+    compiled in (paper6r), else the Python simulator."""
+    if cfg.firmware != "auto":
+        return cfg.firmware
+    from dhlearn.mcu.qemu import toolchain_missing
 
-    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--robot", robot, "--quiet"],
+    return "qemu" if cfg.robot == "paper6r" and not toolchain_missing() else "python"
+
+
+def _start_sim(robot: str, firmware: str = "python"):
+    """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
+    extra = ["--firmware", "qemu"] if firmware == "qemu" else ["--robot", robot]
+    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", *extra, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     r, _, _ = select.select([proc.stdout], [], [], SIM_START_TIMEOUT)
     line = proc.stdout.readline().strip() if r else ""  # type: ignore[union-attr]
@@ -224,6 +240,7 @@ def _start_sim(robot: str):
 
 def step_deploy(cfg: DemoConfig) -> StepResult:
     """Simulated microcontroller on a pty (subprocess) and the exported policy reaching the goal over the protocol."""
+    # lazy: numpy only in the steps that use it (`dhlearn --help` imports this module)
     import numpy as np
 
     from dhlearn.deploy import deploy
@@ -233,7 +250,8 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
     if "policy" not in cfg.context:
         raise DemoStepError("no exported policy: the export step did not run or failed")
     goal = cfg.context["goal"]
-    proc, port = _start_sim(cfg.robot)
+    firmware = _firmware_choice(cfg)
+    proc, port = _start_sim(cfg.robot, firmware)
     try:
         res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL,
                      hold_periods=HOLD_PERIODS)
@@ -246,7 +264,8 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
     cfg.context["deploy"] = res
     lat = res.latency_s
     rows = [
-        ("microcontroller", f"mcu-sim on {port}: firmware {res.mcu.get('fw_version')}, limits hash "
+        ("microcontroller", f"{'C firmware under QEMU' if firmware == 'qemu' else 'mcu-sim'} on {port}: "
+                            f"firmware {res.mcu.get('fw_version')}, limits hash "
                             f"{res.mcu.get('limits_hash')} (matches the policy), watchdog {res.mcu.get('watchdog_ms')} ms"),
         ("outcome", res.message),
         ("final tool error", f"{res.error_m * 1e3:.2f} mm (goal within {REACH_TOL * 1e3:g} mm)"),
@@ -262,9 +281,11 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
 
 def step_reach_png(cfg: DemoConfig) -> StepResult:
     """PNGs of the deployed reach: the arm at start and end with the tool's path, and the distance over time."""
+    # lazy: matplotlib only in the steps that use it (`dhlearn --help` imports this module)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: matplotlib, numpy, torch only in the steps that use it (`dhlearn --help` imports this module)
     import matplotlib.pyplot as plt
     import numpy as np
     import torch
@@ -306,6 +327,7 @@ def step_reach_png(cfg: DemoConfig) -> StepResult:
 
 def step_calibrate(cfg: DemoConfig) -> StepResult:
     """Calibration of a simulated built arm: plan, measure, identify; before/after and residual PNGs."""
+    # lazy: torch, matplotlib only in the steps that use them (`dhlearn --help` imports this module)
     from dhlearn.calibrate.demo_step import run_step
 
     ok, rows, files = run_step(cfg.robot, cfg.out, cfg.seed)

@@ -14,9 +14,12 @@ from torch import Tensor, nn
 
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.convention import DHConvention
+from dhlearn.ik import solve
 from dhlearn.kinematics import fast
-from dhlearn.kinematics.dh import check_joint_shape, fk_and_jacobian, fk_chain, jacobian_chain, position_jacobian_columns
+from dhlearn.kinematics.dh import (check_joint_shape, fk_and_jacobian, fk_chain, fk_position, jacobian_chain,
+                                  position_jacobian_columns)
 from dhlearn.kinematics.rotations import make_pose
+from dhlearn.urdf import robot_to_urdf
 
 __all__ = ["Robot", "load_robot"]
 
@@ -110,6 +113,10 @@ class Robot(nn.Module):
             return T
         return fk_chain(q, *self._dh(), self.convention, self._tool(), all_frames=all_frames)
 
+    def fk_position(self, q: Tensor) -> Tensor:
+        """Tool point only (differentiable): q (..., n) rad -> (..., 3) m (see :func:`dhlearn.kinematics.fk_position`)."""
+        return fk_position(q, *self._dh(), self.convention, self._tool())
+
     def jacobian(self, q: Tensor) -> Tensor:
         """Geometric Jacobian at the tool point in the base frame: q (..., n) -> (..., 6, n),
         rows ``[v (m/rad); omega (rad/rad)]``."""
@@ -143,8 +150,6 @@ class Robot(nn.Module):
         res = fast.try_ik(self, target, kwargs)
         if res is not None:
             return res
-        from dhlearn.ik import solve
-
         return solve(self, target, **kwargs)
 
     # ------------------------------------------------------------------ joint space
@@ -177,7 +182,6 @@ class Robot(nn.Module):
         """URDF text of this arm (see :mod:`dhlearn.urdf`)."""
         if any(isinstance(getattr(self, k), nn.Parameter) for k in ("alpha", "a", "d", "theta_offset")):
             raise RuntimeError("to_urdf() writes the config's DH table; write calibrated values to a config first")
-        from dhlearn.urdf import robot_to_urdf
 
         return robot_to_urdf(self.config)
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import types
 import typing
@@ -44,7 +45,7 @@ class ConfigError(ValueError):
 def spec(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
          gt: float | None = None, ge: float | None = None, lt: float | None = None, le: float | None = None,
          nonempty: bool = False, derive: Callable[[dict[str, Any]], Any] | None = None,
-         in_file: bool = True, doc: str = "") -> Any:
+         in_file: bool = True, hash: bool | None = None, doc: str = "") -> Any:
     """A dataclass field with its default and its bounds (``dataclasses.field`` plus metadata).
 
     Args:
@@ -53,11 +54,12 @@ def spec(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclass
         derive: when the file omits the field, its value is ``derive(values so far)`` (fields are
             converted in order); the dataclass itself then still requires it.
         in_file: False for a field set by the loader, never read from a file (``source``).
+        hash: False leaves the field out of the instance's hash (a mapping, which has none).
         doc: what the field means, with its unit.
     """
     meta = {"gt": gt, "ge": ge, "lt": lt, "le": le, "nonempty": nonempty, "derive": derive,
             "in_file": in_file, "doc": doc}
-    return dataclasses.field(default=default, default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, default_factory=default_factory, hash=hash, metadata=meta)
 
 
 def join_path(path: str, key: str | int) -> str:
@@ -70,6 +72,13 @@ def join_path(path: str, key: str | int) -> str:
 def _what(tp: Any) -> str:
     names = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
     return names.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+@functools.lru_cache(maxsize=None)
+def _fields(cls: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
+    """The file fields of a config class with their resolved type hints (resolved once)."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f, hints[f.name]) for f in dataclasses.fields(cls) if f.init and f.metadata.get("in_file", True))
 
 
 def _is_union(origin: Any) -> bool:
@@ -156,17 +165,16 @@ class _Walker:
     def dataclass(self, cls: Any, data: Any, path: str) -> Any:
         if not isinstance(data, Mapping):
             raise self.fail(path, f"expected a mapping, got {type(data).__name__}")
-        hints = typing.get_type_hints(cls)
-        fields = [f for f in dataclasses.fields(cls) if f.init and f.metadata.get("in_file", True)]
-        allowed = sorted(f.name for f in fields)
+        fields = _fields(cls)
+        allowed = sorted(f.name for f, _ in fields)
         for key in data:
             if key not in allowed:
                 raise self.fail(join_path(path, str(key)), f"unknown field (allowed: {', '.join(allowed)})")
         values: dict[str, Any] = {}
-        for f in fields:
+        for f, hint in fields:
             where = join_path(path, f.name)
             if f.name in data:
-                values[f.name] = self.convert(hints[f.name], data[f.name], where)
+                values[f.name] = self.convert(hint, data[f.name], where)
                 self.bounds(f.metadata, values[f.name], where)
             elif f.metadata.get("derive") is not None:
                 values[f.name] = f.metadata["derive"](values)

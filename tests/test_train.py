@@ -31,7 +31,7 @@ def _smoke_data(**over):
 def test_shipped_recipes_validate():
     for p in sorted((ROOT / "configs" / "train").glob("*.yaml")):
         cfg = load_train_config(p)
-        assert cfg.name == p.stem and cfg.algo in ("ppo", "sac")
+        assert cfg.name == p.stem and cfg.algo in ("ppo", "sac", "apg")
 
 
 @pytest.mark.parametrize(
@@ -204,7 +204,7 @@ def test_shipped_policy_reproduces_its_evaluation_report():
     cfg = load_train_config(SHIPPED_RUN / "config.yaml")
     rep = json.loads((SHIPPED_RUN / "eval.json").read_text())
     assert rep["n_goals"] == 1000 and rep["goal_seed"] == EVAL_SEED
-    assert rep["success_rate"] >= 0.99  # issue 4's target, within 5 mm
+    assert rep["success_rate"] >= 0.99  # the shipped policy's target (README), within 5 mm
     model = PPO.load(model_path, device="cpu")
     again = evaluate_model(model, cfg.env.task_kwargs(), n_goals=1000)
     assert again["success_rate"] == pytest.approx(rep["success_rate"], abs=RATE_TOL)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import time
+
+from dhlearn.config import ConfigError, load_robot_config
 
 NAME = "mcu-sim"
 HELP = "run the simulated microcontroller on a pty (path printed on line 1) or a TCP port"
@@ -21,6 +24,7 @@ examples:
   dhlearn mcu-sim                       # pty; then: dhlearn mcu status --port /dev/pts/N
   dhlearn mcu-sim --tcp 5760            # then: dhlearn mcu status --port socket://127.0.0.1:5760
   dhlearn mcu-sim --tcp 5760 --host 0.0.0.0 --key ~/.config/dhlearn/mcu.key
+  dhlearn mcu-sim --firmware qemu       # the C firmware (firmware/) under QEMU mps2-an386, on a pty
 """
 
 
@@ -36,6 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--watchdog-periods", type=int, default=5, metavar="N",
                    help="session watchdog: N control periods without a valid command (default 5)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr at exit")
+    p.add_argument("--firmware", choices=("python", "qemu"), default="python",
+                   help="python: the simulator dhlearn.mcu.firmware (default); qemu: the C firmware under QEMU "
+                        "(pty only; built with make -C firmware if --elf is not given; the robot and rates are "
+                        "those compiled in)")
+    p.add_argument("--elf", metavar="PATH", help="with --firmware qemu: the firmware image to run")
 
 
 def is_loopback(host: str) -> bool:
@@ -52,8 +61,6 @@ def is_loopback(host: str) -> bool:
 
 def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ignore[no-untyped-def]
     """The firmware the simulator runs (one place to extend: other settings, another true robot)."""
-    import time
-
     from dhlearn.mcu.firmware import Firmware, FirmwareSettings
 
     settings = FirmwareSettings(
@@ -63,7 +70,6 @@ def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ig
 
 
 def run(args: argparse.Namespace) -> int:
-    from dhlearn.config import ConfigError, load_robot_config
     from dhlearn.mcu.transport import serve_pty, serve_tcp
     from dhlearn.protocol.signing import KeyError_, load_key
 
@@ -73,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.tcp is not None and not 0 <= args.tcp <= 65535:
         return fail(f"--tcp PORT must be 0..65535, got {args.tcp}")
+    if args.firmware == "qemu":
+        from dhlearn.mcu.qemu import run_cli
+
+        return run_cli(args)
     if args.tcp is not None and not is_loopback(args.host) and args.key is None:
         return fail(f"--host {args.host} is not a loopback address: others could reach the arm; "
                     "give --key FILE (a shared signing key) or bind to 127.0.0.1")
