@@ -283,7 +283,7 @@ def test_geometry_is_read_from_the_robot(paper):
 
 def test_other_structures_are_refused_with_a_message():
     with pytest.raises(ValueError, match=r"needs the paper's 6R structure \(modified DH, 6 joints\); ur5 is standard "
-                                         r"with 6 joints: use robot\.ik \(gradient IK\)"):
+                                         r"with 6 joints: use robot\.ik \(Levenberg-Marquardt\)"):
         paper6r_geometry(dhlearn.load_robot("ur5"))
     differs = r"needs the paper's DH structure .* paper6r differs: use robot\.ik"
     for name, j, value in (("alpha", 1, 0.0), ("a", 0, 0.1), ("a", 5, 0.1), ("d", 0, 0.1), ("d", 2, 0.1), ("d", 5, 0.1),
