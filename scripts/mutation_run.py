@@ -381,15 +381,22 @@ def write_report(results: dict, run_info: dict) -> None:
     if not any_left:
         L.append("None.")
     L += ["", "## Survivors of the first run, killed since", "",
-          "The mutants that survived each module's first recorded run (before the new tests), and the test "
-          "that kills each now (the first to fail with that mutant active).", ""]
+          "The mutants that survived (or that no test reached in) each module's first recorded run, with the "
+          "test files of that run, and the test that kills each now (the first to fail with that mutant active).", ""]
     any_killed = False
     for module in sorted(results):
-        for b in results[module].get("baseline_killed", []):
-            any_killed = True
+        killed = results[module].get("baseline_killed", [])
+        if not killed:
+            continue
+        any_killed = True
+        first = ", ".join(Path(t).name for t in results[module].get("baseline_tests", []))
+        L.append(f"{module} (first run against {first}):")
+        L.append("")
+        for b in killed:
             where = f"{module}:{b['line']}" if b["line"] else module
             L.append(f"- `{where}` ({b['function']}): `{md_cell(b['original'])}` → `{md_cell(b['mutated'])}` — "
                      f"killed by `{b['killed_by']}`")
+        L.append("")
     if not any_killed:
         L.append("None yet.")
     RESULTS_MD.write_text("\n".join(L) + "\n")
