@@ -78,7 +78,7 @@ def read_notes() -> list[dict]:
         return []
     notes = tomllib.loads(NOTES.read_text()).get("equivalent", [])
     for i, note in enumerate(notes):
-        missing = {"module", "function", "mutated", "why"} - set(note)
+        missing = {"module", "function", "mutated"} - set(note) | ({"why"} if "why" not in note and "killed_by" not in note else set())
         if missing:
             sys.exit(f"{NOTES.name}: [[equivalent]] #{i + 1} lacks {sorted(missing)}")
     return notes
@@ -92,7 +92,11 @@ def annotate(entry: dict, module: str, notes: list[dict]) -> None:
         wanted = [note["mutated"]] if isinstance(note["mutated"], str) else note["mutated"]
         if note["module"] == module and note["function"] == entry["function"] and \
                 norm(entry["mutated"]) in [norm(w) for w in wanted]:
-            entry["why"] = " ".join(note["why"].split())
+            if "killed_by" in note:  # a test added after the module's last run, checked by applying the mutant
+                entry["why"] = (f"killed by `{note['killed_by']}`, added after this run (checked by applying the "
+                                f"mutant by hand; the next run measures it)")
+            else:
+                entry["why"] = " ".join(note["why"].split())
             return
 
 

@@ -456,3 +456,14 @@ def test_fallback_gets_the_tolerances_and_the_solver_settings(paper):
     assert bool(loose.converged[0]) and float(loose.pos_err[0]) <= 1e-3 and float(loose.rot_err[0]) <= 1e-2
     few = solve_analytic(paper, T, q0=q, seed=0, max_seeds=1, max_iter=1, refine_iters=1)
     assert int(few.seeds[0]) == 1 and int(few.iterations[0]) <= 2
+
+
+def test_fallback_gets_the_rotation_tolerance(paper):
+    """The rotation tolerance reaches the fallback too: with rot_tol = 0 nothing converges (no
+    error is exactly zero), where LM's default tolerance would have accepted the same q."""
+    q = paper.home.clone().to(F64)
+    q[2] = -math.pi / 2
+    T = paper.fk(q).clone()
+    T[:3, 3] *= 1 + 0.0005 / float(T[:3, 3].norm())
+    res = solve_analytic(paper, T.unsqueeze(0), q0=q, pos_tol=1e-3, rot_tol=0.0, seed=0)
+    assert not bool(res.converged[0]) and float(res.rot_err[0]) > 0.0
