@@ -479,3 +479,13 @@ def test_pose_error_for_every_batch_rank(shape):
     assert dw.shape == shape + (3,)
     assert torch.allclose(dw, w, rtol=0, atol=LOG_TOL)
     assert torch.all(dp == 0)
+
+
+def test_fk_chain_names_the_type_of_a_non_tensor_q():
+    """A list of angles gets the named TypeError before anything reads ``q.shape``."""
+    from dhlearn import load_robot
+    from dhlearn.kinematics.dh import fk_chain
+
+    r = load_robot("paper6r")
+    with pytest.raises(TypeError, match=r"q must be a torch.Tensor of shape \(\.\.\., 6\), got list"):
+        fk_chain([0.0] * 6, r.alpha, r.a, r.d, r.theta_offset, r.convention)

@@ -418,6 +418,8 @@ def fk_chain(
         ``T_base_tool``: (..., 4, 4); with ``all_frames``, also ``T_base_frames``:
         (..., n+1, 4, 4) holding frames 0 (the base) to n (before the tool transform).
     """
+    if not isinstance(q, Tensor):  # before q.shape: a list gets the named TypeError, not an AttributeError
+        check_joint_shape(q, alpha.shape[-1])
     batch = q.shape[:-1]
     if not all_frames and all(map(_is_const, (alpha, a, d, theta_offset))) and math.prod(batch) <= _FEW:
         check_joint_shape(q, len(alpha))
