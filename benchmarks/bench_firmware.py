@@ -49,7 +49,6 @@ from dhlearn.config import load_robot_config  # noqa: E402
 from dhlearn.machine import machine_summary  # noqa: E402
 from dhlearn.mcu.qemu import build_firmware  # noqa: E402
 from dhlearn.protocol.client import McuClient  # noqa: E402
-from dhlearn.protocol.messages import McuState  # noqa: E402
 
 CFG = load_robot_config("paper6r")
 

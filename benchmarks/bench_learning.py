@@ -159,7 +159,7 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
                                if beat else "No fixed controller beats the best learned policy here (within 1 mm).")]
                 tie = [f for f in fixed if f["success_1mm"] == best_l["success_1mm"] and f["median_mm"] < best_l["median_mm"]]
                 if not beat and tie:
-                    lines.append(f"**At equal success, a fixed controller is more precise** (median final distance): "
+                    lines.append("**At equal success, a fixed controller is more precise** (median final distance): "
                                  + ", ".join(f"{f['controller']} {_fmt(f['median_mm'], 'mm')} mm" for f in tie)
                                  + f" vs {best_l['controller']} {_fmt(best_l['median_mm'], 'mm')} mm.")
             lines.append("")

@@ -24,7 +24,6 @@ plus home and random starts over the same goals and the ideal and delay + noise 
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import shutil

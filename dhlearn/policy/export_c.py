@@ -184,7 +184,6 @@ class _Emitter:
         loop = f"for (int i = 0; i < {size}; i++) "
         if op in _BINARY or op in ("Max", "Min"):
             ins = list(n.input)
-            acc_name = ins[0]
             if len(ins) > 2 and op not in ("Max", "Min"):
                 raise CExportError(f"{op} with {len(ins)} inputs")
             c = self.out(o)
@@ -192,7 +191,6 @@ class _Emitter:
             for other in ins[1:]:
                 b = f"{self.ref(other)}[{self.index(other, oshape)}]"
                 expr = _BINARY[op].format(a=expr, b=b)
-            del acc_name
             self.body.append(loop + f"{c}[i] = {expr};")
         elif op in _UNARY:
             a = f"{self.ref(n.input[0])}[{self.index(n.input[0], oshape)}]"
