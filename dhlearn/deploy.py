@@ -93,6 +93,9 @@ class DeployResult:
         tool: (K + 1, 3) tool point of each ``q`` (m), from the graph.
         t: (K + 1,) host time of each sample, from the first (s).
         targets: (K, n) joint targets sent (rad).
+        mcu_t_us: (K + 1,) the MCU's clock (``t_us`` of its JOINT_STATE, wrapping at 2**32) at
+            each sample, and ``accept_t_us``: (K,) at which it accepted each target (its reply):
+            with the servo rate, what the MCU did can be replayed tick by tick.
         latency_s: (K,) one step: state received -> observation -> ONNX -> frame written (s).
         cycle_s: (K,) the host's whole period: GET_STATE sent -> state received -> ... -> frame
             written (s), settle waits included.
@@ -109,6 +112,8 @@ class DeployResult:
     targets: np.ndarray
     latency_s: np.ndarray
     cycle_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mcu_t_us: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    accept_t_us: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     settle_waits: int = 0
     overruns: int = 0
     wall_s: float = 0.0
@@ -150,7 +155,8 @@ class DeployResult:
             "goal_m": self.goal.tolist(), "error_m": self.error_m, "steps": self.steps, "wall_s": self.wall_s,
             "rate_hz": self.rate_hz, "settle_waits": self.settle_waits, "overruns": self.overruns,
             "latency_s": self.latency_s.tolist(), "cycle_s": self.cycle_s.tolist(), "q": self.q.tolist(), "tool_m": self.tool.tolist(),
-            "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu": self.mcu, "link": self.link,
+            "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu_t_us": self.mcu_t_us.tolist(),
+            "accept_t_us": self.accept_t_us.tolist(), "mcu": self.mcu, "link": self.link,
         }
 
     def summary(self) -> str:
@@ -332,6 +338,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     qs: list[np.ndarray] = []
     ps: list[np.ndarray] = []
     ts: list[float] = []
+    t_mcu: list[int] = []
+    t_acc: list[int] = []
     sent: list[np.ndarray] = []
     lat: list[float] = []
     cyc: list[float] = []
@@ -379,6 +387,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             qs.append(q)
             ps.append(out.tool_position)
             ts.append(time.monotonic() - t0)
+            t_mcu.append(st.t_us)
             within = within + 1 if d < tol_m else 0
             if stop_on_success and within >= hold_periods:
                 outcome = "success"
@@ -400,6 +409,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             t_accept_us = reply.t_us
             q_target = out.q_target_next
             sent.append(q_target)
+            t_acc.append(t_accept_us)
             if echo is not None and ts[-1] - (last_echo - t0) >= 0.5:
                 last_echo = time.monotonic()
                 echo(f"t {ts[-1]:5.2f} s  step {len(sent):4d}  tool error {d * 1e3:8.2f} mm")
@@ -432,5 +442,6 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         q=np.asarray(qs, dtype=np.float64).reshape(-1, n), tool=np.asarray(ps, dtype=np.float64).reshape(-1, 3),
         t=np.asarray(ts, dtype=np.float64), targets=np.asarray(sent, dtype=np.float64).reshape(-1, n),
         latency_s=np.asarray(lat, dtype=np.float64), cycle_s=np.asarray(cyc, dtype=np.float64), settle_waits=waits, overruns=overruns,
+        mcu_t_us=np.asarray(t_mcu, dtype=np.int64), accept_t_us=np.asarray(t_acc, dtype=np.int64),
         wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats,
     )

@@ -5,16 +5,29 @@
   the observation's damped least-squares slice (``dls``), i.e. a resolved-rate controller in an
   SB3 policy. It reaches goals, saturates its actions far from them, and goes through exactly
   the same export and deploy path as a trained policy.
+
+And the references for a deployed run (``dhlearn deploy --json``), which do not depend on when the
+host's samples happened to land in real time (a sample 1 ms late finds a saturated joint two
+servo ticks further, so a wall-clock-aligned env rollout is not a reference):
+
+- :func:`replay_mcu`: the MCU's motion given the targets it accepted and when (its own clock),
+  replayed tick by tick through :func:`dhlearn.actuator.track_targets`;
+- :func:`env_targets`: the env's policy step (``predict`` on the env's own observation) from each
+  state the deploy loop measured: the targets the env would have sent.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 
+from dhlearn.actuator import clamp_targets, track_targets
 
-__all__ = ["make_trained_run", "make_resolved_rate_run", "SHIPPED_RUNS"]
+
+__all__ = ["make_trained_run", "make_resolved_rate_run", "replay_mcu", "env_targets", "SHIPPED_RUNS"]
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_RUNS = ROOT / "runs"
@@ -77,3 +90,69 @@ def make_resolved_rate_run(run: Path, gain: float = 1.0) -> Path:
             out.weight[i, n + i] = -gain
     model.save(run / "model.zip")
     return run
+
+
+def _ticks(t_us: np.ndarray, t_ref: int, rate_hz: int) -> np.ndarray:
+    """Servo tick index (since the MCU's boot) at MCU times ``t_us`` (wrapping at 2**32),
+    unwrapped against ``t_ref``, the first sample: the firmware ticks at boot + k / rate."""
+    t = t_ref + ((np.asarray(t_us, dtype=np.int64) - t_ref) & 0xFFFFFFFF)
+    return (t * rate_hz) // 1_000_000
+
+
+def replay_mcu(res: dict[str, Any], config: Any) -> np.ndarray:
+    """The joint positions the MCU must have reported at each sample of a deployed run: (K + 1, n).
+
+    Starts from the first measured state (the arm holding after ENABLE: its target is where it
+    is); each accepted target (float32 on the wire, clamped into the limits as the firmware does)
+    is tracked from the servo tick of its acceptance on, at the config's velocity limits.
+    ``res``: the ``--json`` of ``dhlearn deploy`` (``q``, ``targets``, ``mcu_t_us``,
+    ``accept_t_us``, ``mcu.servo_rate_hz``)."""
+    rate = int(res["mcu"]["servo_rate_hz"])
+    q_meas = np.asarray(res["q"], dtype=np.float64)
+    t_s = np.asarray(res["mcu_t_us"], dtype=np.int64)
+    t_a = np.asarray(res["accept_t_us"], dtype=np.int64)
+    targets = np.asarray(res["targets"], dtype=np.float64).reshape(len(t_a), -1)
+    assert len(t_s) == len(q_meas) == len(t_a) + 1, "a sample time per state, an acceptance time per target"
+    s_tick, a_tick = _ticks(t_s, int(t_s[0]), rate), _ticks(t_a, int(t_s[0]), rate)
+    assert np.all(s_tick[:-1] <= a_tick) and np.all(a_tick <= s_tick[1:]), "sample, accept, sample, ... in MCU time"
+    lo, hi = np.asarray(config.lower, np.float64), np.asarray(config.upper, np.float64)
+    v = np.asarray(config.velocity, dtype=np.float64)
+    dt = 1.0 / rate
+    q = q_meas[0].copy()
+    target = q.copy()
+    out = [q.copy()]
+    for j in range(len(t_a)):
+        q, _ = track_targets(q, target, v, float(a_tick[j] - s_tick[j]) * dt)  # the previous target
+        target = clamp_targets(targets[j].astype(np.float32).astype(np.float64), lo, hi)
+        q, _ = track_targets(q, target, v, float(s_tick[j + 1] - a_tick[j]) * dt)
+        out.append(q.copy())
+    return np.asarray(out)
+
+
+def env_targets(run: Path, res: dict[str, Any], **env_kwargs: Any) -> np.ndarray:
+    """The targets the env's policy step gives from each measured state of a deployed run:
+    (K, n). State j is ``(q[j], targets[j - 1])`` (the env starts with ``q_target = q``, float32
+    as deploy does), the observation the env's own, the action the run's deterministic
+    ``predict``. ``env_kwargs`` override the run's task settings (e.g. ``actuator=None``)."""
+    from dhlearn.policy.export import load_run
+    from envs.reach import ReachEnv
+
+    loaded = load_run(run)
+    model = loaded["model"]
+    q_meas = np.asarray(res["q"], dtype=np.float64)
+    sent = np.asarray(res["targets"], dtype=np.float64).reshape(-1, q_meas.shape[1])
+    goal = np.asarray(res["goal_m"], dtype=np.float64)
+    env = ReachEnv(**{**loaded["task_kwargs"], "terminate_on_success": False, **env_kwargs})
+    env.reset(options={"goal": goal, "q": q_meas[0]})
+    dtype = env.task.dtype
+    prev = q_meas[0].astype(np.float32).astype(np.float64)
+    out = []
+    for j in range(len(sent)):
+        env._q = torch.as_tensor(q_meas[j], dtype=dtype).reshape(1, -1)
+        env._q_target = torch.as_tensor(prev, dtype=dtype).reshape(1, -1)
+        env._act = env.task.actuator_state(env._q, env._q_target)
+        obs = env.task.observe(env._q, env._q_target, env._goal)[0].numpy().astype(np.float32)
+        env.step(model.predict(obs, deterministic=True)[0])
+        out.append(env._q_target[0].double().numpy())
+        prev = sent[j]
+    return np.asarray(out)

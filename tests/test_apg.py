@@ -225,7 +225,8 @@ def test_reach_v2_random_starts_no_closed_form_and_a_stateful_actuator():
 
 SHIPPED_APG = ROOT / "runs" / "reach_apg"
 DEPLOY_REACH_TOL = 0.005  # m: the issue's success radius
-DEPLOY_PARITY_TOL = 1e-4  # rad: deployed joint trajectory vs the env rollout (as tests/test_deploy.py)
+DEPLOY_PARITY_TOL = 1e-4  # rad: a target deploy sent vs the env's policy step from the same state (as tests/test_deploy.py)
+DEPLOY_REPLAY_TOL = 1e-6  # rad: a measured state vs the servo-tick replay (float32 on the wire)
 
 
 def test_shipped_apg_policy_exports_and_deploys_through_the_protocol(tmp_path):
@@ -233,33 +234,35 @@ def test_shipped_apg_policy_exports_and_deploys_through_the_protocol(tmp_path):
     pty: the goal is reached and the joint trajectory equals the env's (ideal actuator, as the
     simulated firmware's) from the same start."""
     from dhlearn.policy.export import export_policy, load_run
-    from envs.reach import ReachEnv
-    from test_deploy import Sim, _deploy_proc
+    from test_deploy import LINK, RELAXED_SIM, Sim, _deploy_proc
 
     assert (SHIPPED_APG / "model.zip").exists(), f"no shipped APG policy at {SHIPPED_APG}: dhlearn train configs/train/reach_apg.yaml"
     onnx_path, _ = export_policy(SHIPPED_APG, tmp_path / "export", check_states=100)
     loaded = load_run(SHIPPED_APG)
     task = loaded["task"]
     goal = task.goals_from_uniform(torch.from_numpy(np.random.default_rng(11).random((1, 6))))[0].double().numpy()
-    sim = Sim()
+    sim = Sim(*RELAXED_SIM)
     try:
-        proc = _deploy_proc(onnx_path, sim.port, goal, tmp_path / "r.json", "--timeout", "20")
+        proc = _deploy_proc(onnx_path, sim.port, goal, tmp_path / "r.json", "--timeout", "20", *LINK)
         out, err = proc.communicate(timeout=60)
     finally:
         sim.stop()
     assert proc.returncode == 0, out + err
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["outcome"] == "success" and res["error_m"] < DEPLOY_REACH_TOL, {k: res[k] for k in res if k != "q"}
+    # as tests/test_deploy.py: each target the env's policy step from the measured state (ideal
+    # actuator, as the simulated firmware's), each state the servo-tick replay of what the MCU
+    # accepted when it did (neither depends on when the host's samples landed in real time)
+    from dhlearn.config import load_robot_config
+    from policy_helpers import env_targets, replay_mcu
+
     q = np.asarray(res["q"])
-    env = ReachEnv(**{**loaded["task_kwargs"], "actuator": None, "terminate_on_success": False})
-    obs, _ = env.reset(options={"goal": goal, "q": q[0]})
-    ref = [q[0]]
-    for _ in range(res["steps"]):
-        obs, _, _, _, info = env.step(loaded["model"].predict(obs, deterministic=True)[0])
-        ref.append(info["q"])
-    gap = np.abs(q - np.asarray(ref)).max(-1)
-    assert gap.max() < DEPLOY_PARITY_TOL, (f"deployed trajectory leaves the env's at step {int(np.argmax(gap > DEPLOY_PARITY_TOL))} "
+    assert res["steps"] >= 1 and q.shape == (res["steps"] + 1, 6)
+    gap = np.abs(np.asarray(res["targets"]) - env_targets(SHIPPED_APG, res, actuator=None)).max(-1)
+    assert gap.max() < DEPLOY_PARITY_TOL, (f"a target deploy sent leaves the env's at step {int(np.argmax(gap > DEPLOY_PARITY_TOL))} "
                                            f"of {len(gap)}: {out[-500:]}")
+    gap = np.abs(q - replay_mcu(res, load_robot_config())).max(-1)
+    assert gap.max() < DEPLOY_REPLAY_TOL, f"measured state {int(np.argmax(gap > DEPLOY_REPLAY_TOL))} is not the servo-tick replay's"
 
 
 def test_ik_guidance_targets_are_in_limit_solutions_of_the_goals():

@@ -1,8 +1,11 @@
 """Closed-loop deployment end to end: ``dhlearn mcu-sim`` on a real pty in its own process, and
 ``dhlearn deploy`` in another, with torch poisoned there (``sys.modules['torch'] = None``).
 
-The reference for the trajectory is the env (``envs.reach.ReachEnv`` stepped with SB3's
-``predict`` on the env's own observation), not the exported graph. Budget: about 35 s.
+The references for the trajectory are independent of when the host's samples landed in real
+time: every target sent is the env's policy step (``envs.reach.ReachEnv``, SB3's ``predict`` on
+the env's own observation) from the state deploy measured, not the exported graph; and every
+state measured is what the MCU's servo-tick model (dhlearn.actuator) gives for the targets it
+accepted, at the ticks it accepted them (its own clock). Budget: about 35 s.
 """
 
 from __future__ import annotations
@@ -22,12 +25,22 @@ from dhlearn.deploy import DeployError, deploy
 from dhlearn.policy.export import export_policy
 from dhlearn.protocol.client import McuClient
 from dhlearn.protocol.messages import FaultFlags, McuState
-from policy_helpers import SHIPPED_RUNS, make_resolved_rate_run
+from policy_helpers import SHIPPED_RUNS, env_targets, make_resolved_rate_run, replay_mcu
 
 SHIPPED = SHIPPED_RUNS / "reach_ppo"
 TOL_REACH = 0.005  # m: the deploy loop's success radius
-TOL_PARITY = 1e-4  # rad: deployed joint trajectory vs the env rollout of the same policy and goal
+TOL_PARITY = 1e-4  # rad: a target deploy sent vs the env's policy step from the same measured state
+TOL_REPLAY = 1e-6  # rad: a measured state vs the servo-tick replay of the accepted targets (float32 on the wire)
 HOLD_TOL = 1e-6  # rad: a holding arm does not move between two reads (float32 on the wire)
+START_S = 30.0  # s: a subprocess's start-up (imports, ONNX Runtime) on a loaded 2-core host
+FAULT_WAIT_S = 5.0  # s: for the simulator to run again after SIGCONT and report its latched fault
+# Where a test is not about the watchdog or the link timeout, neither must trip because a loaded
+# host starved a process for a few hundred ms: a 2 s session watchdog (40 periods of 50 ms) and a
+# 2 s link timeout. The link-loss test keeps them ordered as deployed (watchdog < link timeout)
+# with SIGSTOP making the loss certain, so it does not depend on the scheduler either.
+RELAXED_SIM = ("--watchdog-periods", "40")
+LOSS_SIM = ("--watchdog-periods", "20")  # 1 s
+LINK = ("--link-timeout", "2")
 
 DEPLOY = r"""
 import sys
@@ -49,8 +62,20 @@ class Sim:
         assert self.port.startswith("/dev/"), self.proc.stderr.read()  # type: ignore[union-attr]
 
     def state(self):
-        with McuClient(self.port, timeout=1.0) as c:
+        with McuClient(self.port, timeout=2.0) as c:
             return c.get_state()
+
+    def wait_state(self, ok, what: str, deadline_s: float = FAULT_WAIT_S):
+        """Poll the MCU's state until ``ok(state)``; fail naming ``what`` after ``deadline_s``.
+        (A process just resumed by SIGCONT may first send what it computed before it stopped.)"""
+        t_end = time.monotonic() + deadline_s
+        while True:
+            st = self.state()
+            if ok(st) or time.monotonic() > t_end:
+                break
+            time.sleep(0.02)
+        assert ok(st), f"{what}: still {st.state!r}, faults {st.faults!r} after {deadline_s} s"
+        return st
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -101,22 +126,6 @@ def _goal(seed: int) -> np.ndarray:
     return ReachTask().goals_from_uniform(u)[0].double().numpy()
 
 
-def _env_rollout(run: Path, goal: np.ndarray, steps: int) -> np.ndarray:
-    """Joint positions of the env over ``steps`` steps of the run's deterministic policy: (steps + 1, n)."""
-    from dhlearn.policy.export import load_run
-    from envs.reach import ReachEnv
-
-    loaded = load_run(run)  # the run's own algorithm and task settings
-    model = loaded["model"]
-    env = ReachEnv(**{**loaded["task_kwargs"], "terminate_on_success": False})
-    obs, _ = env.reset(options={"goal": goal})
-    qs = [env._q[0].double().numpy()]
-    for _ in range(steps):
-        obs, _, _, _, info = env.step(model.predict(obs, deterministic=True)[0])
-        qs.append(info["q"])
-    return np.asarray(qs)
-
-
 def _deploy_proc(onnx_path: Path, port: str, goal, out_json: Path, *extra: str) -> subprocess.Popen:
     args = ["deploy", str(onnx_path), "--port", port, "--goal", *[repr(float(v)) for v in goal],
             "--json", str(out_json), *extra]
@@ -125,32 +134,49 @@ def _deploy_proc(onnx_path: Path, port: str, goal, out_json: Path, *extra: str) 
 
 
 def _wait_progress(proc: subprocess.Popen, lines: int = 1) -> None:
-    """Block until deploy printed ``lines`` progress lines (one per 0.5 s of the loop)."""
-    for _ in range(lines):
-        line = proc.stdout.readline()  # type: ignore[union-attr]
-        assert line.startswith("t "), (line, proc.stderr.read() if proc.poll() is not None else "")  # type: ignore[union-attr]
+    """Block until deploy printed ``lines`` progress lines (one per 0.5 s of the loop). The
+    first comes after the start-up; ``readline`` has no timeout of its own, so a deploy that
+    hangs is killed after ``START_S`` (and the assertion shows what it printed)."""
+    import threading
+
+    watchdog = threading.Timer(START_S, proc.kill)
+    watchdog.start()
+    try:
+        for _ in range(lines):
+            line = proc.stdout.readline()  # type: ignore[union-attr]
+            if not line.startswith("t "):
+                proc.kill()
+                out, err = proc.communicate()
+                raise AssertionError(f"no progress line from deploy (got {line!r}, rc {proc.returncode}): {out}{err}")
+    finally:
+        watchdog.cancel()
 
 
 @pytest.mark.parametrize("which", ["shipped", "resolved_rate"])
 def test_deploy_reaches_goal_and_matches_env(which, request, sim, tmp_path):
     run, onnx_path = request.getfixturevalue(which)
     goal = _goal(7)
-    s = sim()
-    proc = _deploy_proc(onnx_path, s.port, goal, tmp_path / "r.json", "--timeout", "8")
+    s = sim(*RELAXED_SIM)
+    proc = _deploy_proc(onnx_path, s.port, goal, tmp_path / "r.json", "--timeout", "30", *LINK)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, out + err
     assert "final tool error:" in out
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["outcome"] == "success" and res["error_m"] < TOL_REACH
     q = np.asarray(res["q"])
-    ref = _env_rollout(run, goal, res["steps"])
-    assert q.shape == ref.shape and res["steps"] >= 5
-    assert np.max(np.abs(q - ref)) < TOL_PARITY  # the whole trajectory, the final state included
-    # the env agrees that the goal is reached at that step
+    assert res["steps"] >= 5 and q.shape == (res["steps"] + 1, 6)
+    # every target is the env's policy step from the state deploy measured
+    ref_targets = env_targets(run, res)
+    assert np.max(np.abs(np.asarray(res["targets"]) - ref_targets)) < TOL_PARITY
+    # every state is what the servo-tick model makes of the targets the MCU accepted, when it did
+    from dhlearn.config import load_robot_config
+
+    assert np.max(np.abs(q - replay_mcu(res, load_robot_config()))) < TOL_REPLAY  # the final state included
+    # the kinematics (not the graph's tool output) agree that the goal is reached
     from dhlearn.robot import load_robot
 
-    p_env = load_robot().fk(torch.as_tensor(ref[-1]))[:3, 3].numpy()
-    assert np.linalg.norm(p_env - goal) < TOL_REACH
+    p = load_robot().fk(torch.as_tensor(q[-1]))[:3, 3].numpy()
+    assert np.linalg.norm(p - goal) < TOL_REACH
     # the arm stays where deploy left it: disabled, holding
     st1 = s.state()
     time.sleep(0.1)
@@ -161,22 +187,23 @@ def test_deploy_reaches_goal_and_matches_env(which, request, sim, tmp_path):
 
 def test_link_loss_watchdog_holds_and_deploy_exits_clearly(slow_policy, sim, tmp_path):
     _, onnx_path = slow_policy
-    s = sim()
-    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    s = sim(*LOSS_SIM)
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20", *LINK)
     _wait_progress(proc)
     s.proc.send_signal(signal.SIGSTOP)  # the MCU's link goes silent mid-run
     try:
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=60)
     finally:
         s.proc.send_signal(signal.SIGCONT)
     assert proc.returncode == 3, out + err
     assert "link lost" in err and "watchdog" in err
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["outcome"] == "link_lost" and res["steps"] >= 5
-    st1 = s.state()
+    st1 = s.wait_state(lambda st: st.state != McuState.ENABLED, "the watchdog latches a fault")
     time.sleep(0.15)
     st2 = s.state()
     assert st1.state == McuState.FAULT and st1.faults & FaultFlags.WATCHDOG
+    assert st2.state == McuState.FAULT
     assert np.max(np.abs(st2.q - st1.q)) < HOLD_TOL  # holding
     # it holds the last target it accepted (reached within its period), not home nor the goal
     last = np.asarray(res["targets"][-1])
@@ -186,22 +213,22 @@ def test_link_loss_watchdog_holds_and_deploy_exits_clearly(slow_policy, sim, tmp
 
 def test_sim_killed_mid_run(slow_policy, sim, tmp_path):
     _, onnx_path = slow_policy
-    s = sim()
-    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    s = sim(*RELAXED_SIM)
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20", *LINK)
     _wait_progress(proc)
     s.proc.kill()
-    out, err = proc.communicate(timeout=20)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 3, out + err
     assert "link lost" in err
 
 
 def test_ctrl_c_disables_and_holds(slow_policy, sim, tmp_path):
     _, onnx_path = slow_policy
-    s = sim()
-    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20")
+    s = sim(*RELAXED_SIM)
+    proc = _deploy_proc(onnx_path, s.port, _goal(3), tmp_path / "r.json", "--timeout", "20", *LINK)
     _wait_progress(proc)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=20)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, out + err
     assert "interrupted" in err
     st1 = s.state()
@@ -218,8 +245,8 @@ def test_limits_mismatch_refused_before_enable(resolved_rate, sim, tmp_path, roo
     other = tmp_path / "paper6r_other.yaml"
     other.write_text(text.replace("upper: 2.0943951, velocity: 2.0", "upper: 2.0, velocity: 2.0"))
     s = sim("--robot", str(other))
-    proc = _deploy_proc(onnx_path, s.port, _goal(7), tmp_path / "r.json")
-    out, err = proc.communicate(timeout=30)
+    proc = _deploy_proc(onnx_path, s.port, _goal(7), tmp_path / "r.json", *LINK)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 2, out + err
     assert "limits hash" in err and "refused" in err
     st = s.state()

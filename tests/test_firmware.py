@@ -427,7 +427,8 @@ def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
 # ----------------------------------------------------------------------------- deploy end to end
 
 TOL_REACH = 0.005  # m: the issue's figure
-TOL_PARITY = 1e-4  # rad: QEMU trajectory vs the Python simulator's and the env's (float32 on the MCU)
+TOL_PARITY = 1e-4  # rad: a target deploy sent vs the env's policy step from the same measured state
+TOL_REPLAY = 1e-6  # rad: a measured state vs the servo-tick replay of the accepted targets (float32 on the wire)
 
 
 @pytest.fixture(scope="module")
@@ -441,9 +442,9 @@ def shipped(tmp_path_factory):
 
 
 def _deploy(onnx_path: Path, port: str, goal, out: Path) -> dict:
-    from test_deploy import _deploy_proc
+    from test_deploy import LINK, _deploy_proc
 
-    proc = _deploy_proc(onnx_path, port, goal, out, "--timeout", "8")
+    proc = _deploy_proc(onnx_path, port, goal, out, "--timeout", "30", *LINK)
     stdout, stderr = proc.communicate(timeout=90)
     assert proc.returncode == 0, stdout + stderr
     return json.loads(out.read_text())
@@ -452,9 +453,10 @@ def _deploy(onnx_path: Path, port: str, goal, out: Path) -> dict:
 @needs_qemu
 def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp_path):
     """The shipped policy reaches its goal through the C firmware, on the same trajectory as
-    through the Python simulator and as the env's rollout (within 1e-4 rad)."""
+    through the Python simulator: each target the env's policy step (within 1e-4 rad) and each
+    state the servo-tick model's for the targets the MCU accepted (within 1e-6 rad)."""
     from conformance.impl_qemu import QemuMcu
-    from test_deploy import Sim, _env_rollout, _goal
+    from test_deploy import RELAXED_SIM, Sim, _goal
 
     run, onnx_path = shipped
     goal = _goal(7)
@@ -473,36 +475,35 @@ def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp
 
         @contextlib.contextmanager
         def cm():  # type: ignore[no-untyped-def]
-            s = Sim()
+            s = Sim(*RELAXED_SIM)
             try:
                 yield s.port
             finally:
                 s.stop()
         return cm()
 
-    def run_with_parity(ports, name):  # type: ignore[no-untyped-def]
-        # A host sample taken late (a loaded machine) finds a saturated joint one or more servo
-        # ticks further on (1.5 rad/s x 1 ms = 1.5e-3 rad per tick), which deploy cannot undo; it
-        # happens with the Python simulator too (test_deploy). So a trajectory gets a second run,
-        # with the first one's deviation printed; the reach itself must succeed every time.
-        for attempt in (1, 2):
-            with ports() as port:
-                res = _deploy(onnx_path, port, goal, tmp_path / f"{name}{attempt}.json")
-            assert res["outcome"] == "success" and res["error_m"] < TOL_REACH, res["message"]
-            q = np.asarray(res["q"])
-            ref = _env_rollout(run, goal, res["steps"])
-            assert q.shape == ref.shape and res["steps"] >= 5
-            worst = float(np.max(np.abs(q - ref)))
-            if worst < TOL_PARITY:
-                return q
-            print(f"{name} attempt {attempt}: trajectory off the env's by {worst:.2e} rad = "
-                  f"{worst / (max(CFG.velocity) * SERVO_S):.1f} servo ticks at the velocity limit (a late sample)")
-        raise AssertionError(f"{name}: trajectory off the env's by {worst:.2e} rad in two runs")
+    from policy_helpers import env_targets, replay_mcu
 
-    q_fw = run_with_parity(qemu_port, "qemu")
-    q_py = run_with_parity(sim_port, "sim")
-    n = min(len(q_fw), len(q_py))
-    assert np.max(np.abs(q_fw[:n] - q_py[:n])) < TOL_PARITY
+    def run_checked(ports, name):  # type: ignore[no-untyped-def]
+        # References that do not depend on when the host's samples landed in real time (a sample
+        # 1 ms late finds a saturated joint a servo tick further on): every target is the env's
+        # policy step from the measured state, every measured state the servo-tick replay of the
+        # targets this MCU accepted, at the ticks of its own clock.
+        with ports() as port:
+            res = _deploy(onnx_path, port, goal, tmp_path / f"{name}.json")
+        assert res["outcome"] == "success" and res["error_m"] < TOL_REACH, res["message"]
+        q = np.asarray(res["q"])
+        assert res["steps"] >= 5 and q.shape == (res["steps"] + 1, 6)
+        worst = float(np.max(np.abs(np.asarray(res["targets"]) - env_targets(run, res))))
+        assert worst < TOL_PARITY, f"{name}: a target is off the env's policy step by {worst:.2e} rad"
+        worst = float(np.max(np.abs(q - replay_mcu(res, CFG))))
+        assert worst < TOL_REPLAY, (f"{name}: a measured state is off the servo-tick replay by {worst:.2e} rad = "
+                                    f"{worst / (max(CFG.velocity) * SERVO_S):.1f} servo ticks at the velocity limit")
+        return res
+
+    # the C firmware and the Python simulator: the same model of the same commands
+    run_checked(qemu_port, "qemu")
+    run_checked(sim_port, "sim")
 
 
 @needs_qemu

@@ -214,6 +214,9 @@ class McuClient:
         self._session = 0  # the session id of the last handshake (0: none)
         self._counter = 0  # the last session counter sent
         self._target_seqs: dict[int, int] = {}  # counter -> frame seq of recent targets
+        # counter -> the first JOINT_STATE echoing it: the MCU's reply on accepting the target
+        # (a later stream frame echoes it too, with a later t_us)
+        self._first_echo: dict[int, JointState] = {}
         self._enabled_here = False
         self._closed = False
         # a lone delimiter ends whatever partial frame the MCU may have buffered
@@ -362,6 +365,8 @@ class McuClient:
             raise HandshakeError("MCU refused the HELLO (hello_ok = 0, no session)")
         self.info, self.config, self._n = info, config, config.n_joints
         self._session, self._counter = info.session_id, 0
+        self._target_seqs.clear()  # counters restart in the new session
+        self._first_echo.clear()
         return info
 
     def _require_handshake(self) -> int:
@@ -461,8 +466,8 @@ class McuClient:
                 if isinstance(r, Nack) and r.seq == seq and r.msg_type == int(SetJointTargets.TYPE):
                     self._replies.remove(r)
                     raise McuNackError(r, "SET_JOINT_TARGETS")
-            st = self._latest_state
-            if st is not None and st.last_target_counter == counter and self._state_count > self._state_returned:
+            st = self._first_echo.pop(counter, None)
+            if st is not None:
                 self._state_returned = self._state_count
                 return st
             return None
@@ -623,6 +628,11 @@ class McuClient:
             self._latest_state = msg
             self._latest_state_time = now
             self._state_count += 1
+            c = msg.last_target_counter
+            if c in self._target_seqs and c not in self._first_echo:
+                if len(self._first_echo) >= 64:  # echoes nobody waited for: keep the newest
+                    del self._first_echo[next(iter(self._first_echo))]
+                self._first_echo[c] = msg
         elif isinstance(msg, (Ack, Nack)):
             if isinstance(msg, Nack):
                 s.nacks += 1

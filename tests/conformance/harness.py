@@ -23,8 +23,10 @@ import select
 import socket
 import subprocess
 import sys
+import threading
 import time
 import tty
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -38,6 +40,7 @@ import spec_codec as spec  # noqa: E402
 
 START_TIMEOUT = 30.0  # s: a cold Python (or QEMU) start on a shared machine
 REPLY_TIMEOUT = 1.0  # s: an answer the spec says comes at once
+HEARTBEAT_S = 0.05  # s: keepalive period, a fifth of paper6r's 250 ms session watchdog
 IMPLEMENTATIONS: dict[str, type["McuImpl"]] = {}
 
 
@@ -274,6 +277,30 @@ class SpecHost:
         self.counter = 0
         self.replies: list[spec.Reply] = []
         self.sent: list[bytes] = []
+        # held while a frame takes its seq (and counter) and is written, so that a keepalive
+        # thread's HEARTBEAT never lands between a command's seq and its frame
+        self._lock = threading.RLock()
+
+    @contextmanager
+    def keepalive(self, period: float = HEARTBEAT_S):
+        """HEARTBEATs in the open session every ``period`` s from a thread, for tests that are not
+        about the watchdog: on a loaded host two commands of a test may be more than the 250 ms
+        watchdog apart, and its NO_SESSION would hide what the test checks."""
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(period):
+                with self._lock:
+                    if self.session:
+                        self.write(self.frame(spec.HEARTBEAT, self.tag()))
+
+        t = threading.Thread(target=beat, name="spec-host-keepalive", daemon=True)
+        t.start()
+        try:
+            yield self
+        finally:
+            stop.set()
+            t.join()
 
     def frame(self, msg_type: int, payload: bytes = b"", **kw) -> bytes:  # type: ignore[no-untyped-def]
         if self.key is not None and "key" not in kw:
@@ -284,8 +311,9 @@ class SpecHost:
         return f
 
     def write(self, data: bytes) -> None:
-        self.sent.append(data)
-        self.link.write(data)
+        with self._lock:
+            self.sent.append(data)
+            self.link.write(data)
 
     def pump(self, timeout: float) -> list[spec.Reply]:
         new = self.stream.feed(self.link.read(timeout))
@@ -306,14 +334,25 @@ class SpecHost:
 
     def answer(self, data: bytes, seq: int, timeout: float = REPLY_TIMEOUT) -> spec.Reply | None:
         """Write a frame and wait for the ACK / NACK / INFO / JOINT_STATE that answers it."""
-        self.replies.clear()
-        self.write(data)
+        with self._lock:
+            self.replies.clear()
+            self.write(data)
+        return self._wait_answer(seq, timeout)
 
+    def _wait_answer(self, seq: int, timeout: float = REPLY_TIMEOUT) -> spec.Reply | None:
         def is_answer(r: spec.Reply) -> bool:
             if r.msg_type in (spec.ACK, spec.NACK):
                 return r.fields.get("seq") == seq
             return r.msg_type == spec.INFO
         return self.wait(is_answer, timeout)
+
+    def _send_own(self, msg_type: int, payload: bytes) -> int:
+        """Frame and write under the lock (seq and counter in writing order); returns the seq."""
+        with self._lock:
+            seq = self.seq
+            self.replies.clear()
+            self.write(self.frame(msg_type, payload))
+        return seq
 
     def tag(self) -> bytes:
         self.counter += 1
@@ -321,25 +360,35 @@ class SpecHost:
 
     def hello(self, limits_hash: int | None = None, n_joints: int = 6) -> dict:
         h = paper6r_limits_hash() if limits_hash is None else limits_hash
-        seq = self.seq
-        r = self.answer(self.frame(spec.HELLO, spec.p_hello(h, n_joints)), seq)
+        r = self._wait_answer(self._send_own(spec.HELLO, spec.p_hello(h, n_joints)))
         assert r is not None and r.msg_type == spec.INFO, f"no INFO answering HELLO: {r}"
         if r.fields["hello_ok"]:
-            self.session, self.counter = r.fields["session_id"], 0
+            with self._lock:  # a keepalive must not tag a frame with the new id and an old counter
+                self.session, self.counter = r.fields["session_id"], 0
         return r.fields
 
     def command(self, msg_type: int, extra: bytes = b"") -> spec.Reply | None:
-        seq = self.seq
-        return self.answer(self.frame(msg_type, self.tag() + extra), seq)
+        with self._lock:  # the counter (tag), the seq and the write in one go
+            seq = self._send_own(msg_type, self.tag() + extra)
+        return self._wait_answer(seq)
+
+    def command_as(self, session: int, msg_type: int, extra: bytes = b"") -> spec.Reply | None:
+        """A command tagged with another ``session`` id (and the next counter), while
+        :attr:`session` (and a keepalive) stays on the real one."""
+        with self._lock:
+            self.counter += 1
+            seq = self._send_own(msg_type, spec.p_session(session, self.counter) + extra)
+        return self._wait_answer(seq)
 
     def targets(self, q, flags: int = 0) -> spec.Reply | None:  # type: ignore[no-untyped-def]
         """SET_JOINT_TARGETS; returns the NACK, or the JOINT_STATE echoing its counter."""
-        seq = self.seq
-        self.replies.clear()
-        payload = spec.p_targets(self.session, self.counter + 1, q, flags)
-        self.counter += 1
-        c = self.counter
-        self.write(self.frame(spec.SET_JOINT_TARGETS, payload))
+        with self._lock:
+            seq = self.seq
+            self.replies.clear()
+            payload = spec.p_targets(self.session, self.counter + 1, q, flags)
+            self.counter += 1
+            c = self.counter
+            self.write(self.frame(spec.SET_JOINT_TARGETS, payload))
         # the reply has last_rx_seq == seq; a stream frame sent before the MCU read this one may
         # echo the same (stale) counter and must not be taken for it
         return self.wait(lambda r: (r.msg_type == spec.NACK and r.fields.get("seq") == seq)
@@ -347,8 +396,9 @@ class SpecHost:
                              and r.fields.get("last_rx_seq") == seq))
 
     def state(self) -> dict:
-        self.replies.clear()
-        self.write(self.frame(spec.GET_STATE))
+        with self._lock:
+            self.replies.clear()
+            self.write(self.frame(spec.GET_STATE))
         r = self.wait(lambda r: r.msg_type == spec.JOINT_STATE and "positions" in r.fields)
         assert r is not None, "no JOINT_STATE answering GET_STATE"
         return r.fields

@@ -68,35 +68,42 @@ def test_foreign_estop_stops_an_enabled_arm(mcu):
     """ESTOP in another version, with a payload byte, a wrong length field, or 6 bytes in all
     (the raw e-stop vectors), each to an arm moving in a valid session."""
     h = _host(mcu)
-    vecs = [v for v in VECTORS["raw_frames"] if v["expect"] == "estop"]
-    assert len(vecs) >= 4
-    for vec in vecs:
-        h.hello()
-        assert h.command(spec.CLEAR).msg_type == spec.ACK  # type: ignore[union-attr]
-        h.enable()
-        target = [q + 0.4 for q in HOME]
-        assert h.targets(target).msg_type == spec.JOINT_STATE  # type: ignore[union-attr]
-        time.sleep(0.05)
-        h.write(bytes.fromhex(vec["wire_hex"]))
-        r = h.wait(lambda r: r.msg_type == spec.ACK and r.fields["msg_type"] == spec.ESTOP)
-        assert r is not None and r.fields["state"] == spec.ESTOP_STATE, vec["name"]
-        q_stop = h.state()["positions"]
-        time.sleep(0.1)
-        st = h.state()
-        assert st["state"] == spec.ESTOP_STATE and st["faults"] & spec.FAULT_ESTOP, vec["name"]
-        assert _same_q(st["positions"], q_stop), vec["name"]
-        assert not _same_q(q_stop, target, 0.01), vec["name"]  # stopped short of the target
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        vecs = [v for v in VECTORS["raw_frames"] if v["expect"] == "estop"]
+        assert len(vecs) >= 4
+        for vec in vecs:
+            h.hello()
+            assert h.command(spec.CLEAR).msg_type == spec.ACK  # type: ignore[union-attr]
+            h.enable()
+            # each joint toward its farther limit, at least half its range away (>= 0.5 s of
+            # motion; a fixed offset from home would leave later vectors a shorter move from
+            # where the previous e-stop left the arm, done before a late e-stop arrives)
+            q_now = h.state()["positions"]
+            target = [lo + 0.05 if q - lo > hi - q else hi - 0.05 for q, lo, hi in zip(q_now, LOWER, UPPER)]
+            assert min(abs(t - q) / v for t, q, v in zip(target, q_now, VMAX)) > 0.5
+            assert h.targets(target).msg_type == spec.JOINT_STATE  # type: ignore[union-attr]
+            time.sleep(0.05)
+            h.write(bytes.fromhex(vec["wire_hex"]))
+            r = h.wait(lambda r: r.msg_type == spec.ACK and r.fields["msg_type"] == spec.ESTOP)
+            assert r is not None and r.fields["state"] == spec.ESTOP_STATE, vec["name"]
+            q_stop = h.state()["positions"]
+            time.sleep(0.1)
+            st = h.state()
+            assert st["state"] == spec.ESTOP_STATE and st["faults"] & spec.FAULT_ESTOP, vec["name"]
+            assert _same_q(st["positions"], q_stop), vec["name"]
+            assert not _same_q(q_stop, target, 0.01), vec["name"]  # stopped short of the target
 
 
 def test_estop_needs_no_session_and_latches(mcu):
     h = _host(mcu)
-    r = h.answer(h.frame(spec.ESTOP), 0)
-    assert r is not None and r.msg_type == spec.ACK and r.fields["state"] == spec.ESTOP_STATE
-    h.hello()  # a new session does not unlatch it
-    assert h.state()["state"] == spec.ESTOP_STATE
-    assert nack_code(h.command(spec.ENABLE)) == spec.ESTOPPED
-    assert h.command(spec.CLEAR).fields["state"] == spec.DISABLED  # type: ignore[union-attr]
-    h.enable()
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        r = h.answer(h.frame(spec.ESTOP), 0)
+        assert r is not None and r.msg_type == spec.ACK and r.fields["state"] == spec.ESTOP_STATE
+        h.hello()  # a new session does not unlatch it
+        assert h.state()["state"] == spec.ESTOP_STATE
+        assert nack_code(h.command(spec.ENABLE)) == spec.ESTOPPED
+        assert h.command(spec.CLEAR).fields["state"] == spec.DISABLED  # type: ignore[union-attr]
+        h.enable()
 
 
 def test_bad_crc_is_dropped_silently(mcu):
@@ -116,19 +123,18 @@ def test_bad_crc_is_dropped_silently(mcu):
 
 def test_no_session_no_motion(mcu):
     h = _host(mcu)
-    assert nack_code(h.command(spec.ENABLE)) == spec.NO_SESSION
-    assert nack_code(h.targets(HOME)) == spec.NO_SESSION
-    info = h.hello(limits_hash=0x12345678)  # wrong limits: no session
-    assert info["hello_ok"] == 0 and info["session_id"] == 0
-    assert nack_code(h.command(spec.ENABLE)) == spec.NO_SESSION
-    info = h.hello()
-    assert info["hello_ok"] == 1 and info["session_id"] != 0 and info["protocol_version"] == 2
-    real = h.session
-    for guess in (0, 1, real ^ 1, real + 1, 0xFFFFFFFF):
-        h.session = guess
-        assert nack_code(h.command(spec.ENABLE)) in (spec.BAD_SESSION, spec.NO_SESSION)
-    h.session = real
-    h.enable()
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        assert nack_code(h.command(spec.ENABLE)) == spec.NO_SESSION
+        assert nack_code(h.targets(HOME)) == spec.NO_SESSION
+        info = h.hello(limits_hash=0x12345678)  # wrong limits: no session
+        assert info["hello_ok"] == 0 and info["session_id"] == 0
+        assert nack_code(h.command(spec.ENABLE)) == spec.NO_SESSION
+        info = h.hello()
+        assert info["hello_ok"] == 1 and info["session_id"] != 0 and info["protocol_version"] == 2
+        real = h.session
+        for guess in (0, 1, real ^ 1, real + 1, 0xFFFFFFFF):
+            assert nack_code(h.command_as(guess, spec.ENABLE)) == spec.BAD_SESSION
+        h.enable()
 
 
 def test_counter_must_increase(mcu):
@@ -151,19 +157,19 @@ def test_counter_must_increase(mcu):
 
 def test_new_hello_ends_the_session_and_disables(mcu):
     h = _host(mcu)
-    h.hello()
-    h.enable()
-    old = h.session
-    assert h.targets([q + 0.3 for q in HOME]).msg_type == spec.JOINT_STATE  # type: ignore[union-attr]
-    info = h.hello()
-    assert info["session_id"] not in (0, old)
-    st = h.state()
-    assert st["state"] == spec.DISABLED and st["status"] & spec.ST_SESSION
-    q = st["positions"]
-    time.sleep(0.1)
-    assert _same_q(h.state()["positions"], q)  # held where it was
-    h.session = old
-    assert nack_code(h.command(spec.ENABLE)) == spec.BAD_SESSION
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        h.hello()
+        h.enable()
+        old = h.session
+        assert h.targets([q + 0.3 for q in HOME]).msg_type == spec.JOINT_STATE  # type: ignore[union-attr]
+        info = h.hello()
+        assert info["session_id"] not in (0, old)
+        st = h.state()
+        assert st["state"] == spec.DISABLED and st["status"] & spec.ST_SESSION
+        q = st["positions"]
+        time.sleep(0.1)
+        assert _same_q(h.state()["positions"], q)  # held where it was
+        assert nack_code(h.command_as(old, spec.ENABLE)) == spec.BAD_SESSION
 
 
 def test_watchdog_ends_the_session_within_its_period(mcu):
@@ -191,26 +197,28 @@ def test_watchdog_ends_the_session_within_its_period(mcu):
 
 def test_reserved_bits_are_refused(mcu):
     h = _host(mcu)
-    h.hello()
-    h.enable()
-    q0 = h.state()["positions"]
-    for flags in (0x02, 0x40, 0x80):
-        assert nack_code(h.targets([q + 0.2 for q in HOME], flags=flags)) == spec.RESERVED_BITS
-    assert nack_code(h.command(spec.SET_GRIPPER, struct.pack("<Bf", 0x01, 0.02))) == spec.RESERVED_BITS
-    time.sleep(0.1)
-    assert _same_q(h.state()["positions"], q0)
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        h.hello()
+        h.enable()
+        q0 = h.state()["positions"]
+        for flags in (0x02, 0x40, 0x80):
+            assert nack_code(h.targets([q + 0.2 for q in HOME], flags=flags)) == spec.RESERVED_BITS
+        assert nack_code(h.command(spec.SET_GRIPPER, struct.pack("<Bf", 0x01, 0.02))) == spec.RESERVED_BITS
+        time.sleep(0.1)
+        assert _same_q(h.state()["positions"], q0)
 
 
 def test_bad_targets_in_a_valid_session_move_nothing(mcu):
     h = _host(mcu)
-    h.hello()
-    h.enable()
-    q0 = h.state()["positions"]
-    for q_bad, code in [([math.nan] + HOME[1:], spec.NOT_FINITE), ([1e30] + HOME[1:], spec.OUT_OF_RANGE),
-                        (HOME[:5] + [UPPER[5] + 0.02], spec.OUT_OF_RANGE), (HOME[:5], spec.WRONG_JOINT_COUNT)]:
-        assert nack_code(h.targets(q_bad)) == code, q_bad
-    time.sleep(0.1)
-    assert _same_q(h.state()["positions"], q0)
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        h.hello()
+        h.enable()
+        q0 = h.state()["positions"]
+        for q_bad, code in [([math.nan] + HOME[1:], spec.NOT_FINITE), ([1e30] + HOME[1:], spec.OUT_OF_RANGE),
+                            (HOME[:5] + [UPPER[5] + 0.02], spec.OUT_OF_RANGE), (HOME[:5], spec.WRONG_JOINT_COUNT)]:
+            assert nack_code(h.targets(q_bad)) == code, q_bad
+        time.sleep(0.1)
+        assert _same_q(h.state()["positions"], q0)
 
 
 def test_second_host_cannot_take_over(mcu):
@@ -257,14 +265,15 @@ def test_second_host_cannot_take_over(mcu):
 
 def test_garbage_never_crashes_and_the_link_recovers(mcu):
     h = _host(mcu)
-    import random
+    with h.keepalive():  # not a watchdog test: a loaded host's pauses must not end the session
+        import random
 
-    rng = random.Random(3)
-    h.write(bytes(rng.randrange(1, 256) for _ in range(3000)))  # oversize run, no delimiter
-    h.write(b"\x00" + bytes(rng.randrange(256) for _ in range(5000)) + b"\x00")
-    time.sleep(0.1)
-    assert h.hello()["hello_ok"] == 1
-    h.enable()
+        rng = random.Random(3)
+        h.write(bytes(rng.randrange(1, 256) for _ in range(3000)))  # oversize run, no delimiter
+        h.write(b"\x00" + bytes(rng.randrange(256) for _ in range(5000)) + b"\x00")
+        time.sleep(0.1)
+        assert h.hello()["hello_ok"] == 1
+        h.enable()
 
 
 # ----------------------------------------------------------------------------- replay of a real session
