@@ -360,3 +360,58 @@ def test_session_lost_before_enable_is_reopened_once(resolved_rate):
         res = deploy(onnx_path, c, _goal(5), timeout_s=1.0, settle=False)
     assert port.stalled and fw.counters.sessions_opened == 2
     assert res.outcome in ("success", "timeout") and res.steps > 0
+
+
+def test_replay_is_the_simulators_motion_mid_move():
+    """The reference the deploy tests use (``replay_mcu``) against the simulated firmware itself,
+    on a clock the test sets: targets far beyond a period's reach, samples at uneven times while
+    the joints still move at their limits, so one servo tick early or late shows (1.5e-3 rad)."""
+    from dhlearn.config import load_robot_config
+    from dhlearn.mcu.firmware import Firmware, FirmwareSettings
+    from policy_helpers import replay_mcu
+
+    cfg = load_robot_config("paper6r")
+    fw = Firmware(cfg, FirmwareSettings(state_rate_hz=0), now=0.0)
+    clock = [0.0123]
+
+    class Port:
+        """In-process serial on the test's clock."""
+
+        def __init__(self) -> None:
+            self.rx = bytearray()
+
+        def write(self, data: bytes) -> int:
+            self.rx += fw.step(bytes(data), clock[0])
+            return len(data)
+
+        def read(self, n: int) -> bytes:
+            self.rx += fw.step(b"", clock[0])
+            out = bytes(self.rx[:n])
+            del self.rx[:n]
+            return out
+
+        def close(self) -> None:
+            pass
+
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(cfg.lower), np.asarray(cfg.upper)
+    with McuClient("inproc", serial_port=Port(), timeout=0.5) as c:
+        c.handshake(cfg)
+        c.enable()
+        st = c.get_state()
+        q, t_s, t_a, targets = [st.q], [st.t_us], [], []
+        for _ in range(12):
+            target = rng.uniform(lo, hi)  # mostly more than a 50 ms move away
+            clock[0] += rng.uniform(0.0, 0.004)
+            t_a.append(c.exchange(target).t_us)
+            targets.append(target)
+            clock[0] += rng.uniform(0.030, 0.070)
+            st = c.get_state()
+            q.append(st.q)
+            t_s.append(st.t_us)
+    res = {"q": np.asarray(q).tolist(), "targets": np.asarray(targets).tolist(), "mcu_t_us": t_s, "accept_t_us": t_a,
+           "mcu": {"servo_rate_hz": fw.settings.servo_rate_hz}}
+    q = np.asarray(q)
+    moving = np.abs(np.diff(q, axis=0)) > 0.9 * np.asarray(cfg.velocity) * 0.030  # at the limit over a sample gap
+    assert moving.sum() >= 12  # the check below sees tick timing
+    assert np.max(np.abs(q - replay_mcu(res, cfg))) < TOL_REPLAY
