@@ -24,10 +24,13 @@ Then ENABLE, and one period per control step (``1 / control.rate_hz``, 50 ms for
     SET_JOINT_TARGETS(q_target_next)        (the MCU's echo confirms it was accepted)
 
 The env's step holds each target for exactly one period before it samples ``q``; so that the
-deployed trajectory is the env's (the tests compare them to 1e-4 rad), a state sample taken
+deployed trajectory is the env's on an unloaded host, a state sample taken
 while the joints are still moving and less than one period plus one servo tick after the MCU
 accepted the target (measured on the MCU's clock, ``t_us``) is taken again once that time has
 passed (``settle``). Such waits happen only on saturated moves and cost at most about 2 ms.
+A sample that lands later still (a loaded host) finds a saturated joint further on; the result
+records the MCU's clock at each sample and acceptance (``mcu_t_us``, ``accept_t_us``), so the
+tests check the trajectory against the servo-tick model instead of wall-clock alignment.
 
 It stops safely on
 
