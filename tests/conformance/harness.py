@@ -39,7 +39,7 @@ sys.path.insert(0, str(HERE))  # spec_codec, fuzz
 import spec_codec as spec  # noqa: E402
 
 START_TIMEOUT = 30.0  # s: a cold Python (or QEMU) start on a shared machine
-REPLY_TIMEOUT = 1.0  # s: an answer the spec says comes at once
+REPLY_TIMEOUT = 3.0  # s: an answer the spec says comes at once (QEMU on a loaded 2-core host: over 1 s seen); waits end when it comes
 HEARTBEAT_S = 0.05  # s: keepalive period, a fifth of paper6r's 250 ms session watchdog
 IMPLEMENTATIONS: dict[str, type["McuImpl"]] = {}
 
