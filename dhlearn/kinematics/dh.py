@@ -419,7 +419,7 @@ def fk_chain(
         (..., n+1, 4, 4) holding frames 0 (the base) to n (before the tool transform).
     """
     if not isinstance(q, Tensor):  # before q.shape: a list gets the named TypeError, not an AttributeError
-        check_joint_shape(q, alpha.shape[-1])
+        check_joint_shape(q, alpha.shape[-1] if isinstance(alpha, Tensor) else len(alpha))
     batch = q.shape[:-1]
     if not all_frames and all(map(_is_const, (alpha, a, d, theta_offset))) and math.prod(batch) <= _FEW:
         check_joint_shape(q, len(alpha))
