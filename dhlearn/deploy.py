@@ -201,6 +201,36 @@ def _fault_text(st: JointState, watchdog_ms: int) -> str:
     return (f"the MCU's watchdog tripped (no command for {watchdog_ms} ms); it holds the arm")
 
 
+def _left_enabled_text(st: JointState, watchdog_ms: int, port_name: str) -> str:
+    """Why a run ends when a state frame no longer reads ENABLED (the arm holds either way)."""
+    if st.state in (McuState.FAULT, McuState.ESTOP):
+        return f"{_fault_text(st, watchdog_ms)}; clear it with dhlearn mcu clear --port {port_name}"
+    return "the MCU left ENABLED (disabled by another client?); it holds the arm"
+
+
+def _end_of_period(within: int, t: float, *, stop_on_success: bool, hold_periods: int, timeout_s: float,
+                   tol_m: float, where: str = "") -> tuple[str, str] | None:
+    """``(outcome, message)`` when the run ends after this period (then disable the arm), else None.
+
+    ``within``: periods in a row inside ``tol_m``; ``t``: seconds since the run started."""
+    if stop_on_success and within >= hold_periods:
+        return "success", (f"tool within {tol_m * 1e3:g} mm of the goal{where}"
+                           + (f" for {hold_periods} periods" if hold_periods > 1 else "") + "; arm disabled (holding)")
+    if t >= timeout_s:
+        return ("timeout" if stop_on_success else "success",
+                f"goal not reached within {timeout_s:g} s; arm disabled (holding)" if stop_on_success
+                else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
+    return None
+
+
+def _nack_outcome(e: McuNackError, port_name: str) -> tuple[str, str, bool]:
+    """``(outcome, message, disable)`` for a refused command: a latched fault or e-stop already holds
+    the arm (nothing to disable); any other refusal ends the run with a DISABLE."""
+    if e.code in (ErrorCode.FAULT_LATCHED, ErrorCode.ESTOPPED):
+        return "fault", f"{e}: the MCU holds the arm; clear it with dhlearn mcu clear --port {port_name}", False
+    return "refused", f"{e}; arm disabled (holding)", True
+
+
 def deploy(
     policy: str | Path | PolicyRuntime,
     port: str | McuClient,
@@ -377,10 +407,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                     waits += 1
             t_in = time.perf_counter()
             if st.state != McuState.ENABLED:
-                if st.state in (McuState.FAULT, McuState.ESTOP):
-                    outcome, message = "fault", f"{_fault_text(st, info.watchdog_ms)}; clear it with dhlearn mcu clear --port {port_name}"
-                else:
-                    outcome, message = "fault", "the MCU left ENABLED (disabled by another client?); it holds the arm"
+                outcome, message = "fault", _left_enabled_text(st, info.watchdog_ms, port_name)
                 break
             q = st.q
             if q_target is None:
@@ -392,16 +419,10 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             ts.append(time.monotonic() - t0)
             t_mcu.append(st.t_us)
             within = within + 1 if d < tol_m else 0
-            if stop_on_success and within >= hold_periods:
-                outcome = "success"
-                message = (f"tool within {tol_m * 1e3:g} mm of the goal"
-                           + (f" for {hold_periods} periods" if hold_periods > 1 else "") + "; arm disabled (holding)")
-                finish(True)
-                break
-            if ts[-1] >= timeout_s:
-                outcome = "timeout" if stop_on_success else "success"
-                message = (f"goal not reached within {timeout_s:g} s; arm disabled (holding)" if stop_on_success
-                           else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
+            end = _end_of_period(within, ts[-1], stop_on_success=stop_on_success, hold_periods=hold_periods,
+                                 timeout_s=timeout_s, tol_m=tol_m)
+            if end is not None:
+                outcome, message = end
                 finish(True)
                 break
             counter = client.set_joint_targets(out.q_target_next)
@@ -425,12 +446,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
         finish(True)
     except McuNackError as e:
-        if e.code in (ErrorCode.FAULT_LATCHED, ErrorCode.ESTOPPED):
-            outcome = "fault"
-            message = f"{e}: the MCU holds the arm; clear it with dhlearn mcu clear --port {port_name}"
-        else:
-            outcome, message = "refused", f"{e}; arm disabled (holding)"
-            finish(True)
+        outcome, message, disable = _nack_outcome(e, port_name)
+        finish(disable)
     except (McuTimeoutError, McuLinkError) as e:
         outcome = "link_lost"
         message = (f"link lost after {len(sent)} steps: {e}. The MCU's watchdog ({info.watchdog_ms} ms without a "

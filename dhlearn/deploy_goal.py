@@ -27,11 +27,12 @@ from typing import Any, Callable
 import numpy as np
 
 from dhlearn.deploy import DEFAULT_HOLD_PERIODS, DEFAULT_LINK_TIMEOUT_S, DEFAULT_TIMEOUT_S, DEFAULT_TOL_M
-from dhlearn.deploy import DeployError, DeployResult, _check_goal, _check_limits_hash, _fault_text, _handshake
+from dhlearn.deploy import (DeployError, DeployResult, _check_goal, _check_limits_hash, _end_of_period, _fault_text,
+                            _handshake, _left_enabled_text, _nack_outcome)
 from dhlearn.policy.metadata import PolicyError
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import McuClient, McuError, McuLinkError, McuNackError, McuTimeoutError
-from dhlearn.protocol.messages import ErrorCode, InfoFlags, McuState, StatusFlags
+from dhlearn.protocol.messages import InfoFlags, McuState, StatusFlags
 
 __all__ = ["deploy_on_mcu"]
 
@@ -137,10 +138,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             st = client.get_state(timeout=link_timeout_s)
             cyc.append(time.perf_counter() - t_req)
             if st.state != McuState.ENABLED:
-                if st.state in (McuState.FAULT, McuState.ESTOP):
-                    outcome, message = "fault", f"{_fault_text(st, info.watchdog_ms)}; clear it with dhlearn mcu clear --port {port_name}"
-                else:
-                    outcome, message = "fault", "the MCU left ENABLED (disabled by another client?); it holds the arm"
+                outcome, message = "fault", _left_enabled_text(st, info.watchdog_ms, port_name)
                 break
             q = st.q
             p = rt.tool_position(q)
@@ -153,16 +151,10 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                 finish()
                 break
             within = within + 1 if d < tol_m else 0
-            if stop_on_success and within >= hold_periods:
-                outcome = "success"
-                message = (f"tool within {tol_m * 1e3:g} mm of the goal (policy on the MCU)"
-                           + (f" for {hold_periods} periods" if hold_periods > 1 else "") + "; arm disabled (holding)")
-                finish()
-                break
-            if ts[-1] >= timeout_s:
-                outcome = "timeout" if stop_on_success else "success"
-                message = (f"goal not reached within {timeout_s:g} s; arm disabled (holding)" if stop_on_success
-                           else f"ran {timeout_s:g} s as asked; arm disabled (holding)")
+            end = _end_of_period(within, ts[-1], stop_on_success=stop_on_success, hold_periods=hold_periods,
+                                 timeout_s=timeout_s, tol_m=tol_m, where=" (policy on the MCU)")
+            if end is not None:
+                outcome, message = end
                 finish()
                 break
             if echo is not None and ts[-1] - (last_echo - t0) >= 0.5:
@@ -177,11 +169,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
         finish()
     except McuNackError as e:
-        if e.code in (ErrorCode.FAULT_LATCHED, ErrorCode.ESTOPPED):
-            outcome = "fault"
-            message = f"{e}: the MCU holds the arm; clear it with dhlearn mcu clear --port {port_name}"
-        else:
-            outcome, message = "refused", f"{e}; arm disabled (holding)"
+        outcome, message, disable = _nack_outcome(e, port_name)
+        if disable:
             finish()
     except (McuTimeoutError, McuLinkError) as e:
         outcome = "link_lost"
