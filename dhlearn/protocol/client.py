@@ -117,6 +117,7 @@ class NotHandshakenError(McuError):
 
 
 _SESSION_LOST = (ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION)
+_UNANSWERED_KEPT = 1024  # frames awaiting an answer that are remembered (a 100 Hz loop: 10 s)
 
 
 @dataclass
@@ -146,6 +147,10 @@ class ClientStats:
     frames_lost: int = 0
     out_of_order: int = 0  # seq went backwards (duplicate or reordered frame)
     nacks: int = 0
+    # ACK/NACK naming no frame this client sent and has not had answered (seq and type): the
+    # answer to an earlier client's frame on the same port (e.g. its closing END_SESSION, whose
+    # ACK comes back after it closed); dropped, never taken as the answer to this client's frame
+    stale_replies: int = 0
     timeouts: int = 0
     states: int = 0  # JOINT_STATE frames received
 
@@ -203,6 +208,11 @@ class McuClient:
         self._rx_seq: int | None = None
         self._foreign_version: int | None = None
         self._replies: deque[Ack | Nack] = deque(maxlen=256)
+        # seq -> msg_type of the frames sent and not answered yet: an ACK/NACK is this client's
+        # only if it names one of them (each host starts at seq 0, so a previous client's late
+        # ACK names seqs this client uses too: its END_SESSION at seq 2 was taken as the ACK of
+        # this client's ENABLE at seq 2, before the MCU had even read it)
+        self._unanswered: dict[int, int] = {}
         self._infos: deque[Info] = deque(maxlen=8)
         self._latest_state: JointState | None = None
         self._latest_state_time = math.nan
@@ -458,7 +468,7 @@ class McuClient:
         if len(self._target_seqs) > 64:
             del self._target_seqs[next(iter(self._target_seqs))]
         if wait_ack:
-            self._wait_reply(seq, "SET_JOINT_TARGETS", timeout)
+            self._wait_reply(seq, "SET_JOINT_TARGETS", timeout, int(SetJointTargets.TYPE))
         return counter
 
     def exchange(self, q: Sequence[float] | np.ndarray, timeout: float | None = None) -> JointState:
@@ -538,16 +548,20 @@ class McuClient:
             self._write(encode_message(msg, seq))
         self._tx_seq = (seq + 1) & 0xFFFF
         self._stats.frames_tx += 1
+        self._unanswered.pop(seq, None)  # after a wrap: the new frame replaces the old one's entry
+        self._unanswered[seq] = int(type(msg).TYPE)
+        if len(self._unanswered) > _UNANSWERED_KEPT:  # frames that get no ACK (targets, GET_STATE)
+            del self._unanswered[next(iter(self._unanswered))]
         return seq
 
     def _command(self, msg: Message, timeout: float | None) -> Ack:
         seq = self._send(msg)
-        return self._wait_reply(seq, type(msg).__name__.upper(), timeout)
+        return self._wait_reply(seq, type(msg).__name__.upper(), timeout, int(type(msg).TYPE))
 
-    def _wait_reply(self, seq: int, what: str, timeout: float | None) -> Ack:
+    def _wait_reply(self, seq: int, what: str, timeout: float | None, msg_type: int) -> Ack:
         def got() -> Ack | None:
             for r in self._replies:
-                if r.seq == seq:
+                if r.seq == seq and r.msg_type == msg_type:
                     self._replies.remove(r)
                     if isinstance(r, Nack):
                         raise McuNackError(r, what)
@@ -645,6 +659,10 @@ class McuClient:
                     del self._first_echo[next(iter(self._first_echo))]
                 self._first_echo[c] = msg
         elif isinstance(msg, (Ack, Nack)):
+            if self._unanswered.get(msg.seq) != msg.msg_type:
+                s.stale_replies += 1  # not an answer to any frame of ours (see _unanswered)
+                return
+            del self._unanswered[msg.seq]
             if isinstance(msg, Nack):
                 s.nacks += 1
                 self.nacks.append(msg)
