@@ -205,7 +205,10 @@ def _left_enabled_text(st: JointState, watchdog_ms: int, port_name: str) -> str:
     """Why a run ends when a state frame no longer reads ENABLED (the arm holds either way)."""
     if st.state in (McuState.FAULT, McuState.ESTOP):
         return f"{_fault_text(st, watchdog_ms)}; clear it with dhlearn mcu clear --port {port_name}"
-    return "the MCU left ENABLED (disabled by another client?); it holds the arm"
+    # the MCU says what it is in, nothing more: no guess about who disabled it
+    how = ("its session is still open: a DISABLE in this session" if st.status & StatusFlags.SESSION else
+           "no session open: another host's HELLO or END_SESSION ended it, or the MCU restarted")
+    return f"the MCU left ENABLED: it reports {McuState(st.state).name} with no fault latched, {how}; it holds the arm"
 
 
 def _end_of_period(within: int, t: float, *, stop_on_success: bool, hold_periods: int, timeout_s: float,
@@ -223,11 +226,23 @@ def _end_of_period(within: int, t: float, *, stop_on_success: bool, hold_periods
     return None
 
 
-def _nack_outcome(e: McuNackError, port_name: str) -> tuple[str, str, bool]:
+def _nack_outcome(e: McuNackError, port_name: str, client: McuClient | None = None,
+                  watchdog_ms: int = 0) -> tuple[str, str, bool]:
     """``(outcome, message, disable)`` for a refused command: a latched fault or e-stop already holds
-    the arm (nothing to disable); any other refusal ends the run with a DISABLE."""
+    the arm (nothing to disable); any other refusal ends the run with a DISABLE.
+
+    A session that ended under the run (NO_SESSION, BAD_SESSION) is explained by the MCU's own
+    state, read here (GET_STATE needs no session): a watchdog trip has latched FAULT by then,
+    though the last state read before the refused command may still have shown ENABLED."""
     if e.code in (ErrorCode.FAULT_LATCHED, ErrorCode.ESTOPPED):
         return "fault", f"{e}: the MCU holds the arm; clear it with dhlearn mcu clear --port {port_name}", False
+    if e.code in (ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION) and client is not None:
+        try:
+            st = client.get_state()
+        except McuError:
+            st = None
+        if st is not None and st.state != McuState.ENABLED:
+            return "fault", f"{e}: {_left_enabled_text(st, watchdog_ms, port_name)}", False
     return "refused", f"{e}; arm disabled (holding)", True
 
 
@@ -446,7 +461,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
         finish(True)
     except McuNackError as e:
-        outcome, message, disable = _nack_outcome(e, port_name)
+        outcome, message, disable = _nack_outcome(e, port_name, client, info.watchdog_ms)
         finish(disable)
     except (McuTimeoutError, McuLinkError) as e:
         outcome = "link_lost"

@@ -169,7 +169,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
         finish()
     except McuNackError as e:
-        outcome, message, disable = _nack_outcome(e, port_name)
+        outcome, message, disable = _nack_outcome(e, port_name, client, info.watchdog_ms)
         if disable:
             finish()
     except (McuTimeoutError, McuLinkError) as e:

@@ -1,4 +1,5 @@
-"""A late answer to the previous client's frame is not this client's answer.
+"""What the host reads when the link runs late: a late answer to the previous client's frame is
+not this client's answer, and a session that ended under a run is explained by the MCU's state.
 
 The failure this pins down (`bench_goal_mode.py`, host mode through QEMU: "the MCU left ENABLED"
 with no fault latched, 1 of 20 goals quiet, 7 of 20 at load 13): each goal first runs a clearing
@@ -20,6 +21,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+import pytest
 
 from dhlearn.config import load_robot_config
 from dhlearn.deploy import deploy
@@ -32,6 +34,12 @@ from policy_helpers import make_resolved_rate_run
 CFG = load_robot_config("paper6r")
 READ_DT_S = 0.0005  # s of MCU time per read of the port
 LAG_S = 0.02  # s from a host write to the MCU reading it: two stream periods at 100 Hz
+
+
+@pytest.fixture(scope="module")
+def onnx(tmp_path_factory):
+    run = make_resolved_rate_run(tmp_path_factory.mktemp("rr") / "resolved_rate")
+    return export_policy(run, run / "export", check_states=10)[0]
 
 
 class Link:
@@ -102,11 +110,9 @@ def test_a_late_ack_of_the_previous_clients_end_session_is_not_the_ack_of_enable
         assert st.state == McuState.ENABLED
 
 
-def test_deploy_after_a_clearing_client_is_not_left_guessing(tmp_path):
+def test_deploy_after_a_clearing_client_is_not_left_guessing(onnx):
     """Host-mode deploy as the benchmark runs it: before the fix its first state read found the
     arm DISABLED ("the MCU left ENABLED"), after 0 steps."""
-    run = make_resolved_rate_run(tmp_path / "rr")
-    onnx = export_policy(run, run / "export", check_states=10)[0]
     link = Link()
     _clearing_client(link)
     goal = np.array([0.30, 0.10, 0.30])  # within reach (0.557 m)
@@ -115,3 +121,44 @@ def test_deploy_after_a_clearing_client_is_not_left_guessing(tmp_path):
     assert res.outcome in ("success", "timeout"), res.message
     assert res.steps > 0
     assert res.link["stale_replies"] == 1
+
+
+def test_a_watchdog_trip_seen_as_no_session_is_reported_as_the_watchdog(onnx):
+    """The MCU's watchdog trips between the state deploy read (ENABLED) and its next target: the
+    target is refused NO_SESSION (the trip ended the session). Deploy reads the MCU's state then
+    and reports the latched watchdog fault, not a bare refusal (before: outcome "refused",
+    "MCU refused SET_JOINT_TARGETS: NO_SESSION")."""
+    from dhlearn.protocol.framing import FrameDecoder
+
+    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0), now=0.0)
+    clock = [0.0]
+
+    class StallAfterState:
+        """Answers at once; after the 3rd GET_STATE's answer the MCU's clock jumps 1 s (the host
+        stalled): the answer it already gave says ENABLED, the next command finds no session."""
+
+        def __init__(self) -> None:
+            self.rx, self.gets = bytearray(), 0
+
+        def write(self, data: bytes) -> int:
+            self.rx += fw.step(bytes(data), clock[0])
+            self.gets += sum(f.msg_type == MsgType.GET_STATE for f in FrameDecoder().feed(bytes(data)))
+            if self.gets == 3 and fw.counters.watchdog_trips == 0 and clock[0] < 1.0:
+                clock[0] += 1.0
+            return len(data)
+
+        def read(self, n: int) -> bytes:
+            clock[0] += READ_DT_S
+            self.rx += fw.step(b"", clock[0])
+            out = bytes(self.rx[:n])
+            del self.rx[:n]
+            return out
+
+        def close(self) -> None:
+            pass
+
+    with McuClient("inproc", serial_port=StallAfterState(), timeout=1.0) as c:
+        res = deploy(onnx, c, np.array([0.30, 0.10, 0.30]), timeout_s=5.0, settle=False)
+    assert fw.counters.watchdog_trips == 1 and fw.state == McuState.FAULT
+    assert res.outcome == "fault", res.message
+    assert "NO_SESSION" in res.message and "watchdog tripped" in res.message, res.message
