@@ -40,13 +40,18 @@ from dhlearn.deploy import DeployError, deploy  # noqa: E402
 from dhlearn.deploy_goal import deploy_on_mcu  # noqa: E402
 from dhlearn.machine import machine_summary  # noqa: E402
 from dhlearn.policy.runtime import PolicyRuntime  # noqa: E402
+from dhlearn.protocol._generated import WATCHDOG_PERIODS  # noqa: E402
 from dhlearn.protocol.client import McuClient, McuError  # noqa: E402
 
 CFG = load_robot_config("paper6r")
 
 TIMEOUT_S = 8.0  # s per goal
 TOL_M = 0.005
-OTHER_FAULT_NOTE = '"fault (other)" (host mode only): `dhlearn.deploy` read JOINT_STATE in DISABLED without a latched fault in the middle of a run (its message: "the MCU left ENABLED"); no other client was connected. The cause was not established in this run (suspects: a late END_SESSION of the previous client through QEMU\'s relay pty under load, or a stale state frame); the arm held in every case. Goals-only runs never saw it.'
+OTHER_FAULT_NOTE = ('"fault (other)": the run ended on a JOINT_STATE that was not ENABLED with no fault latched; deploy\'s '
+                    "message (on stderr) says what the MCU reported. Until 2026-12-15 this was the client taking the "
+                    "late ACK of the previous client's END_SESSION (seq 2) for the ACK of its own ENABLE (seq 2); "
+                    "the client now matches replies on seq and type (tests/test_link_races.py).")
+WD_MS = WATCHDOG_PERIODS * 1000.0 / CFG.control.rate_hz  # the shipping firmware's session watchdog
 LINK_TIMEOUT_S = 1.0  # s: a loaded 2-core machine; the deploy default is 0.3
 
 
@@ -79,6 +84,7 @@ def main() -> None:
     ap.add_argument("--goals", type=int, default=20)
     ap.add_argument("--results", type=Path, default=None)
     args = ap.parse_args()
+    load_start = os.getloadavg()
 
     from dhlearn.policy.export import export_policy
     from dhlearn.policy.export_c import export_c
@@ -96,13 +102,15 @@ def main() -> None:
         rt = PolicyRuntime(onnx_path)
         rows: dict[str, list[tuple[bool, float, float]]] = {"host mode": [], "goals-only (policy on the MCU)": []}
         outcomes: dict[str, dict[str, int]] = {k: {} for k in rows}
+        stale = {k: 0 for k in rows}  # late answers to the previous client's frames, dropped by the client
+        notes: list[str] = []  # every run that did not succeed, with deploy's message
         p = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", "--firmware", "qemu",
                               "--elf", str(elf)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         try:
             port = p.stdout.readline().strip()  # type: ignore[union-attr]
             assert port.startswith("/dev/"), p.stderr.read()  # type: ignore[union-attr]
             for name, fn in (("host mode", deploy), ("goals-only (policy on the MCU)", deploy_on_mcu)):
-                for g in goals:
+                for i, g in enumerate(goals):
                     _clear(port)  # a fault latched by the previous run (a stalled host under load) is cleared
                     try:
                         res = fn(rt, port, g, timeout_s=TIMEOUT_S, tol_m=TOL_M, link_timeout_s=LINK_TIMEOUT_S)
@@ -110,7 +118,9 @@ def main() -> None:
                         print(f"{name}: goal {g.tolist()}: refused: {e}", file=sys.stderr)
                         rows[name].append((False, float("nan"), float("nan")))
                         outcomes[name]["refused"] = outcomes[name].get("refused", 0) + 1
+                        notes.append(f"- {name}, goal {i}: refused before enabling: {e}")
                         continue
+                    stale[name] += int(res.link.get("stale_replies", 0))
                     t_goal = float(res.t[-1]) if res.ok and len(res.t) else float("nan")
                     rows[name].append((res.ok, res.error_m, t_goal))
                     key = res.outcome
@@ -119,6 +129,8 @@ def main() -> None:
                                "fault (left goals-only mode)" if "goals-only" in res.message else "fault (other)")
                         print(f"{name}: goal {g.tolist()}: {res.message}", file=sys.stderr)
                     outcomes[name][key] = outcomes[name].get(key, 0) + 1
+                    if not res.ok:
+                        notes.append(f"- {name}, goal {i}: {key} after {res.steps} steps: {res.message}")
         finally:
             p.send_signal(signal.SIGINT)
             p.wait(30)
@@ -126,10 +138,12 @@ def main() -> None:
     lines = [
         "# Host mode vs goals-only mode over the link (bench_goal_mode.py)", "",
         f"- machine: {machine_summary()}",
-        f"- date: {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; load average at the end "
-        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores shared)",
+        f"- date: {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; load average (1, 5, 15 min) at the start "
+        f"{load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}, at the end {load[0]:.2f} {load[1]:.2f} "
+        f"{load[2]:.2f} (2 cores shared)",
         "- MCU: the C firmware with the shipped reach_ppo policy compiled in (make POLICY=dir), QEMU 7.2 mps2-an386",
-        "- timeouts: watchdog 250 ms (the firmware's), link timeout 1 s; a fault latched by a run is cleared before the next",
+        f"- timeouts: watchdog {WD_MS:g} ms (the firmware's), link timeout {LINK_TIMEOUT_S:g} s; a fault latched by a run is "
+        "cleared before the next",
         f"- goals: the first {len(goals)} of the 1,000 held-out evaluation goals, the whole sequence in one mode, then "
         "in the other; each goal starts where the previous goal left the arm; success = tool within 5 mm (the env's), timeout 8 s", "",
         "| mode | reach success | outcomes | final error median (mm) | time to goal median (s) |", "|---|---|---|---|---|",
@@ -141,8 +155,13 @@ def main() -> None:
         oc = ", ".join(f"{k} {v}" for k, v in sorted(outcomes[name].items()))
         lines.append(f"| {name} | {ok.sum()}/{len(ok)} ({ok.mean():.1%}) | {oc} | {np.nanmedian(err):.2f} | "
                      f"{np.nanmedian(tg) if ok.any() else float('nan'):.2f} |")
-    lines += ["", "A watchdog fault is the MCU holding the arm because the host's next command came more than "
-              "250 ms after its last one (the host process stalled; see the load average); goals-only mode needs "
+    lines += ["", "Late answers to the previous client's frames (its END_SESSION's ACK, arriving after the next "
+              "client opened the port), counted and dropped by the client (`stale_replies`): "
+              + ", ".join(f"{k} {v}" for k, v in stale.items()) + ".", ""]
+    if notes:
+        lines += ["Runs that did not succeed (deploy's own message):", "", *notes, ""]
+    lines += ["A watchdog fault is the MCU holding the arm because the host's next command came more than "
+              f"{WD_MS:g} ms after its last one (the host process stalled; see the load average); goals-only mode needs "
               "only a heartbeat per period, host mode a GET_STATE, an ONNX step and SET_JOINT_TARGETS, so it stalls "
               "more often. On a loaded machine these figures measure the host, not the policies.",
               ""]
