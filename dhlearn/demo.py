@@ -64,6 +64,10 @@ class DemoConfig:
     ik_q: tuple[float, ...] = DEMO_IK_Q
     deploy_timeout: float = 10.0  # s
     firmware: str = "auto"  # the deploy step's MCU: "python" (mcu-sim), "qemu" (the C firmware), "auto"
+    # the deploy step's MCU watchdog in control periods (mcu-sim --watchdog-periods; for the C
+    # firmware the shipping value or the schema's test_watchdog_periods, a test build); None: as shipped
+    watchdog_periods: int | None = None
+    link_timeout: float | None = None  # s: deploy's link timeout; None: its default
     context: dict[str, Any] = field(default_factory=dict)  # results passed between steps
 
 
@@ -224,9 +228,11 @@ def _firmware_choice(cfg: DemoConfig) -> str:
     return "qemu" if cfg.robot == "paper6r" and not toolchain_missing() else "python"
 
 
-def _start_sim(robot: str, firmware: str = "python"):
+def _start_sim(robot: str, firmware: str = "python", watchdog_periods: int | None = None):
     """``dhlearn mcu-sim`` as a subprocess on a new pty: -> (Popen, pty path)."""
     extra = ["--firmware", "qemu"] if firmware == "qemu" else ["--robot", robot]
+    if watchdog_periods is not None:
+        extra += ["--watchdog-periods", str(watchdog_periods)]
     proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "mcu-sim", *extra, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     r, _, _ = select.select([proc.stdout], [], [], SIM_START_TIMEOUT)
@@ -251,9 +257,10 @@ def step_deploy(cfg: DemoConfig) -> StepResult:
         raise DemoStepError("no exported policy: the export step did not run or failed")
     goal = cfg.context["goal"]
     firmware = _firmware_choice(cfg)
-    proc, port = _start_sim(cfg.robot, firmware)
+    proc, port = _start_sim(cfg.robot, firmware, cfg.watchdog_periods)
+    link = {} if cfg.link_timeout is None else {"link_timeout_s": cfg.link_timeout}
     try:
-        res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL,
+        res = deploy(cfg.context["policy"], port, goal, timeout_s=cfg.deploy_timeout, tol_m=REACH_TOL, **link,
                      hold_periods=HOLD_PERIODS)
     finally:
         proc.terminate()

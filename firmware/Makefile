@@ -4,6 +4,8 @@
 #   make -C firmware host            # the core on the host under ASan + UBSan: build/host/*
 #   make -C firmware check           # host unit tests + a short fuzz run
 #   make -C firmware O=/tmp/fw ...   # build somewhere else (the tests do)
+#   make -C firmware WATCHDOG=test   # a test build: the schema's test_watchdog_periods instead of
+#                                    # watchdog_periods (generated/dhl_robot.h); never ship it
 # Toolchain: gcc-arm-none-eabi + libnewlib-arm-none-eabi (scripts/setup.sh installs them).
 
 O ?= build
@@ -24,6 +26,21 @@ KEY_H := $(O)/key/dhl_key.h
 KEY_DEF := -DDHL_KEY_HEADER='"$(abspath $(KEY_H))"'
 endif
 
+# The session watchdog: shipping (the schema's watchdog_periods) or test (its test_watchdog_periods,
+# for tests that are not about the watchdog); both are generated into dhl_robot.h, none is written here.
+WATCHDOG ?= shipping
+ifeq ($(WATCHDOG),test)
+WD_DEF := -DDHL_TEST_WATCHDOG
+else ifneq ($(WATCHDOG),shipping)
+$(error WATCHDOG=$(WATCHDOG): use WATCHDOG=shipping (the default) or WATCHDOG=test)
+endif
+
+# Options that change what is compiled are recorded in $(O)/options: a build into the same folder
+# with other options rebuilds everything instead of keeping objects made with the old ones.
+OPTS := $(O)/options
+OPT_TEXT := KEY=$(KEY) POLICY=$(POLICY) WATCHDOG=$(WATCHDOG)
+$(shell mkdir -p $(O) && (test -f $(OPTS) && test "$$(cat $(OPTS))" = "$(OPT_TEXT)" || echo "$(OPT_TEXT)" > $(OPTS)))
+
 # The exported policy step: make POLICY=<dir with dhl_policy.h/.c from `dhlearn export --target c`>
 ifneq ($(POLICY),)
 POLICY_SRC := $(abspath $(POLICY))/dhl_policy.c app/policy_selftest.c
@@ -34,14 +51,14 @@ endif
 AN386 := $(O)/mps2_an386
 AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c $(POLICY_SRC)
 CPU := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
-ARM_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
+ARM_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(WD_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
 ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm \
                -Wl,-Map=$(AN386)/dhl_fw.map -Wl,--print-memory-usage
 
 # ------------------------------------------------------------------ STM32F405/F407 (real boards; QEMU netduinoplus2)
 F4 := $(O)/stm32f4
 F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c $(POLICY_SRC)
-F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/stm32f4
+F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(WD_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/stm32f4
 F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm -Wl,-Map=$(F4)/dhl_fw.map
 
 .PHONY: all host check size clean stm32f4
@@ -49,14 +66,14 @@ all: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf size
 
 stm32f4: $(F4)/dhl_fw.elf $(F4)/dhl_fw.bin
 
-$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) board/stm32f4/link.ld Makefile
+$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/stm32f4/link.ld Makefile
 	@mkdir -p $(F4)
 	$(CROSS)gcc $(F4_CFLAGS) $(F4_SRC) $(F4_LDFLAGS) -o $@
 
 $(F4)/dhl_fw.bin: $(F4)/dhl_fw.elf
 	$(CROSS)objcopy -O binary $< $@
 
-$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) board/mps2_an386/link.ld Makefile
+$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/mps2_an386/link.ld Makefile
 	@mkdir -p $(AN386)
 	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
 
@@ -72,12 +89,12 @@ $(KEY_H): $(KEY)
 # ------------------------------------------------------------------ host build of the core
 HOST := $(O)/host
 SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
-HOST_CFLAGS := $(WARN) $(KEY_DEF) -O1 -g $(SAN) $(INC)
+HOST_CFLAGS := $(WARN) $(KEY_DEF) $(WD_DEF) -O1 -g $(SAN) $(INC)
 HOST_BINS := $(HOST)/dhl_test $(HOST)/dhl_fuzz $(HOST)/dhl_driver
 
 host: $(HOST_BINS)
 
-$(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) $(GEN_H) $(KEY_H) Makefile
+$(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) $(GEN_H) $(KEY_H) $(OPTS) Makefile
 	@mkdir -p $(HOST)
 	$(HOSTCC) $(HOST_CFLAGS) -Ihost $< $(CORE_SRC) core/dhl_config.c -lm -o $@
 

@@ -23,6 +23,7 @@ import torch
 
 from dhlearn.deploy import DeployError, deploy
 from dhlearn.policy.export import export_policy
+from dhlearn.protocol._generated import TEST_WATCHDOG_PERIODS
 from dhlearn.protocol.client import McuClient
 from dhlearn.protocol.messages import FaultFlags, McuState
 from policy_helpers import SHIPPED_RUNS, env_targets, make_resolved_rate_run, replay_mcu
@@ -35,12 +36,13 @@ HOLD_TOL = 1e-6  # rad: a holding arm does not move between two reads (float32 o
 START_S = 30.0  # s: a subprocess's start-up (imports, ONNX Runtime) on a loaded 2-core host
 FAULT_WAIT_S = 5.0  # s: for the simulator to run again after SIGCONT and report its latched fault
 # Where a test is not about the watchdog or the link timeout, neither must trip because a loaded
-# host starved a process for a few hundred ms: a 2 s session watchdog (40 periods of 50 ms) and a
+# host starved a process for a few hundred ms: the test build's watchdog (schema test_watchdog_periods) and a
 # 2 s link timeout. The link-loss test keeps them ordered as deployed (watchdog < link timeout)
 # with SIGSTOP making the loss certain, so it does not depend on the scheduler either.
-RELAXED_SIM = ("--watchdog-periods", "40")
+RELAXED_SIM = ("--watchdog-periods", str(TEST_WATCHDOG_PERIODS))  # the schema's test_watchdog_periods
 LOSS_SIM = ("--watchdog-periods", "20")  # 1 s
-LINK = ("--link-timeout", "2")
+LINK_TIMEOUT_S = 2.0
+LINK = ("--link-timeout", f"{LINK_TIMEOUT_S:g}")
 
 DEPLOY = r"""
 import sys
@@ -293,12 +295,15 @@ def test_bad_goal_and_port_refused_before_connecting(resolved_rate, tmp_path):
 
 
 def test_demo_chain_steps(resolved_rate, tmp_path):
-    """The main job's chain (IK -> export -> mcu-sim on a pty -> deploy -> PNGs) on a given run."""
+    """The main job's chain (IK -> export -> mcu-sim on a pty -> deploy -> PNGs) on a given run.
+    Not a watchdog test: the MCU (QEMU's C firmware where its toolchain is installed) is a test
+    build with the schema's test watchdog, and the link timeout is relaxed as in the tests above."""
     from dhlearn.demo import DemoConfig, run_demo
 
     run, _ = resolved_rate
     lines: list[str] = []
-    cfg = DemoConfig(out=tmp_path / "demo", run=run, steps=["ik-query", "export", "deploy", "reach-png"])
+    cfg = DemoConfig(out=tmp_path / "demo", run=run, steps=["ik-query", "export", "deploy", "reach-png"],
+                     watchdog_periods=TEST_WATCHDOG_PERIODS, link_timeout=LINK_TIMEOUT_S)
     assert run_demo(cfg, echo=lines.append), "\n".join(lines)
     text = "\n".join(lines)
     assert "PASS  deploy" in text and "final tool error" in text

@@ -37,6 +37,7 @@ import pytest
 
 from conformance import spec_codec as spec
 from dhlearn.config import load_robot_config
+from dhlearn.protocol._generated import TEST_WATCHDOG_PERIODS, WATCHDOG_PERIODS
 
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "firmware"
@@ -422,6 +423,25 @@ def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--elf",
                         str(tmp_path / "nosuch.elf")], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1 and "nosuch.elf" in r.stderr and r.stdout == ""
+    # a watchdog the C firmware has no build for: refused before anything is built or started
+    odd = WATCHDOG_PERIODS + 1
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--watchdog-periods",
+                        str(odd), "--elf", str(tmp_path / "nosuch.elf")], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "compiled into the firmware" in r.stderr and r.stdout == ""
+
+
+@needs_qemu
+def test_mcu_sim_firmware_qemu_checks_the_images_watchdog(arm_build):
+    """An image whose compiled-in watchdog (its INFO) is not the one --watchdog-periods asks for is
+    refused, with the make option that builds the right one: a test build is never taken for the
+    shipping firmware, nor the other way round."""
+    r = subprocess.run([sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--firmware", "qemu", "--elf", str(arm_build[0]),
+                        "--watchdog-periods", str(TEST_WATCHDOG_PERIODS)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=120)
+    want = round(TEST_WATCHDOG_PERIODS * 1000 / CFG.control.rate_hz)
+    assert r.returncode == 2 and r.stdout == "", r.stderr
+    assert f"has a {round(WATCHDOG_S * 1000)} ms session watchdog" in r.stderr and f"asks for {want} ms" in r.stderr
+    assert "WATCHDOG=test" in r.stderr
 
 
 # ----------------------------------------------------------------------------- deploy end to end
@@ -454,8 +474,10 @@ def _deploy(onnx_path: Path, port: str, goal, out: Path) -> dict:
 def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp_path):
     """The shipped policy reaches its goal through the C firmware, on the same trajectory as
     through the Python simulator: each target the env's policy step (within 1e-4 rad) and each
-    state the servo-tick model's for the targets the MCU accepted (within 1e-6 rad)."""
-    from conformance.impl_qemu import QemuMcu
+    state the servo-tick model's for the targets the MCU accepted (within 1e-6 rad). Not a
+    watchdog test: the firmware is the test build (make WATCHDOG=test), as the simulator runs
+    with the same test watchdog (RELAXED_SIM)."""
+    from conformance.impl_qemu import QemuMcu, firmware_elf
     from test_deploy import RELAXED_SIM, Sim, _goal
 
     run, onnx_path = shipped
@@ -466,7 +488,7 @@ def test_deploy_shipped_policy_through_the_qemu_firmware(shipped, arm_build, tmp
 
         @contextlib.contextmanager
         def cm():  # type: ignore[no-untyped-def]
-            with QemuMcu(arm_build[0]) as mcu:
+            with QemuMcu(firmware_elf(test_watchdog=True)) as mcu:
                 yield mcu.port
         return cm()
 

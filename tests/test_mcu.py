@@ -35,6 +35,7 @@ from dhlearn.protocol.client import (
     NotHandshakenError,
     ProtocolVersionError,
 )
+from dhlearn.protocol._generated import TEST_WATCHDOG_PERIODS
 from dhlearn.protocol.framing import FrameDecoder, encode_frame
 from dhlearn.protocol.messages import (
     ACK_REQUESTED,
@@ -769,6 +770,16 @@ def pty_sim():
     _stop_sim(p)
 
 
+@pytest.fixture(scope="module")
+def pty_sim_test_watchdog():
+    """The simulator with the schema's test watchdog, for tests that are not about the watchdog and
+    leave a session idle while something else runs (a loaded host: well past 250 ms)."""
+    p, url = _start_sim("--pty", "--watchdog-periods", str(TEST_WATCHDOG_PERIODS))
+    assert url.startswith("/dev/")
+    yield url
+    _stop_sim(p)
+
+
 def test_end_to_end_over_a_pty(pty_sim):
     with McuClient(pty_sim, timeout=1.0) as c:
         with pytest.raises(LimitsMismatchError):
@@ -902,8 +913,10 @@ def test_cli_rate_slower_than_the_watchdog_is_refused_before_enable(pty_sim, cap
         assert c.get_state().state == McuState.DISABLED
 
 
-def test_status_does_not_end_another_hosts_session(pty_sim, capsys):
+def test_status_does_not_end_another_hosts_session(pty_sim_test_watchdog, capsys):
     from dhlearn.cli import main
+
+    pty_sim = pty_sim_test_watchdog
 
     with McuClient(pty_sim, timeout=1.0) as c:
         c.handshake(CFG)

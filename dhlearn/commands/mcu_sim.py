@@ -10,6 +10,7 @@ import time
 from typing import Any, Callable
 
 from dhlearn.config import ConfigError, load_robot_config
+from dhlearn.protocol._generated import TEST_WATCHDOG_PERIODS, WATCHDOG_PERIODS
 from dhlearn.protocol.signing import KeyError_, load_key
 
 NAME = "mcu-sim"
@@ -42,8 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key", metavar="FILE", help="signing key file (hex digits; keep it out of the repository)")
     p.add_argument("--rate", type=int, default=100, metavar="HZ", help="JOINT_STATE stream rate (default 100; 0 = off)")
     p.add_argument("--servo-rate", type=int, default=1000, metavar="HZ", help="joint servo tick (default 1000)")
-    p.add_argument("--watchdog-periods", type=int, default=5, metavar="N",
-                   help="session watchdog: N control periods without a valid command (default 5)")
+    p.add_argument("--watchdog-periods", type=int, default=WATCHDOG_PERIODS, metavar="N",
+                   help=f"session watchdog: N control periods without a valid command (default {WATCHDOG_PERIODS}, "
+                        f"as shipped; tests that are not about the watchdog use {TEST_WATCHDOG_PERIODS}, the "
+                        f"schema's test_watchdog_periods; with --firmware qemu only these two, the second a test "
+                        f"build: make -C firmware WATCHDOG=test)")
     p.add_argument("--quiet", action="store_true", help="no summary on stderr at exit")
     p.add_argument("--firmware", choices=("python", "qemu"), default="python",
                    help="python: the simulator dhlearn.mcu.firmware (default); qemu: the C firmware under QEMU "

@@ -33,15 +33,28 @@ from collections import deque
 from pathlib import Path
 from typing import Callable
 
+from dhlearn.config import load_robot_config
 from dhlearn.mcu.transport import open_pty
 from dhlearn.protocol import cobs
-from dhlearn.protocol._generated import PROTOCOL_VERSION, JointState, MsgType, Nack
+from dhlearn.protocol._generated import (
+    DEFAULT_SERVO_RATE_HZ,
+    DEFAULT_STATE_RATE_HZ,
+    PROTOCOL_VERSION,
+    TEST_WATCHDOG_PERIODS,
+    WATCHDOG_PERIODS,
+    Hello,
+    Info,
+    JointState,
+    MsgType,
+    Nack,
+)
 from dhlearn.protocol.crc import crc32
 
 __all__ = [
     "FIRMWARE_DIR",
     "QEMU_MACHINE",
     "ELF_RELPATH",
+    "TEST_WATCHDOG_MAKE",
     "FirmwareBuildError",
     "QemuError",
     "toolchain_missing",
@@ -55,6 +68,10 @@ QEMU_MACHINE = "mps2-an386"
 QEMU_BINARY = "qemu-system-arm"
 ELF_RELPATH = Path("mps2_an386") / "dhl_fw.elf"  # inside the build directory
 TOOLS = ("make", "arm-none-eabi-gcc", QEMU_BINARY)
+# the make option of a test build: the session watchdog of the schema's test_watchdog_periods
+# (firmware/Makefile, generated/dhl_robot.h), for tests that are not about the watchdog
+TEST_WATCHDOG_MAKE = "WATCHDOG=test"
+ROBOT = "paper6r"  # the robot compiled in (firmware/generated/dhl_robot.h)
 _PTY_LINE = re.compile(r"char device redirected to (/dev/pts/\d+)")
 _PING_EVERY = 0.1  # s between pings while QEMU does not pass input yet
 _STOP_GRACE = 3.0  # s between SIGTERM and SIGKILL
@@ -273,6 +290,43 @@ class QemuFirmware:
             if select.select([self.fd], [], [], left)[0]:
                 self._read()
 
+    def read_info(self, timeout: float = 5.0) -> Info | None:
+        """The image's INFO (its watchdog_ms, rates, limits hash), asked with a HELLO that opens no
+        session (limits hash 0). Before :meth:`serve` only; None where the image has a key (it
+        answers an unsigned HELLO with NACK UNSIGNED)."""
+        assert self.fd is not None
+        seq = 0x4100
+        head = bytes([PROTOCOL_VERSION, MsgType.HELLO, seq & 0xFF, seq >> 8, 5])
+        body = head + Hello(limits_hash=0, n_joints=0).pack()
+        self._write_all(b"\x00" + cobs.encode(body + crc32(body).to_bytes(4, "little")) + b"\x00")
+        buf = bytearray()
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            if not select.select([self.fd], [], [], left)[0]:
+                continue
+            buf += self._read()
+            *blocks, rest = bytes(buf).split(b"\x00")
+            buf = bytearray(rest)
+            for block in blocks:
+                try:
+                    b = cobs.decode(block)
+                except cobs.CobsError:
+                    continue
+                if len(b) < 9 or crc32(b[:-4]) != int.from_bytes(b[-4:], "little"):
+                    continue
+                try:
+                    if b[1] == MsgType.INFO:
+                        info = Info.unpack(b[5:-4])
+                    elif b[1] == MsgType.NACK and Nack.unpack(b[5:-4]).seq == seq:
+                        info = None
+                    else:
+                        continue
+                except Exception:  # another layout (another version): not our answer
+                    continue
+                self._drain()
+                return info
+        raise QemuError(f"the firmware in QEMU did not answer a HELLO within {timeout:g} s")
+
     def _read(self) -> bytes:
         assert self.fd is not None
         try:
@@ -343,9 +397,11 @@ class QemuFirmware:
 
 
 def run_cli(args) -> int:  # type: ignore[no-untyped-def]
-    """``dhlearn mcu-sim --firmware qemu``: build (unless ``--elf``), start QEMU, print the relay
-    pty on line 1 of stdout, serve until SIGINT/SIGTERM, stop QEMU in every case."""
-    compiled_in = {"rate": 100, "servo_rate": 1000, "watchdog_periods": 5, "robot": "paper6r"}
+    """``dhlearn mcu-sim --firmware qemu``: build (unless ``--elf``; ``--watchdog-periods`` of the
+    schema's test_watchdog_periods: a test build), start QEMU, check the image's watchdog (its
+    INFO) against ``--watchdog-periods``, print the relay pty on line 1 of stdout, serve until
+    SIGINT/SIGTERM, stop QEMU in every case."""
+    compiled_in = {"rate": DEFAULT_STATE_RATE_HZ, "servo_rate": DEFAULT_SERVO_RATE_HZ, "robot": ROBOT}
     if args.tcp is not None:
         print("dhlearn mcu-sim: --firmware qemu serves a pty only (drop --tcp)", file=sys.stderr)
         return 2
@@ -358,8 +414,18 @@ def run_cli(args) -> int:  # type: ignore[no-untyped-def]
             print(f"dhlearn mcu-sim: --{name.replace('_', '-')} is compiled into the firmware (firmware/generated/"
                   f"dhl_robot.h from the robot YAML); --firmware qemu cannot change it", file=sys.stderr)
             return 2
+    periods = args.watchdog_periods
+    if periods not in (WATCHDOG_PERIODS, TEST_WATCHDOG_PERIODS):
+        print(f"dhlearn mcu-sim: --watchdog-periods is compiled into the firmware: {WATCHDOG_PERIODS} (as shipped) or "
+              f"{TEST_WATCHDOG_PERIODS} (a test build, make -C firmware {TEST_WATCHDOG_MAKE}), not {periods}",
+              file=sys.stderr)
+        return 2
+    test_build = periods == TEST_WATCHDOG_PERIODS
+    want_ms = round(periods * 1000.0 / load_robot_config(ROBOT).control.rate_hz)
     try:
-        elf = Path(args.elf) if args.elf else build_firmware()
+        elf = Path(args.elf) if args.elf else (build_firmware(FIRMWARE_DIR / "build" / "test-watchdog",
+                                                              extra=(TEST_WATCHDOG_MAKE,))
+                                               if test_build else build_firmware())
     except (FirmwareBuildError, subprocess.TimeoutExpired) as e:
         print(f"dhlearn mcu-sim: {e}", file=sys.stderr)
         return 1
@@ -373,12 +439,22 @@ def run_cli(args) -> int:  # type: ignore[no-untyped-def]
     qemu = QemuFirmware(elf)
     try:
         qemu.start()
+        info = qemu.read_info()
+        if info is not None and info.watchdog_ms != want_ms:
+            print(f"dhlearn mcu-sim: {elf} has a {info.watchdog_ms} ms session watchdog, --watchdog-periods {periods} "
+                  f"asks for {want_ms} ms: build it with make -C firmware "
+                  f"{TEST_WATCHDOG_MAKE if test_build else 'WATCHDOG=shipping'}", file=sys.stderr)
+            return 2
+        if info is None and not args.quiet:
+            print(f"mcu-sim: {elf} has a signing key: its watchdog was not checked (an unsigned HELLO is refused)",
+                  file=sys.stderr)
 
         def ready(path: str) -> None:
             print(path, flush=True)
             if not args.quiet:
+                wd = f"{info.watchdog_ms} ms" if info is not None else "not read"
                 print(f"mcu-sim: C firmware {elf} under QEMU {QEMU_MACHINE} (its UART {qemu.qemu_pty}, answered "
-                      f"after {qemu.ping_s:.2f} s), relayed to {path}", file=sys.stderr, flush=True)
+                      f"after {qemu.ping_s:.2f} s; session watchdog {wd}), relayed to {path}", file=sys.stderr, flush=True)
 
         counters = qemu.serve(on_ready=ready, should_stop=lambda: stop["flag"])
     except (QemuError, OSError) as e:

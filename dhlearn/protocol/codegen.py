@@ -196,6 +196,7 @@ def constants(schema: dict[str, Any]) -> dict[str, int | float]:
         "RANGE_TOLERANCE_RAD": float(fw["range_tolerance_rad"]),
         "GRIPPER_TOLERANCE_M": float(fw["gripper_tolerance_m"]),
         "WATCHDOG_PERIODS": int(fw["watchdog_periods"]),
+        "TEST_WATCHDOG_PERIODS": int(fw["test_watchdog_periods"]),
         "DEFAULT_SERVO_RATE_HZ": int(fw["servo_rate_hz"]),
         "DEFAULT_STATE_RATE_HZ": int(fw["state_rate_hz"]),
     }
@@ -551,7 +552,9 @@ def robot_constants(robot: str = ROBOT) -> dict[str, Any]:
     fw = schema["firmware"]
     h = limits_hash(cfg.lower, cfg.upper, cfg.velocity)
     wd_ms = fw["watchdog_periods"] * 1000.0 / cfg.control.rate_hz
-    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "fw": fw, "reach_m": reach_bound(cfg)}
+    test_wd_ms = fw["test_watchdog_periods"] * 1000.0 / cfg.control.rate_hz
+    return {"cfg": cfg, "hash": h, "watchdog_ms": wd_ms, "test_watchdog_ms": test_wd_ms, "fw": fw,
+            "reach_m": reach_bound(cfg)}
 
 
 def render_c_robot(robot: str = ROBOT) -> str:
@@ -564,9 +567,10 @@ def render_c_robot(robot: str = ROBOT) -> str:
         body = ", ".join(repr(float(v)) + ("f" if ctype == "float" else "") for v in vals)
         return [f"/* {unit} */", f"static const {ctype} {name}[DHL_ROBOT_N_JOINTS] = {{{body}}};"]
 
-    wd = rc["watchdog_ms"]
-    if abs(wd - round(wd)) > 1e-9:
-        raise ValueError(f"{src}: watchdog {wd} ms is not a whole number of ms")
+    wd, test_wd = rc["watchdog_ms"], rc["test_watchdog_ms"]
+    for what, ms in (("watchdog", wd), ("test watchdog", test_wd)):
+        if abs(ms - round(ms)) > 1e-9 or not 1 <= round(ms) <= 0xFFFF:
+            raise ValueError(f"{src}: {what} {ms} ms is not a whole number of ms in 1..65535 (INFO.watchdog_ms)")
     L = ["/* " + _HEADER_DO_NOT_EDIT.replace("schema.yaml", f"schema.yaml and {src}") + " */", "/*",
          f" * The robot {cfg.name!r}: what the firmware enforces. The limits hash is the first 4 bytes",
          " * (little-endian u32) of SHA-256 over the little-endian float64 sequence",
@@ -580,8 +584,15 @@ def render_c_robot(robot: str = ROBOT) -> str:
          f"#define DHL_ROBOT_CONTROL_RATE_HZ {float(cfg.control.rate_hz)!r}",
          f"#define DHL_ROBOT_SERVO_RATE_HZ {int(fw['servo_rate_hz'])}u",
          f"#define DHL_ROBOT_STATE_RATE_HZ {int(fw['state_rate_hz'])}u",
+         "/* the session watchdog; a test build (make WATCHDOG=test, never shipped) has the schema's",
+         "   test_watchdog_periods instead, for tests that are not about the watchdog */",
+         "#ifdef DHL_TEST_WATCHDOG",
+         f"#define DHL_ROBOT_WATCHDOG_PERIODS {int(fw['test_watchdog_periods'])}u",
+         f"#define DHL_ROBOT_WATCHDOG_MS {int(round(test_wd))}u",
+         "#else",
          f"#define DHL_ROBOT_WATCHDOG_PERIODS {int(fw['watchdog_periods'])}u",
          f"#define DHL_ROBOT_WATCHDOG_MS {int(round(wd))}u",
+         "#endif",
          f"#define DHL_ROBOT_RANGE_TOLERANCE_RAD {float(fw['range_tolerance_rad'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_TOLERANCE_M {float(fw['gripper_tolerance_m'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_MAX_OPENING_M {float(cfg.gripper.max_opening)!r}f",
@@ -609,7 +620,7 @@ def _md_tables(schema: dict[str, Any]) -> dict[str, str]:
     for k in ("HEADER_LEN", "SESSION_PREFIX_LEN", "SIG_LEN", "CRC_LEN", "MAX_PAYLOAD", "MIN_BODY", "MIN_ESTOP_BODY",
               "MAX_BODY", "MAX_ENCODED", "MAX_FRAME", "MAX_JOINTS", "MIN_KEY_LEN", "MAX_KEY_LEN"):
         rows.append(f"| `{k}` | {c[k]} |")
-    for k in ("RANGE_TOLERANCE_RAD", "GRIPPER_TOLERANCE_M", "WATCHDOG_PERIODS"):
+    for k in ("RANGE_TOLERANCE_RAD", "GRIPPER_TOLERANCE_M", "WATCHDOG_PERIODS", "TEST_WATCHDOG_PERIODS"):
         rows.append(f"| `{k}` | {c[k]} |")
     t["limits"] = "\n".join(rows)
     rows = ["| type | name | dir | session | payload bytes | reply |", "|---|---|---|---|---|---|"]
@@ -667,6 +678,9 @@ def _md_tables(schema: dict[str, Any]) -> dict[str, str]:
             f"| limits hash | `{rc['hash']:#010x}` |",
             f"| control rate | {cfg.control.rate_hz:g} Hz |",
             f"| session watchdog | {c['WATCHDOG_PERIODS']} periods = {rc['watchdog_ms']:g} ms |",
+            f"| session watchdog of a test build (never shipped) | {c['TEST_WATCHDOG_PERIODS']} periods = "
+            f"{rc['test_watchdog_ms']:g} ms (`make -C firmware WATCHDOG=test`, `mcu-sim --watchdog-periods "
+            f"{c['TEST_WATCHDOG_PERIODS']}`) |",
             f"| target margin | {c['RANGE_TOLERANCE_RAD']} rad past a limit is clamped; further is OUT_OF_RANGE |"]
     t["robot"] = "\n".join(rows)
     return t

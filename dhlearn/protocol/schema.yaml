@@ -57,6 +57,10 @@ firmware:
   range_tolerance_rad: 0.01   # targets up to this far outside a joint limit are clamped; further: OUT_OF_RANGE
   gripper_tolerance_m: 0.002  # the same for the gripper opening
   watchdog_periods: 5         # session watchdog = this many control periods of the robot (control.rate_hz)
+  # test builds only, never shipped: the watchdog of tests that are not about the watchdog, so that a
+  # loaded host starving the MCU process does not trip it (make -C firmware WATCHDOG=test,
+  # mcu-sim --watchdog-periods TEST_WATCHDOG_PERIODS); the watchdog's own tests keep watchdog_periods
+  test_watchdog_periods: 40
   servo_rate_hz: 1000         # default servo tick of the simulator
   state_rate_hz: 100          # default JOINT_STATE stream rate of the simulator
 

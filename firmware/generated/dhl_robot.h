@@ -17,8 +17,15 @@
 #define DHL_ROBOT_CONTROL_RATE_HZ 20.0
 #define DHL_ROBOT_SERVO_RATE_HZ 1000u
 #define DHL_ROBOT_STATE_RATE_HZ 100u
+/* the session watchdog; a test build (make WATCHDOG=test, never shipped) has the schema's
+   test_watchdog_periods instead, for tests that are not about the watchdog */
+#ifdef DHL_TEST_WATCHDOG
+#define DHL_ROBOT_WATCHDOG_PERIODS 40u
+#define DHL_ROBOT_WATCHDOG_MS 2000u
+#else
 #define DHL_ROBOT_WATCHDOG_PERIODS 5u
 #define DHL_ROBOT_WATCHDOG_MS 250u
+#endif
 #define DHL_ROBOT_RANGE_TOLERANCE_RAD 0.01f
 #define DHL_ROBOT_GRIPPER_TOLERANCE_M 0.002f
 #define DHL_ROBOT_GRIPPER_MAX_OPENING_M 0.08f

@@ -4,7 +4,8 @@
 (``sim-pty`` and ``sim-tcp`` today: ``dhlearn mcu-sim`` on a pty and on TCP). To plug in another
 (e.g. the C firmware under QEMU): add ``tests/conformance/impl_<name>.py`` defining a subclass of
 ``harness.McuImpl`` (``transport``, ``start() -> port``, ``stop()``; optional ``restart()``,
-``watchdog_s``, ``servo_period_s``) decorated with ``@harness.register("<name>")``; it is
+``servo_period_s``; it starts with ``self.watchdog_periods``: the test build's unless the fixture
+``mcu_shipping`` asks for the shipping one) decorated with ``@harness.register("<name>")``; it is
 imported automatically. ``DHLEARN_MCU_IMPLS=sim-pty,qemu`` restricts a run to some of them.
 """
 
@@ -51,6 +52,18 @@ def mcu_impl(request, tmp_path):  # type: ignore[no-untyped-def]
     finally:
         for impl in started:
             impl.stop()
+
+
+@pytest.fixture(params=_selected())
+def mcu_shipping(request, tmp_path):  # type: ignore[no-untyped-def]
+    """A started MCU (unsigned) with the shipping session watchdog (schema watchdog_periods), of
+    its own, for the tests about the watchdog; every other test's MCU has the test build's."""
+    impl = IMPLEMENTATIONS[request.param](tmp_path, None, harness.SHIPPING_WATCHDOG_PERIODS)
+    try:
+        impl.start()
+        yield impl
+    finally:
+        impl.stop()
 
 
 @pytest.fixture(scope="module", params=_selected())

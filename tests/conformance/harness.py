@@ -13,6 +13,12 @@ subclass of :class:`McuImpl` decorated with ``@register("<name>")``; this confte
 
 The suite's own encoder is :mod:`spec_codec` (written from docs/protocol.md; it does not import
 ``dhlearn.protocol``).
+
+The session watchdog: an implementation starts with the schema's ``test_watchdog_periods``
+(``mcu-sim --watchdog-periods``, the firmware's ``make WATCHDOG=test``) unless it is given
+``watchdog_periods``; the suite's watchdog tests ask for the shipping ``watchdog_periods``
+(fixture ``mcu_shipping``). So no other test depends on a loaded host, or a starved MCU process,
+answering within 250 ms. Both numbers are read from ``dhlearn/protocol/schema.yaml``.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ import spec_codec as spec  # noqa: E402
 
 START_TIMEOUT = 30.0  # s: a cold Python (or QEMU) start on a shared machine
 REPLY_TIMEOUT = 3.0  # s: an answer the spec says comes at once (QEMU on a loaded 2-core host: over 1 s seen); waits end when it comes
-HEARTBEAT_S = 0.05  # s: keepalive period, a fifth of paper6r's 250 ms session watchdog
+HEARTBEAT_S = 0.05  # s: keepalive period, a fifth of paper6r's shipping 250 ms session watchdog
 IMPLEMENTATIONS: dict[str, type["McuImpl"]] = {}
 
 
@@ -152,18 +158,36 @@ def open_link(port: str) -> Link:
 # ----------------------------------------------------------------------------- implementations
 
 
+def _yaml(path: Path) -> dict:
+    import yaml
+
+    return yaml.safe_load(path.read_text())
+
+
+_FIRMWARE = _yaml(ROOT / "dhlearn" / "protocol" / "schema.yaml")["firmware"]
+SHIPPING_WATCHDOG_PERIODS = int(_FIRMWARE["watchdog_periods"])  # as shipped (the watchdog's own tests)
+TEST_WATCHDOG_PERIODS = int(_FIRMWARE["test_watchdog_periods"])  # a test build (every other test)
+CONTROL_PERIOD_S = 1.0 / float(_yaml(ROOT / "configs" / "robots" / "paper6r.yaml")["control"]["rate_hz"])
+
+
 class McuImpl:
     """One MCU implementation under test. Subclasses set ``transport`` and implement
-    :meth:`start` / :meth:`stop`; the port is in ``self.port`` once started."""
+    :meth:`start` / :meth:`stop`; the port is in ``self.port`` once started. ``watchdog_periods``:
+    the session watchdog to start it with (default: the test build's, see the module doc)."""
 
     name = "?"
     transport = "pty"  # or "tcp": the one-session-at-a-time test differs
-    watchdog_s = 0.25  # paper6r: 5 control periods of 50 ms
     servo_period_s = 0.001
 
-    def __init__(self, tmp_path: Path, key_file: Path | None = None) -> None:
+    def __init__(self, tmp_path: Path, key_file: Path | None = None, watchdog_periods: int | None = None) -> None:
         self.tmp_path, self.key_file = tmp_path, key_file
+        self.watchdog_periods = TEST_WATCHDOG_PERIODS if watchdog_periods is None else int(watchdog_periods)
         self.port = ""
+
+    @property
+    def watchdog_s(self) -> float:
+        """The session watchdog it was started with (s): paper6r's control periods."""
+        return self.watchdog_periods * CONTROL_PERIOD_S
 
     def start(self) -> str:
         raise NotImplementedError
@@ -183,12 +207,13 @@ class McuImpl:
 class _Sim(McuImpl):
     args: tuple[str, ...] = ()
 
-    def __init__(self, tmp_path: Path, key_file: Path | None = None) -> None:
-        super().__init__(tmp_path, key_file)
+    def __init__(self, tmp_path: Path, key_file: Path | None = None, watchdog_periods: int | None = None) -> None:
+        super().__init__(tmp_path, key_file, watchdog_periods)
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> str:
-        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", *self.args]
+        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", *self.args,
+               "--watchdog-periods", str(self.watchdog_periods)]
         if self.key_file is not None:
             cmd += ["--key", str(self.key_file)]
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))

@@ -34,7 +34,7 @@ if str(HERE) not in sys.path:
 
 import harness  # noqa: E402
 
-from dhlearn.mcu.qemu import QemuFirmware, build_firmware, toolchain_missing  # noqa: E402
+from dhlearn.mcu.qemu import TEST_WATCHDOG_MAKE, QemuFirmware, build_firmware, toolchain_missing  # noqa: E402
 
 __all__ = ["QEMU_SKIP_REASON", "QemuImpl", "QemuMcu", "firmware_elf"]
 
@@ -44,19 +44,20 @@ QEMU_SKIP_REASON: str | None = (
     if _missing else None
 )
 START_TIMEOUT = 30.0  # s: QEMU start and the first answered ping on a loaded machine
-_ELF: Path | None = None
-_BUILD_DIR: tempfile.TemporaryDirectory | None = None
+_ELF: dict[bool, Path] = {}
+_BUILD_DIRS: list[tempfile.TemporaryDirectory] = []
 _LOCK = threading.Lock()
 
 
-def firmware_elf() -> Path:
-    """The firmware image, built once per test session into a temporary folder."""
-    global _ELF, _BUILD_DIR
+def firmware_elf(test_watchdog: bool = False) -> Path:
+    """The firmware image, built once per test session into a temporary folder: as shipped, or
+    with ``test_watchdog`` the test build (make WATCHDOG=test: the schema's test_watchdog_periods)."""
     with _LOCK:
-        if _ELF is None:
-            _BUILD_DIR = tempfile.TemporaryDirectory(prefix="dhl_fw_")
-            _ELF = build_firmware(Path(_BUILD_DIR.name))
-        return _ELF
+        if test_watchdog not in _ELF:
+            d = tempfile.TemporaryDirectory(prefix="dhl_fw_")
+            _BUILD_DIRS.append(d)
+            _ELF[test_watchdog] = build_firmware(Path(d.name), extra=(TEST_WATCHDOG_MAKE,) if test_watchdog else ())
+        return _ELF[test_watchdog]
 
 
 class QemuMcu:
@@ -132,8 +133,8 @@ class QemuImpl(harness.McuImpl):
 
     transport = "pty"
 
-    def __init__(self, tmp_path: Path, key_file: Path | None = None) -> None:
-        super().__init__(tmp_path, key_file)
+    def __init__(self, tmp_path: Path, key_file: Path | None = None, watchdog_periods: int | None = None) -> None:
+        super().__init__(tmp_path, key_file, watchdog_periods)
         self.proc: subprocess.Popen | None = None
         self.elf: Path | None = None
 
@@ -141,13 +142,20 @@ class QemuImpl(harness.McuImpl):
         if QEMU_SKIP_REASON is not None:
             pytest.skip(QEMU_SKIP_REASON)
         if self.elf is None:
+            test_wd = self.watchdog_periods == harness.TEST_WATCHDOG_PERIODS
+            if self.watchdog_periods not in (harness.TEST_WATCHDOG_PERIODS, harness.SHIPPING_WATCHDOG_PERIODS):
+                raise ValueError(f"the C firmware has {harness.SHIPPING_WATCHDOG_PERIODS} or {harness.TEST_WATCHDOG_PERIODS} "
+                                 f"watchdog periods compiled in, not {self.watchdog_periods}")
             # the key is compiled in: a build of its own into this test's temporary folder
-            self.elf = build_firmware(self.tmp_path / "fw_key", extra=(f"KEY={self.key_file}",)) \
-                if self.key_file is not None else firmware_elf()
+            self.elf = build_firmware(self.tmp_path / "fw_key", extra=(f"KEY={self.key_file}",)
+                                      + ((TEST_WATCHDOG_MAKE,) if test_wd else ())) \
+                if self.key_file is not None else firmware_elf(test_wd)
         return self.elf
 
     def start(self) -> str:
-        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", "--firmware", "qemu", "--elf", str(self._image())]
+        # mcu-sim checks the image's watchdog (its INFO) against --watchdog-periods
+        cmd = [sys.executable, "-m", "dhlearn.cli", "mcu-sim", "--quiet", "--firmware", "qemu", "--elf", str(self._image()),
+               "--watchdog-periods", str(self.watchdog_periods)]
         env = dict(os.environ, PYTHONPATH=str(harness.ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                                      cwd=harness.ROOT)

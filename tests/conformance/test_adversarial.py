@@ -27,7 +27,7 @@ from harness import ROOT, SpecHost, nack_code, open_link, paper6r_limits
 LOWER, UPPER, VMAX = paper6r_limits()
 HOME = [0.0, -0.5, -0.3, 0.0, -0.9, 0.0]  # configs/robots/paper6r.yaml
 F32 = 1e-6  # rad: float32 on the wire
-SETTLE = 0.4  # s: longer than any reply path, and than the 250 ms watchdog
+SETTLE = 0.4  # s: longer than any reply path
 SCHED_SLACK = 0.1  # s: how late a loaded host may hear of the trip (100 Hz stream + scheduling)
 VECTORS = json.loads((ROOT / "tests" / "vectors" / "protocol_v2.json").read_text())
 
@@ -172,9 +172,12 @@ def test_new_hello_ends_the_session_and_disables(mcu):
         assert nack_code(h.command_as(old, spec.ENABLE)) == spec.BAD_SESSION
 
 
-def test_watchdog_ends_the_session_within_its_period(mcu):
+def test_watchdog_ends_the_session_within_its_period(mcu_shipping):
+    """On the shipping watchdog (every other test runs on the test build's)."""
+    mcu = mcu_shipping
     h = _host(mcu)
-    h.hello()
+    info = h.hello()
+    assert info["watchdog_ms"] == round(mcu.watchdog_s * 1e3) == 250  # docs/protocol.md: paper6r's 5 periods of 50 ms
     h.enable()
     r = h.targets([q + 1.0 for q in HOME])
     t_cmd = r.fields["t_us"]  # type: ignore[union-attr]

@@ -8,8 +8,9 @@ import os
 import subprocess
 import sys
 
+import harness
 import spec_codec as spec
-from harness import ROOT, SpecHost
+from harness import ROOT, TEST_WATCHDOG_PERIODS, SpecHost
 
 # docs/protocol.md, the Implementation table (the registered name of each harness implementation)
 EXPECTED = {"sim-pty": ("PYTHON_SIM", 1), "sim-tcp": ("PYTHON_SIM", 1), "qemu": ("QEMU_MPS2_AN386", 2)}
@@ -36,3 +37,15 @@ def test_info_says_which_implementation_answered(mcu):
     assert out.returncode == 0, out.stderr
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("answered"))
     assert line.split()[1] == name, out.stdout
+
+
+
+def test_the_watchdog_is_the_test_builds(mcu):
+    """Every test but the watchdog's runs on a test build's watchdog (the schema's
+    test_watchdog_periods; the watchdog's test checks the shipping one): INFO says which it is."""
+    assert mcu.watchdog_periods == TEST_WATCHDOG_PERIODS > harness.SHIPPING_WATCHDOG_PERIODS
+    h = SpecHost(mcu.connect())
+    try:
+        assert h.hello()["watchdog_ms"] == round(mcu.watchdog_s * 1e3), mcu.name
+    finally:
+        h.link.close()
