@@ -66,7 +66,7 @@ from dhlearn.protocol.client import (
     McuTimeoutError,
 )
 from dhlearn.protocol.limits import limits_hash
-from dhlearn.protocol.messages import ErrorCode, JointState, McuState, StatusFlags
+from dhlearn.protocol.messages import ErrorCode, FaultFlags, JointState, McuState, StatusFlags
 
 __all__ = ["deploy", "check_geometry", "DeployResult", "DeployError", "OUTCOMES", "EXIT_CODES", "DEFAULT_TOL_M", "DEFAULT_HOLD_PERIODS"]
 
@@ -198,6 +198,8 @@ def _check_limits_hash(meta: Any) -> None:
 def _fault_text(st: JointState, watchdog_ms: int) -> str:
     if st.state == McuState.ESTOP:
         return "the MCU is in e-stop (latched); it holds the arm"
+    if st.faults & FaultFlags.RESTART and not st.faults & FaultFlags.WATCHDOG:
+        return "the MCU restarted (its hardware watchdog or a reset, latched); it holds the arm"
     return (f"the MCU's watchdog tripped (no command for {watchdog_ms} ms); it holds the arm")
 
 

@@ -21,7 +21,7 @@ from policy_stubs import LIMITS_HASH, RATE_HZ, REACH_M, write_policy
 from dhlearn.deploy import DeployError, deploy
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import HandshakeError, McuClient, McuError
-from dhlearn.protocol.messages import McuState
+from dhlearn.protocol.messages import FaultFlags, McuState
 
 PERIOD_MS = 1000.0 / RATE_HZ  # 50 ms
 
@@ -113,10 +113,12 @@ def test_handshake_refusal_names_the_policys_arm(runtime):
         deploy(runtime, c, GOAL)
 
 
-@pytest.mark.parametrize("state, text", [(McuState.FAULT, r"the MCU's watchdog tripped \(no command for 200 ms\); it holds the arm"),
-                                         (McuState.ESTOP, r"the MCU is in e-stop \(latched\); it holds the arm")])
-def test_latched_fault_is_refused_before_enable(runtime, state, text):
-    c = StubClient(info(), state=SimpleNamespace(state=state))
+@pytest.mark.parametrize("state, faults, text", [
+    (McuState.FAULT, FaultFlags.WATCHDOG, r"the MCU's watchdog tripped \(no command for 200 ms\); it holds the arm"),
+    (McuState.FAULT, FaultFlags.RESTART, r"the MCU restarted \(its hardware watchdog or a reset, latched\); it holds the arm"),
+    (McuState.ESTOP, FaultFlags.ESTOP, r"the MCU is in e-stop \(latched\); it holds the arm")])
+def test_latched_fault_is_refused_before_enable(runtime, state, faults, text):
+    c = StubClient(info(), state=SimpleNamespace(state=state, faults=faults))
     with pytest.raises(DeployError, match=rf"^{text}; check the arm, then clear it \(dhlearn mcu clear --port stub://mcu\)"):
         deploy(runtime, c, GOAL)
     assert c.calls == ["handshake", "get_state"]

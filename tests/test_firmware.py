@@ -430,6 +430,52 @@ def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
     assert r.returncode == 2 and "compiled into the firmware" in r.stderr and r.stdout == ""
 
 
+# the board's hardware watchdog: its first stage (NMI) after this long without a kick, the reset one
+# more period later (firmware/board/mps2_an386/board.c, read from there)
+HW_WATCHDOG_S = float(re.search(r"#define WDOG_TIMEOUT_S (\d+)u", (FIRMWARE / "board" / "mps2_an386" / "board.c").read_text())[1])
+RESTART_WAIT_S = 15.0  # s: for the reset and the first state of the new boot, on a loaded host
+REPLY_S = 3.0  # s: an answer through QEMU on a loaded host (a wait ends as soon as it comes)
+
+
+@needs_qemu
+def test_qemu_restart_is_latched_and_reported(arm_build):
+    """QEMU stopped longer than the board's hardware watchdog (a starved MCU process): the
+    watchdog resets the MCU. Before, it booted DISABLED with no fault and no session, and a host
+    that was driving it read "left ENABLED, no fault latched"; now it boots in FAULT with RESTART
+    latched: ENABLE is refused until a CLEAR, and deploy names it."""
+    from conformance.impl_qemu import QemuMcu
+    from dhlearn.deploy import _left_enabled_text
+    from dhlearn.protocol.client import McuClient, McuNackError
+    from dhlearn.protocol.messages import ErrorCode, FaultFlags, McuState, StatusFlags
+
+    with QemuMcu(arm_build[0]) as mcu, McuClient(mcu.port, timeout=REPLY_S) as c:
+        c.handshake(CFG)
+        c.enable()
+        before = c.get_state()
+        assert before.state == McuState.ENABLED and before.faults == FaultFlags.NONE
+        os.kill(mcu.pid, signal.SIGSTOP)
+        try:
+            time.sleep(HW_WATCHDOG_S * 1.5)
+        finally:
+            os.kill(mcu.pid, signal.SIGCONT)
+        deadline = time.monotonic() + RESTART_WAIT_S
+        st = before
+        while time.monotonic() < deadline and not (st.faults & FaultFlags.RESTART):
+            try:
+                st = c.read_state(timeout=0.5)
+            except Exception:  # noqa: BLE001 - nothing comes while the NMI stage spins
+                continue
+        assert st.faults == FaultFlags.RESTART and st.state == McuState.FAULT, st
+        assert not st.status & StatusFlags.SESSION and c.stats.out_of_order >= 1  # a new boot: its frame seq restarted
+        assert "restarted" in _left_enabled_text(st, 250, mcu.port)
+        c.handshake(CFG)
+        with pytest.raises(McuNackError) as e:
+            c.enable()
+        assert e.value.code == ErrorCode.FAULT_LATCHED
+        c.clear()
+        st = c.get_state()
+        assert st.state == McuState.DISABLED and st.faults == FaultFlags.NONE
+
 @needs_qemu
 def test_mcu_sim_firmware_qemu_checks_the_images_watchdog(arm_build):
     """An image whose compiled-in watchdog (its INFO) is not the one --watchdog-periods asks for is

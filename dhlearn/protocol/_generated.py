@@ -146,7 +146,7 @@ class ErrorCode(enum.IntEnum):
 class McuState(enum.IntEnum):
     DISABLED = 0  # motors hold position; targets refused (boot state)
     ENABLED = 1  # joints track the last accepted target
-    FAULT = 2  # watchdog tripped: holding, latched until CLEAR
+    FAULT = 2  # watchdog tripped, or a restart without a power cycle (faults say which): holding, latched until CLEAR
     ESTOP = 3  # e-stop: holding (motor power cut on hardware), latched until CLEAR
 
 
@@ -171,6 +171,7 @@ class FaultFlags(enum.IntFlag):
     NONE = 0
     WATCHDOG = 0x01  # the session watchdog tripped while ENABLED (latched)
     ESTOP = 0x02  # an e-stop was received (latched)
+    RESTART = 0x04  # the MCU restarted without a power cycle (its hardware watchdog, or a software reset): it boots in FAULT, holding (latched)
 
 
 class TargetFlags(enum.IntFlag):
@@ -552,7 +553,7 @@ class JointState(JointStateMixin):
         n = vals[7]
         if len(payload) != cls.FIXED_LEN + cls.PER_JOINT * n:
             raise MessageError(ErrorCode.BAD_LENGTH, f"JointState payload is {len(payload)} bytes, expected {cls.FIXED_LEN + cls.PER_JOINT * n} for n = {n}")
-        if vals[3] & ~0x03:
+        if vals[3] & ~0x07:
             raise MessageError(ErrorCode.RESERVED_BITS, f"JointState.faults (offset 10) has reserved bits set: {vals[3]:#04x}", 10)
         if vals[5] not in McuState._value2member_map_:
             raise MessageError(ErrorCode.BAD_VALUE, f"JointState.state (offset 14) = {vals[5]} is not a McuState", 14)

@@ -107,7 +107,7 @@ enums:
   McuState:
     DISABLED: {value: 0, doc: "motors hold position; targets refused (boot state)"}
     ENABLED:  {value: 1, doc: "joints track the last accepted target"}
-    FAULT:    {value: 2, doc: "watchdog tripped: holding, latched until CLEAR"}
+    FAULT:    {value: 2, doc: "watchdog tripped, or a restart without a power cycle (faults say which): holding, latched until CLEAR"}
     ESTOP:    {value: 3, doc: "e-stop: holding (motor power cut on hardware), latched until CLEAR"}
   Implementation:
     UNKNOWN:         {value: 0, doc: "not said (a host build of the C core, a foreign implementation)"}
@@ -126,6 +126,7 @@ flags:
   FaultFlags:
     WATCHDOG: {bit: 0, doc: "the session watchdog tripped while ENABLED (latched)"}
     ESTOP:    {bit: 1, doc: "an e-stop was received (latched)"}
+    RESTART:  {bit: 2, doc: "the MCU restarted without a power cycle (its hardware watchdog, or a software reset): it boots in FAULT, holding (latched)"}
   TargetFlags:
     ACK_REQUESTED: {bit: 0, doc: "also answer an accepted SET_JOINT_TARGETS with ACK"}
   InfoFlags:

@@ -43,6 +43,8 @@ int main(void)
     dhl_policy_ok = dhl_policy_selftest();
 #endif
     dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0, entropy, 0);
+    if (board_restarted())
+        dhl_mcu_restarted(&mcu);
 #ifdef DHL_HAVE_POLICY
     if (dhl_policy_ok)
         dhl_mcu_set_policy(&mcu, run_policy, 0);

@@ -9,6 +9,11 @@
 /* Clocks, UART, hardware watchdog, FPU (the FPU is enabled in the reset handler, before C runs). */
 void board_init(void);
 
+/* 1 if this boot follows a reset without a power cycle (the hardware watchdog, a software
+ * reset): the arm was let go mid-run, so the core boots in FAULT with DHL_FAULT_RESTART latched
+ * and the host reads why (docs/protocol.md, FaultFlags). Valid after board_init. */
+int board_restarted(void);
+
 /* Microseconds since boot from the free-running hardware counter, extended to 64 bits; call at
  * least once per counter wrap (QEMU mps2: 2^32 / 25 MHz = 171 s). Never SysTick interrupt
  * counts: those fall behind wall time under host load. */

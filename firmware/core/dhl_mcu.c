@@ -489,6 +489,13 @@ void dhl_mcu_init(dhl_mcu_t *m, const dhl_config_t *cfg, uint64_t now_us, dhl_se
         m->control_ticks = 1;
 }
 
+void dhl_mcu_restarted(dhl_mcu_t *m)
+{
+    hold(m);
+    m->state = DHL_STATE_FAULT;
+    m->faults |= DHL_FAULT_RESTART;
+}
+
 void dhl_mcu_set_policy(dhl_mcu_t *m, dhl_policy_fn policy, void *ctx)
 {
     m->policy = policy;

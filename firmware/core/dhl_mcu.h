@@ -103,6 +103,11 @@ uint64_t dhl_mcu_next_deadline(const dhl_mcu_t *m);
 /* The link to the host is gone (a board with a link-detect line, USB detach): the session ends. */
 void dhl_mcu_link_lost(dhl_mcu_t *m, uint64_t now_us);
 
+/* After dhl_mcu_init, on a boot that follows a reset without a power cycle (board_restarted):
+ * FAULT with DHL_FAULT_RESTART latched until CLEAR, so a host never finds the arm it was driving
+ * simply DISABLED with no reason given. */
+void dhl_mcu_restarted(dhl_mcu_t *m);
+
 uint8_t dhl_mcu_status(const dhl_mcu_t *m);
 
 /* Compile-time board choice: an exported policy whose boot self-test passed (app/main.c). */

@@ -88,7 +88,7 @@ extern "C" {
 /* ---- McuState ---- */
 #define DHL_STATE_DISABLED 0u  /* motors hold position; targets refused (boot state) */
 #define DHL_STATE_ENABLED 1u  /* joints track the last accepted target */
-#define DHL_STATE_FAULT 2u  /* watchdog tripped: holding, latched until CLEAR */
+#define DHL_STATE_FAULT 2u  /* watchdog tripped, or a restart without a power cycle (faults say which): holding, latched until CLEAR */
 #define DHL_STATE_ESTOP 3u  /* e-stop: holding (motor power cut on hardware), latched until CLEAR */
 
 /* ---- Implementation ---- */
@@ -109,7 +109,8 @@ extern "C" {
 /* ---- FaultFlags ---- */
 #define DHL_FAULT_WATCHDOG 0x01u  /* the session watchdog tripped while ENABLED (latched) */
 #define DHL_FAULT_ESTOP 0x02u  /* an e-stop was received (latched) */
-#define DHL_FAULT_DEFINED_MASK 0x03u
+#define DHL_FAULT_RESTART 0x04u  /* the MCU restarted without a power cycle (its hardware watchdog, or a software reset): it boots in FAULT, holding (latched) */
+#define DHL_FAULT_DEFINED_MASK 0x07u
 
 /* ---- TargetFlags ---- */
 #define DHL_TARGET_ACK_REQUESTED 0x01u  /* also answer an accepted SET_JOINT_TARGETS with ACK */

@@ -120,6 +120,12 @@ class QemuMcu:
     def running(self) -> bool:
         return self._fw is not None and self._fw.running
 
+    @property
+    def pid(self) -> int:
+        """QEMU's process id (to stop and continue it: a starved MCU)."""
+        assert self._fw is not None and self._fw.proc is not None, "start() first"
+        return self._fw.proc.pid
+
     def __enter__(self) -> "QemuMcu":
         return self.start()
 

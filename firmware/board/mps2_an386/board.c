@@ -71,6 +71,7 @@ static uint64_t counter_high;
 __attribute__((section(".noinit"))) static uint32_t boot_count;
 __attribute__((section(".noinit"))) static uint32_t boot_magic;
 #define BOOT_MAGIC 0x44484C42u
+static int restarted; /* RAM kept its boot count: a warm reset (the AN386 has no reset-cause register) */
 
 void UART0RX_Handler(void)
 {
@@ -107,6 +108,7 @@ void board_init(void)
         boot_count = 0;
     }
     boot_count++;
+    restarted = boot_count > 1u;
 
     UART_BAUDDIV = 16; /* QEMU ignores the rate; a real AN386 at 25 MHz: 1.5625 Mbaud */
     UART_CTRL = UART_CTRL_TXEN | UART_CTRL_RXEN | UART_CTRL_RXINTEN;
@@ -123,6 +125,8 @@ void board_init(void)
     counter_last = FPGAIO_COUNTER;
     __asm volatile("cpsie i" ::: "memory");
 }
+
+int board_restarted(void) { return restarted; }
 
 uint64_t board_now_us(void)
 {

@@ -20,6 +20,10 @@
 #define RCC_AHB2ENR REG(RCC_BASE + 0x34)
 #define RCC_APB1ENR REG(RCC_BASE + 0x40)
 #define RCC_APB2ENR REG(RCC_BASE + 0x44)
+#define RCC_CSR REG(RCC_BASE + 0x74)
+#define RCC_CSR_RMVF (1u << 24)
+/* reset flags of a restart without a power cycle: software, independent and window watchdog */
+#define RCC_CSR_WARM ((1u << 28) | (1u << 29) | (1u << 30))
 #define HSI_HZ 16000000u
 
 #define GPIOA_BASE 0x40020000u
@@ -72,6 +76,7 @@ static uint32_t tx_start, tx_end;
 static uint32_t counter_last;
 static uint64_t counter_high;
 __attribute__((section(".noinit"))) static uint32_t boot_count;
+static int restarted;
 
 void USART1_IRQHandler(void)
 {
@@ -96,6 +101,8 @@ void SysTick_Handler(void) {}
 void board_init(void)
 {
     boot_count++;
+    restarted = (RCC_CSR & RCC_CSR_WARM) != 0u; /* QEMU netduinoplus2 reads 0 here: a cold boot */
+    RCC_CSR |= RCC_CSR_RMVF;                    /* clear the flags for the next reset */
     RCC_AHB1ENR |= 1u << 0;  /* GPIOA */
     RCC_AHB2ENR |= 1u << 6;  /* RNG */
     RCC_APB1ENR |= 1u << 0;  /* TIM2 */
@@ -171,6 +178,8 @@ size_t board_uart_pump(void)
 }
 
 void board_watchdog_kick(void) { IWDG_KR = 0xAAAAu; }
+
+int board_restarted(void) { return restarted; }
 
 void board_idle(void)
 {
