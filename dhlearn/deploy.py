@@ -14,12 +14,20 @@ Before anything moves:
    config, so no robot YAML is needed) opens a session: a mismatch raises :class:`DeployError`
    and the MCU opens no session (it refuses ENABLE); the INFO's hash is compared with the
    metadata once more, and the watchdog must be longer than a control period;
-3. a latched fault or e-stop is not cleared here: the operator clears it (``dhlearn mcu clear``).
+3. a latched fault or e-stop is not cleared here: the operator clears it (``dhlearn mcu clear``);
+4. the goal-time inputs, for a policy that has any (:mod:`dhlearn.policy.goal_inputs`), are
+   solved from the measured joints: for a policy trained with ``env.lm_ik`` the goal's LM IK
+   answer ``q_ik``. A goal LM finds no in-limit answer for (valid flag 0) is refused here,
+   naming the goal: the policy was trained with that answer in view, and without it (its IK
+   slices 0) it falls back to a greedy move that training never had to make precise. Training
+   keeps such goals (flag 0) because it draws them from reachable configurations, where LM
+   missing one is a solver miss; a goal typed on a command line may simply be unreachable.
+   This import of torch (the LM solver) happens only for such policies.
 
 Then ENABLE, and one period per control step (``1 / control.rate_hz``, 50 ms for paper6r)::
 
     state  = GET_STATE                     -> q (rad, measured)
-    out    = graph(q, q_target, goal)       -> q_target_next, tool point of q
+    out    = graph(q, q_target, goal[, q_ik]) -> q_target_next, tool point of q
     stop?  |goal - p| < tol for hold_periods periods in a row -> success
     SET_JOINT_TARGETS(q_target_next)        (the MCU's echo confirms it was accepted)
 
@@ -55,6 +63,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dhlearn.calibrate.geometry import geometry_hash
+from dhlearn.policy.goal_inputs import ik_valid
 from dhlearn.policy.metadata import PolicyError
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import (
@@ -122,6 +131,7 @@ class DeployResult:
     wall_s: float = 0.0
     mcu: dict[str, Any] = field(default_factory=dict)
     link: dict[str, int] = field(default_factory=dict)
+    goal_inputs: dict[str, np.ndarray] = field(default_factory=dict)  # fixed for the goal (q_ik), fed every step
 
     @property
     def ok(self) -> bool:
@@ -160,6 +170,7 @@ class DeployResult:
             "latency_s": self.latency_s.tolist(), "cycle_s": self.cycle_s.tolist(), "q": self.q.tolist(), "tool_m": self.tool.tolist(),
             "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu_t_us": self.mcu_t_us.tolist(),
             "accept_t_us": self.accept_t_us.tolist(), "mcu": self.mcu, "link": self.link,
+            "goal_inputs": {k: np.asarray(v).tolist() for k, v in self.goal_inputs.items()},
         }
 
     def summary(self) -> str:
@@ -269,6 +280,7 @@ def deploy(
     t_wall = time.perf_counter()
     try:
         rt = policy if isinstance(policy, PolicyRuntime) else PolicyRuntime(policy)
+        rt.prepare_goal_inputs()  # before the session opens: the goal IK's imports take longer than a watchdog
     except PolicyError as e:
         raise DeployError(str(e)) from e
     meta = rt.meta
@@ -340,6 +352,23 @@ def _handshake(rt: PolicyRuntime, client: McuClient, dt: float, link_timeout_s: 
     return info
 
 
+def _solve_goal_inputs(rt: PolicyRuntime, goal: np.ndarray, q: np.ndarray) -> dict[str, np.ndarray]:
+    """The policy's goal-time inputs from the measured joints (step 4 of the module docstring);
+    :class:`DeployError` for a goal whose IK did not converge (before ENABLE)."""
+    try:
+        fixed = rt.goal_inputs(goal, q)
+    except PolicyError as e:
+        raise DeployError(str(e)) from e
+    valid = ik_valid(rt.meta, fixed)
+    if valid is not None and not bool(valid):
+        gi = rt.meta.goal_ik
+        assert gi is not None
+        raise DeployError(f"goal {goal.tolist()} m has no in-limit IK answer: LM ({gi.seeds} warm starts from the "
+                          f"measured joints, {gi.reseeds} re-seeds, tolerance {gi.tol_m:g} m) did not converge; the "
+                          "policy needs that answer (goal_ik), so the goal is refused (is it reachable?)")
+    return fixed
+
+
 def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, timeout_s: float, tol_m: float,
          hold_periods: int, link_timeout_s: float, settle: bool, stop_on_success: bool,
          echo: Callable[[str], None] | None, t_wall: float, port_name: str) -> DeployResult:
@@ -353,6 +382,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     if st.state in (McuState.FAULT, McuState.ESTOP):
         raise DeployError(f"{_fault_text(st, info.watchdog_ms)}; check the arm, then clear it "
                           f"(dhlearn mcu clear --port {port_name}) and deploy again")
+    fixed = _solve_goal_inputs(rt, goal, st.q)  # the arm is disabled and holds: these joints are the start
     try:
         try:
             client.enable(timeout=link_timeout_s)
@@ -412,7 +442,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             q = st.q
             if q_target is None:
                 q_target = q.astype(np.float32).astype(np.float64)  # the env starts with q_target = q
-            out = rt.step(q, q_target, goal)
+            out = rt.step(q, q_target, goal, **fixed)
             d = float(np.linalg.norm(goal - out.tool_position))
             qs.append(q)
             ps.append(out.tool_position)
@@ -463,5 +493,5 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         t=np.asarray(ts, dtype=np.float64), targets=np.asarray(sent, dtype=np.float64).reshape(-1, n),
         latency_s=np.asarray(lat, dtype=np.float64), cycle_s=np.asarray(cyc, dtype=np.float64), settle_waits=waits, overruns=overruns,
         mcu_t_us=np.asarray(t_mcu, dtype=np.int64), accept_t_us=np.asarray(t_acc, dtype=np.int64),
-        wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats,
+        wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats, goal_inputs=fixed,
     )

@@ -7,7 +7,10 @@ by itself every control period: observation with FK from its own joint state -> 
 clipped to the limits -> actuator. The host:
 
 1. checks the policy metadata and the goal exactly as host-mode deploy does (limits hash
-   recomputed from the recorded limits, goal finite and within reach);
+   recomputed from the recorded limits, goal finite and within reach); a policy with goal-time
+   inputs (``q_ik``, the goal's LM IK answer of an ``env.lm_ik`` run) is refused before
+   connecting: the MCU runs no LM solver and SET_GOAL carries only the goal, so such a policy
+   deploys in host mode (:func:`dhlearn.deploy.deploy`, which solves ``q_ik`` on the host);
 2. HELLO: INFO must match the policy's limits hash and joint count and carry the
    POLICY_ON_MCU flag (else :class:`~dhlearn.deploy.DeployError`: nothing is enabled);
 3. ENABLE, SET_GOAL; then every control period a HEARTBEAT (the watchdog still applies: a host
@@ -29,12 +32,20 @@ import numpy as np
 from dhlearn.deploy import DEFAULT_HOLD_PERIODS, DEFAULT_LINK_TIMEOUT_S, DEFAULT_TIMEOUT_S, DEFAULT_TOL_M
 from dhlearn.deploy import (DeployError, DeployResult, _check_goal, _check_limits_hash, _end_of_period, _fault_text,
                             _handshake, _left_enabled_text, _nack_outcome)
+from dhlearn.policy.goal_inputs import NOT_ON_MCU
 from dhlearn.policy.metadata import PolicyError
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import McuClient, McuError, McuLinkError, McuNackError, McuTimeoutError
 from dhlearn.protocol.messages import InfoFlags, McuState, StatusFlags
 
-__all__ = ["deploy_on_mcu"]
+__all__ = ["deploy_on_mcu", "refuse_goal_inputs_on_mcu"]
+
+
+def refuse_goal_inputs_on_mcu(rt: PolicyRuntime) -> None:
+    """:class:`~dhlearn.deploy.DeployError` for a policy the MCU cannot run by itself: one whose
+    graph takes goal-time inputs (``q_ik``: the goal's LM IK answer, solved on a host)."""
+    if rt.goal_input_names:
+        raise DeployError(f"{rt.meta.source}: {NOT_ON_MCU}")
 
 
 def deploy_on_mcu(
@@ -62,6 +73,7 @@ def deploy_on_mcu(
     except PolicyError as e:
         raise DeployError(str(e)) from e
     meta = rt.meta
+    refuse_goal_inputs_on_mcu(rt)
     _check_limits_hash(meta)
     g = _check_goal(goal, meta.reach)
     if not (tol_m > 0 and hold_periods >= 1 and timeout_s > 0 and link_timeout_s > 0):

@@ -92,16 +92,12 @@ def test_following_the_slices_reaches_every_goal_under_delay_and_noise():
     assert ev["within_1mm_final_rate"] == 1.0
 
 
-def test_rollout_carries_the_answer_and_export_refuses_it():
-    from dhlearn.policy.export import build_exportable
-
+def test_rollout_carries_the_answer():
     task = ReachTask("ur5", start="random", lm_ik=True, ik_feature=False)
     env = DiffReach(task, 8, RandomizeConfig(dh_length_m=0.0005, dh_angle_deg=0.05), torch.Generator().manual_seed(2))
     obs = env.observe()  # per-arm DH with the LM feature (the closed-form one refuses it)
     assert obs.shape == (8, task.obs_dim)
     assert bool((env.lm_q_ik[:, -1] == 1).all())
-    with pytest.raises(ValueError, match="lm_ik"):
-        build_exportable(None, task)
 
 
 def test_lm_ik_init_makes_the_actor_follow_the_slice_and_needs_the_feature():
@@ -127,10 +123,12 @@ def test_lm_ik_init_makes_the_actor_follow_the_slice_and_needs_the_feature():
         parse_apg_config(data, "r.yaml")
 
 
-def test_export_of_a_shipped_lm_ik_run_is_a_one_line_error(tmp_path, capsys):
+def test_c_export_of_a_shipped_lm_ik_run_is_a_one_line_error(tmp_path, capsys):
+    """The MCU cannot solve the goal's IK: --target c refuses before writing anything
+    (the ONNX export itself: tests/test_lm_ik_deploy.py)."""
     from dhlearn.cli import main
 
-    assert main(["export", str(ROOT / "runs" / "reach_apg_lmik"), "--out", str(tmp_path)]) == 1
+    assert main(["export", str(ROOT / "runs" / "reach_apg_lmik"), "--out", str(tmp_path / "out"), "--target", "c"]) == 1
     err = capsys.readouterr().err.strip()
-    assert "lm_ik" in err and "\n" not in err
+    assert "LM IK" in err and "host mode" in err and "\n" not in err
     assert not any(tmp_path.iterdir())  # nothing written

@@ -6,6 +6,7 @@ import argparse
 import json
 import shutil
 import sys
+from pathlib import Path
 
 NAME = "export"
 HELP = "export a trained reach policy to policy.onnx + policy.json (observation, scaling, clipping inside)"
@@ -43,9 +44,21 @@ def run(args: argparse.Namespace) -> int:
     if args.check_states < 1:
         print("dhlearn export: --check-states must be >= 1", file=sys.stderr)
         return 2
+    if args.target == "c":  # refuse before anything is written
+        # lazy: with the export above
+        from dhlearn.policy.goal_inputs import NOT_ON_MCU
+        from dhlearn.train import load_train_config
+
+        try:
+            lm_ik = bool(getattr(load_train_config(Path(args.run) / "config.yaml").env, "lm_ik", False))
+        except (FileNotFoundError, ValueError):
+            lm_ik = False  # export_policy below says what is wrong with the run
+        if lm_ik:
+            print(f"dhlearn export: --target c: {args.run}: {NOT_ON_MCU}", file=sys.stderr)
+            return 1
     try:
         onnx_path, meta_path = export_policy(args.run, args.out, check_states=args.check_states)
-    except (FileNotFoundError, ValueError) as e:  # ValueError: a run the graph cannot take (obs shape, lm_ik)
+    except (FileNotFoundError, ValueError) as e:  # ValueError: a run the graph cannot take (obs shape)
         print(f"dhlearn export: {e}", file=sys.stderr)
         return 1
     meta = json.loads(meta_path.read_text())

@@ -88,6 +88,11 @@ def make_firmware(args: argparse.Namespace, cfg, key: bytes | None):  # type: ig
         from dhlearn.policy.runtime import PolicyRuntime
 
         rt = PolicyRuntime(args.policy)
+        if rt.goal_input_names:
+            # lazy: with the runtime above
+            from dhlearn.policy.goal_inputs import NOT_ON_MCU
+
+            raise ValueError(f"{args.policy}: {NOT_ON_MCU}; run mcu-sim without --policy")
         if rt.meta.limits_hash() != cfg.limits_hash() or rt.n != cfg.n_joints:
             raise ValueError(f"{args.policy}: the policy's limits hash 0x{rt.meta.limits_hash():08x} ({rt.n} joints) is not "
                              f"{cfg.source}'s 0x{cfg.limits_hash():08x} ({cfg.n_joints} joints): refused")

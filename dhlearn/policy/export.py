@@ -23,12 +23,18 @@ input/output   shape      meaning
 q              (B, n)     measured joint positions (rad)
 q_target       (B, n)     the joint targets currently commanded (rad)
 goal           (B, 3)     goal position of the tool point, base frame (m)
+q_ik           (B, n + 1) only for ``env.lm_ik`` runs: the goal's LM IK answer (rad) and
+                          its valid flag, solved on the host when the goal is set
 q_target_next  (B, n)     the next joint targets (rad), inside the joint limits
 tool_position  (B, 3)     tool point of ``q`` (m)
 action         (B, n)     the policy's action after post-processing, in [-1, 1]
 ============== ========== =======================================================
 
-``policy.json`` next to it: see :mod:`dhlearn.policy.metadata`.
+``policy.json`` next to it: see :mod:`dhlearn.policy.metadata`. For ``lm_ik`` runs its
+``goal_ik`` section records the solver's parameters (:mod:`dhlearn.reach.goal_ik`'s constants)
+and the arm, and :class:`dhlearn.policy.goal_inputs.GoalInputs` solves ``q_ik`` on the host.
+The graph's inputs are :data:`~dhlearn.policy.metadata.STEP_INPUTS` then the goal-time ones
+(:func:`graph_inputs`), in the order the metadata lists them.
 """
 
 from __future__ import annotations
@@ -51,21 +57,29 @@ from torch import nn
 
 import dhlearn
 from dhlearn.calibrate.geometry import geometry_hash
-from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, metadata_path_for, parse_metadata
+from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, STEP_INPUTS, metadata_path_for, parse_metadata
+from dhlearn.reach import goal_ik
 from dhlearn.reach.task import ReachTask
 from dhlearn.train import load_train_config
 
-__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL"]
+__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "graph_inputs", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL", "CHECK_INVALID_EVERY"]
 
 OPSET = 17
-INPUTS = ("q", "q_target", "goal")
+INPUTS = STEP_INPUTS  # every graph's first inputs; graph_inputs() adds the goal-time ones
+GOAL_IK_INPUT = "q_ik"
+CHECK_INVALID_EVERY = 8  # every 8th check state has an lm_ik answer marked not converged (flag 0)
 OUTPUTS = ("q_target_next", "tool_position", "action")
 EXPORT_CHECK_TOL = 1e-5  # rad: ONNX Runtime vs torch on the exporter's own check states
 VECNORMALIZE_FILE = "vecnormalize.pkl"  # SB3's conventional name for VecNormalize statistics
 
 
+def graph_inputs(task: Any) -> tuple[str, ...]:
+    """The exported graph's input names for ``task``: ``(q, q_target, goal)``, then ``q_ik`` with ``lm_ik``."""
+    return INPUTS + ((GOAL_IK_INPUT,) if getattr(task, "lm_ik", False) else ())
+
+
 def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> "ExportedReachPolicy":
-    """The traceable module ``(q, q_target, goal) -> (q_target_next, tool_position, action)``.
+    """The traceable module ``(q, q_target, goal[, q_ik]) -> (q_target_next, tool_position, action)``.
 
     Args:
         policy: an SB3 ``ActorCriticPolicy`` (PPO/A2C) or ``SACPolicy``.
@@ -89,17 +103,15 @@ def _policy_kind(policy: Any) -> str:
 
 
 class ExportedReachPolicy(nn.Module):
-    """``(q, q_target, goal) -> (q_target_next, tool_position, action)``; see the module docstring.
+    """``(q, q_target, goal[, q_ik]) -> (q_target_next, tool_position, action)``; see the module docstring.
 
     Forward:
-        q: (B, n) rad; q_target: (B, n) rad; goal: (B, 3) m (all float32)
+        q: (B, n) rad; q_target: (B, n) rad; goal: (B, 3) m; q_ik: (B, n + 1), only with the
+        task's ``lm_ik`` (the answer of :func:`dhlearn.reach.goal_ik.solve_goal_ik`) (all float32)
         -> q_target_next (B, n) rad, tool_position (B, 3) m, action (B, n) in [-1, 1].
     """
 
     def __init__(self, policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> None:
-        if getattr(task, "lm_ik", False):
-            raise ValueError("env.lm_ik: the exported graph takes (q, q_target, goal) and has no input for the goal's "
-                             "LM IK answer; lm_ik policies are for training and evaluation only (dhlearn.reach.goal_ik)")
         super().__init__()
         self.kind = _policy_kind(policy)
         self.policy = policy
@@ -140,8 +152,8 @@ class ExportedReachPolicy(nn.Module):
             return self.act_low + 0.5 * (raw + 1.0) * (self.act_high - self.act_low)
         return torch.minimum(torch.maximum(raw, self.act_low), self.act_high)  # predict()'s np.clip
 
-    def forward(self, q: torch.Tensor, q_target: torch.Tensor, goal: torch.Tensor):
-        obs = self.observation(q, q_target, goal)
+    def forward(self, q: torch.Tensor, q_target: torch.Tensor, goal: torch.Tensor, q_ik: torch.Tensor | None = None):
+        obs = self.observation(q, q_target, goal, q_ik=q_ik)
         if self.normalize:
             obs = ((obs - self.obs_mean) * self.obs_inv_std).clamp(-self.obs_clip, self.obs_clip)
         action = self.actor(obs)
@@ -197,18 +209,25 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
             "obs_norm": _load_vecnormalize(run / VECNORMALIZE_FILE), "eval": ev}
 
 
-def random_states(task: Any, n: int, seed: int = 0):
+def random_states(task: Any, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     """``n`` random states for checks: q uniform in the limits, q_target within 1.5 steps of q
     (clipped), goals the tool points of other random configurations. -> (q, q_target, goal)
-    float32 tensors (n, n_joints), (n, n_joints), (n, 3)."""
+    float32 tensors (n, n_joints), (n, n_joints), (n, 3), then with ``task.lm_ik`` q_ik
+    (n, n_joints + 1): the goal's IK answer from q (:func:`dhlearn.reach.goal_ik.solve_goal_ik`),
+    every :data:`CHECK_INVALID_EVERY`-th row marked not converged (flag 0, angles q) as LM leaves
+    a goal it cannot solve, so the check sees both cases: the order of :func:`graph_inputs`."""
     g = torch.Generator().manual_seed(seed)
     lo, hi = task.lower, task.upper
     dt = task.dtype
     q = lo + torch.rand((n, task.n), generator=g, dtype=dt) * (hi - lo)
     step = task.action_map.step.to(dt)
     qt = (q + (torch.rand((n, task.n), generator=g, dtype=dt) * 3.0 - 1.5) * step).clamp(lo, hi)
-    goal = task.goals_from_uniform(torch.rand((n, task.n), generator=g, dtype=torch.float64))
-    return q, qt, goal.to(dt)
+    goal = task.goals_from_uniform(torch.rand((n, task.n), generator=g, dtype=torch.float64)).to(dt)
+    if not getattr(task, "lm_ik", False):
+        return q, qt, goal
+    q_ik = goal_ik.solve_goal_ik(task.robot, goal, q, g)
+    q_ik[::CHECK_INVALID_EVERY] = torch.cat((q[::CHECK_INVALID_EVERY], torch.zeros_like(q[::CHECK_INVALID_EVERY, :1])), -1)
+    return q, qt, goal, q_ik
 
 
 def _sha256(path: Path) -> str:
@@ -243,19 +262,19 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
 
     module = ExportedReachPolicy(model.policy, task, loaded["obs_norm"]).eval()
     n = task.n
-    q, qt, goal = random_states(task, 4, seed)
-    dyn = {k: {0: BATCH_DIM} for k in INPUTS + OUTPUTS}
+    names = graph_inputs(task)
+    dyn = {k: {0: BATCH_DIM} for k in names + OUTPUTS}
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # TorchScript exporter deprecation and tracer notes
-        torch.onnx.export(module, (q, qt, goal), str(onnx_path), dynamo=False, opset_version=OPSET,
-                          input_names=list(INPUTS), output_names=list(OUTPUTS), dynamic_axes=dyn)
+        torch.onnx.export(module, random_states(task, 4, seed), str(onnx_path), dynamo=False, opset_version=OPSET,
+                          input_names=list(names), output_names=list(OUTPUTS), dynamic_axes=dyn)
 
-    # check: ONNX Runtime against the torch module on random states
-    q, qt, goal = random_states(task, check_states, seed + 1)
+    # check: ONNX Runtime against the torch module on random states (q_ik too: valid and not)
+    states = random_states(task, check_states, seed + 1)
     with torch.no_grad():
-        ref = [t.numpy() for t in module(q, qt, goal)]
+        ref = [t.numpy() for t in module(*states)]
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = sess.run(list(OUTPUTS), {"q": q.numpy(), "q_target": qt.numpy(), "goal": goal.numpy()})
+    got = sess.run(list(OUTPUTS), {k: v.numpy() for k, v in zip(names, states)})
     diffs = {name: float(np.max(np.abs(r - g))) for name, r, g in zip(OUTPUTS, ref, got)}
     if not all(np.all(np.isfinite(g)) for g in got) or diffs["q_target_next"] > EXPORT_CHECK_TOL:
         raise RuntimeError(f"ONNX Runtime disagrees with torch after export: max differences {diffs}")
@@ -292,7 +311,9 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
              "meaning": "joint targets currently commanded (at start: q)"},
             {"name": "goal", "shape": [BATCH_DIM, 3], "dtype": "float32", "unit": "m",
              "meaning": "goal position of the tool point in the base frame"},
-        ],
+        ] + ([{"name": GOAL_IK_INPUT, "shape": [BATCH_DIM, n + 1], "dtype": "float32", "unit": "rad, then 1",
+               "meaning": "the goal's LM IK answer from the joints when the goal was set, then its valid flag "
+                          "(1 converged, 0 not); fixed for the goal (see goal_ik)"}] if task.lm_ik else []),
         "outputs": [
             {"name": "q_target_next", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "rad",
              "meaning": "next joint targets, clipped to the joint limits"},
@@ -323,6 +344,10 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         "check": {"states": int(check_states), "seed": int(seed + 1), "max_abs_diff": diffs,
                   "onnxruntime": ort.__version__},
     }
+    if task.lm_ik:  # the host solves q_ik at goal time exactly as the training task did (no key otherwise)
+        meta["goal_ik"] = {"input": GOAL_IK_INPUT, "solver": f"{goal_ik.__name__}.solve_goal_ik",
+                           "seeds": goal_ik.GOAL_IK_SEEDS, "reseeds": goal_ik.GOAL_IK_RESEEDS, "tol_m": goal_ik.GOAL_IK_TOL,
+                           "rng_seed": goal_ik.GOAL_IK_RNG_SEED, "invalid_goal": "refuse", "robot_config": rc.to_dict()}
     parse_metadata(meta, str(meta_path))  # what is written is what load_metadata reads
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")
     return onnx_path, meta_path

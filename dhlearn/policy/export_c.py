@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from dhlearn.actuator import track_targets
+from dhlearn.policy.goal_inputs import NOT_ON_MCU
 
 __all__ = ["CExportError", "CStep", "export_c", "fold_batch1", "run_c_step", "check_c_parity", "closed_loop"]
 
@@ -357,8 +358,10 @@ def export_c(onnx_path: str | Path, meta_path: str | Path | None, out_dir: str |
     Returns ``(header, source)``. Raises :class:`CExportError` on a graph it cannot translate."""
     onnx_path = Path(onnx_path)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     meta: dict[str, Any] = json.loads(Path(meta_path).read_text()) if meta_path else {}
+    if meta.get("goal_ik") is not None:  # before anything is written
+        raise CExportError(f"{meta_path}: {NOT_ON_MCU}")
+    out.mkdir(parents=True, exist_ok=True)
     model = fold_batch1(onnx_path)
     e = _Emitter(model)
     ins = [i.name for i in model.graph.input]

@@ -23,11 +23,14 @@ from dhlearn.schema import ConfigError, parse, spec
 
 __all__ = ["PolicyError", "PolicyMetadata", "RobotSection", "ControlSection", "TaskSection", "TensorSpec",
            "OnnxSection", "load_metadata", "parse_metadata", "FORMAT", "FORMAT_VERSION", "REQUIRED",
-           "metadata_path_for"]
+           "metadata_path_for", "GoalIkSection", "STEP_INPUTS"]
 
 FORMAT = "dhlearn-policy"
 FORMAT_VERSION = 1
 BATCH_DIM = "batch"  # name of the graph's symbolic batch axis
+# the graph inputs the control loop feeds every period; any other input is fixed when a goal is
+# set and named by the section that says how the host computes it (today: goal_ik)
+STEP_INPUTS = ("q", "q_target", "goal")
 
 
 class PolicyError(ValueError):
@@ -96,6 +99,28 @@ class TensorSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GoalIkSection:
+    """``goal_ik``: the policy observes the goal's IK answer (the run's ``env.lm_ik``), which the
+    host solves once when a goal is set, from the measured joints, and feeds as the graph input
+    ``input`` (B, n + 1) on every step: the answer (rad), then 1.0 if LM converged, else 0.0.
+
+    The parameters are :mod:`dhlearn.reach.goal_ik`'s constants at export (the training task's),
+    so the host solves exactly what training solved. ``robot_config`` is the nominal arm the
+    answer is for (:meth:`dhlearn.config.RobotConfig.to_dict`; its hash is ``robot.config_hash``),
+    so the host needs no robot YAML. Absent: the policy needs no goal-time IK (every export
+    before this section existed)."""
+
+    input: str = spec("q_ik", nonempty=True, doc="name of the graph input that takes the answer")
+    solver: str = spec("dhlearn.reach.goal_ik.solve_goal_ik")
+    seeds: int = spec(ge=1, doc="warm starts per goal (the measured joints first)")
+    reseeds: int = spec(ge=1, doc="random re-seeds of the last warm start")
+    tol_m: float = spec(gt=0, doc="m, position tolerance of the answer")
+    rng_seed: int = spec(ge=0, doc="seed of the random warm starts (torch.Generator)")
+    invalid_goal: str = spec("refuse", doc="deploy refuses a goal whose valid flag is 0, before ENABLE")
+    robot_config: dict[str, Any] = spec(doc="RobotConfig.to_dict() of the arm the IK is solved on")
+
+
+@dataclass(frozen=True, kw_only=True)
 class OnnxSection:
     file: str = spec(nonempty=True)
     opset: int = spec(gt=0)
@@ -126,6 +151,7 @@ class PolicyMetadata:
     observation: dict[str, Any] = spec()
     action: dict[str, Any] = spec()
     onnx: OnnxSection = spec()
+    goal_ik: GoalIkSection | None = spec(None, doc="present when the policy needs a goal-time IK (lm_ik)")
     check: dict[str, Any] = spec(default_factory=dict)
     raw: dict[str, Any] = spec(default_factory=dict, in_file=False)
     source: str = spec("<memory>", in_file=False)
@@ -136,6 +162,22 @@ class PolicyMetadata:
             ctx.fail("format", f"is {v['format']!r}, expected {FORMAT!r}")
         if v["format_version"] != FORMAT_VERSION:
             ctx.fail("format_version", f"{v['format_version']!r} is not supported (this dhlearn reads {FORMAT_VERSION})")
+        names = [i.name for i in v["inputs"]]
+        provided = {v["goal_ik"].input} if v.get("goal_ik") is not None else set()
+        for i, name in enumerate(names):
+            if name not in STEP_INPUTS and name not in provided:
+                ctx.fail(f"inputs[{i}]", f"{name!r} is neither a per-step input {list(STEP_INPUTS)} nor one a "
+                         "section says how to compute (goal_ik.input)")
+        gi = v.get("goal_ik")
+        if gi is not None:
+            n = v["robot"].n_joints
+            spec_in = next((t for t in v["inputs"] if t.name == gi.input), None)
+            if spec_in is None:
+                ctx.fail("goal_ik.input", f"{gi.input!r} is not one of the graph inputs {names}")
+            elif list(spec_in.shape)[1:] != [n + 1]:
+                ctx.fail("goal_ik.input", f"{gi.input!r} must have shape [{BATCH_DIM}, {n + 1}], got {list(spec_in.shape)}")
+            if gi.invalid_goal != "refuse":
+                ctx.fail("goal_ik.invalid_goal", f"only 'refuse' is supported, got {gi.invalid_goal!r}")
 
     # ---------------------------------------------------------------- robot
     @property
@@ -188,6 +230,12 @@ class PolicyMetadata:
     def dt(self) -> float:
         """Control period (s)."""
         return 1.0 / self.rate_hz
+
+    @property
+    def goal_input_names(self) -> list[str]:
+        """Graph inputs beyond :data:`STEP_INPUTS`: fixed when a goal is set, computed on the host
+        (:mod:`dhlearn.policy.goal_inputs`)."""
+        return [x for x in self.input_names if x not in STEP_INPUTS]
 
     @property
     def input_names(self) -> list[str]:

@@ -5,8 +5,14 @@ together (the graph's inputs and outputs are the ones the metadata names, the fi
 the recorded one), and runs one control step::
 
     rt = PolicyRuntime("out/policy.onnx")
-    out = rt.step(q, q_target, goal)      # (n,), (n,), (3,) -> PolicyStep
+    fixed = rt.goal_inputs(goal, q)        # once per goal: {} or, for lm_ik policies, {"q_ik": (n + 1,)}
+    out = rt.step(q, q_target, goal, **fixed)  # (n,), (n,), (3,) -> PolicyStep
     out.q_target_next                      # (n,) rad, inside the joint limits
+
+Graph inputs beyond ``(q, q_target, goal)`` are fixed when a goal is set
+(:mod:`dhlearn.policy.goal_inputs`; ``policy.json`` says how each is made): a policy trained with
+``env.lm_ik`` takes ``q_ik``, the goal's LM IK answer, which :meth:`PolicyRuntime.goal_inputs`
+solves (that one call imports torch; a policy without goal-time inputs never does).
 
 Inputs are validated before the graph runs (shape, finite values), and an output that is not
 finite, or a target outside the joint limits, raises :class:`PolicyError` instead of being
@@ -22,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from dhlearn.policy.goal_inputs import GoalInputs
 from dhlearn.policy.metadata import BATCH_DIM, PolicyError, PolicyMetadata, load_metadata, metadata_path_for
 
 __all__ = ["PolicyRuntime", "PolicyStep", "PolicyError", "LIMIT_SLACK"]
@@ -93,6 +100,25 @@ class PolicyRuntime:
         self._widths = {i.name: int(i.shape[-1]) for i in self.meta.inputs}
         self._outputs = list(got_out)
         self._in_names = list(got_in)
+        self._goal_inputs = GoalInputs(self.meta)
+
+    @property
+    def goal_input_names(self) -> list[str]:
+        """Inputs fixed when a goal is set (``[]``, or ``["q_ik"]`` for an lm_ik policy)."""
+        return list(self._goal_inputs.names)
+
+    def prepare_goal_inputs(self) -> None:
+        """Load what :meth:`goal_inputs` needs (torch and the arm, for an lm_ik policy; nothing
+        otherwise), so that the first goal costs only the solve (a deploy calls it before it
+        opens a session with the MCU)."""
+        self._goal_inputs.prepare()
+
+    def goal_inputs(self, goal: Any, q: Any) -> dict[str, np.ndarray]:
+        """Solve the goal-time inputs once, when ``goal`` (3,) or (B, 3) m is set, from the
+        measured joints ``q`` (n,) or (B, n) rad; pass the dict to every :meth:`step` for that
+        goal. ``{}`` for policies without any. A goal IK that does not converge gives its flag 0
+        (as in training); :func:`dhlearn.deploy.deploy` refuses such a goal before ENABLE."""
+        return self._goal_inputs.solve(goal, q)
 
     # ------------------------------------------------------------------ stepping
     def _as_input(self, name: str, x: Any) -> np.ndarray:
@@ -110,7 +136,9 @@ class PolicyRuntime:
         missing = [k for k in self._in_names if k not in inputs]
         extra = [k for k in inputs if k not in self._in_names]
         if missing or extra:
-            raise PolicyError(f"inputs must be exactly {self._in_names}; missing {missing}, unexpected {extra}")
+            hint = (f" ({', '.join(self._goal_inputs.names)}: from goal_inputs(goal, q), once per goal)"
+                    if set(missing) & set(self._goal_inputs.names) else "")
+            raise PolicyError(f"inputs must be exactly {self._in_names}; missing {missing}, unexpected {extra}{hint}")
         feed = {k: self._as_input(k, inputs[k]) for k in self._in_names}
         batch = {v.shape[0] for v in feed.values()}
         if len(batch) != 1:
@@ -126,20 +154,21 @@ class PolicyRuntime:
             raise PolicyError(f"policy output q_target_next {qn.tolist()} is outside the joint limits")
         return res
 
-    def step(self, q: Any, q_target: Any, goal: Any) -> PolicyStep:
+    def step(self, q: Any, q_target: Any, goal: Any, **fixed: Any) -> PolicyStep:
         """One control step.
 
         Args:
             q: (n,) or (B, n) measured joint positions (rad).
             q_target: same shape, the targets currently commanded (rad).
             goal: (3,) or (B, 3) goal of the tool point (m).
+            fixed: the goal-time inputs from :meth:`goal_inputs` (none for most policies).
         Returns:
             :class:`PolicyStep` with float64 arrays, batch axis dropped for single inputs.
         Raises:
             PolicyError: wrong shapes, non-finite inputs, non-finite outputs.
         """
         single = np.ndim(q) == 1
-        r = self.run(q=q, q_target=q_target, goal=goal)
+        r = self.run(q=q, q_target=q_target, goal=goal, **fixed)
         if single:
             return PolicyStep(r["q_target_next"][0], r["tool_position"][0], r["action"][0])
         return PolicyStep(r["q_target_next"], r["tool_position"], r["action"])
@@ -149,5 +178,7 @@ class PolicyRuntime:
         single = np.ndim(q) == 1
         qa = np.asarray(q, dtype=np.float64).reshape(-1, self.n)
         goal = np.zeros((qa.shape[0], 3))
-        p = self.run(q=qa, q_target=qa, goal=goal)["tool_position"]
+        # the tool point is FK of q alone: any goal-time input (zeros: an IK flagged invalid) leaves it alone
+        fixed = {k: np.zeros((qa.shape[0], self._widths[k])) for k in self._goal_inputs.names}
+        p = self.run(q=qa, q_target=qa, goal=goal, **fixed)["tool_position"]
         return p[0] if single else p

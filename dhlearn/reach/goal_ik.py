@@ -21,11 +21,12 @@ from torch import Tensor
 
 from dhlearn.ik.lm import solve_lm
 
-__all__ = ["solve_goal_ik", "GOAL_IK_SEEDS", "GOAL_IK_TOL", "GOAL_IK_RESEEDS"]
+__all__ = ["solve_goal_ik", "GOAL_IK_SEEDS", "GOAL_IK_TOL", "GOAL_IK_RESEEDS", "GOAL_IK_RNG_SEED"]
 
 GOAL_IK_SEEDS = 6  # warm starts per goal (the start + 5 random); each is one LM seed
 GOAL_IK_RESEEDS = 32  # random re-seeds of the last warm start
 GOAL_IK_TOL = 1e-7  # m: position tolerance of the answer (far below the 1 mm figure)
+GOAL_IK_RNG_SEED = 0  # seed of the warm starts when no generator is given (a deploy host's goal-time solve)
 
 
 def _nearest_turn(q: Tensor, q0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
@@ -39,19 +40,21 @@ def _nearest_turn(q: Tensor, q0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
 
 
 def solve_goal_ik(robot, goal: Tensor, q_start: Tensor, generator: torch.Generator | None = None,
-                  seeds: int = GOAL_IK_SEEDS) -> Tensor:
+                  seeds: int = GOAL_IK_SEEDS, *, reseeds: int = GOAL_IK_RESEEDS, tol: float = GOAL_IK_TOL) -> Tensor:
     """In-limit IK answer of each goal nearest in travel time from ``q_start``.
 
     Args:
         robot: a :class:`dhlearn.robot.Robot`.
         goal: (B, 3) goal positions (m); q_start: (B, n) current joints (rad).
-        generator: CPU generator of the random warm starts (None: a fixed seed).
-        seeds: warm starts per goal.
+        generator: CPU generator of the random warm starts (None: seeded with ``GOAL_IK_RNG_SEED``).
+        seeds: warm starts per goal; ``reseeds``: random re-seeds of the last one;
+            ``tol``: position tolerance (m). An exported policy records all three
+            (``policy.json`` ``goal_ik``) and the host passes them back here.
     Returns:
         (B, n + 1): the answer (rad) and its valid flag, dtype of q_start.
     """
     B, n = q_start.shape
-    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    gen = generator if generator is not None else torch.Generator().manual_seed(GOAL_IK_RNG_SEED)
     lo = robot.lower.to(torch.float64)
     hi = robot.upper.to(torch.float64)
     v = robot.velocity_limit.to(torch.float64)
@@ -63,8 +66,8 @@ def solve_goal_ik(robot, goal: Tensor, q_start: Tensor, generator: torch.Generat
     with torch.no_grad():
         for i, s in enumerate(starts):  # a few warm starts, each a batched solve over all B goals
             # the last one re-seeds up to GOAL_IK_RESEEDS times, so hard goals still get an answer
-            res = solve_lm(robot, g, q0=s, max_seeds=GOAL_IK_RESEEDS if i == len(starts) - 1 else 1,
-                           pos_tol=GOAL_IK_TOL, refine_iters=0, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+            res = solve_lm(robot, g, q0=s, max_seeds=reseeds if i == len(starts) - 1 else 1,
+                           pos_tol=tol, refine_iters=0, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
             q = _nearest_turn(res.q, q0, lo, hi)
             t = ((q - q0).abs() / v).amax(-1)
             t = torch.where(res.converged, t, torch.full_like(t, torch.inf))
