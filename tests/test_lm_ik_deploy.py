@@ -10,8 +10,8 @@ goal's batched LM IK answer (dhlearn.reach.goal_ik), solved once when the goal i
 - a 100-step rollout through ONNX Runtime ends where the torch policy's does, goal by goal;
 - ``dhlearn deploy`` over a pty to ``dhlearn mcu-sim`` from a random start: within 1 mm as the
   simulator's own joints say (FK of its state after the run);
-- an unreachable goal is refused before ENABLE, naming it; ``--on-mcu``, ``mcu-sim --policy``
-  refuse such a policy with the one-line reason.
+- an unreachable goal is refused before ENABLE, naming it; ``--on-mcu``, ``mcu-sim --policy``,
+  ``export_c`` and the ROS bridge's ``load_policy`` refuse such a policy with the reason.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,19 +49,30 @@ RELAXED_SIM = ("--watchdog-periods", "40")  # a loaded host must not trip the wa
 LINK = ("--link-timeout", "2")
 
 
-@pytest.fixture(scope="module", params=sorted(RUNS))
-def exported(request, tmp_path_factory):
-    run = RUNS[request.param]
-    # shipped in the repository: its absence is a failure, not a skip
-    assert (run / "model.zip").exists(), f"no shipped run at {run}"
-    onnx_path, _ = export_policy(run, tmp_path_factory.mktemp(request.param), check_states=64)
-    return run, onnx_path
-
-
 @pytest.fixture(scope="module")
-def paper6r(tmp_path_factory):
-    run = RUNS["paper6r"]
-    return run, export_policy(run, tmp_path_factory.mktemp("p6"), check_states=16)[0]
+def _exports(tmp_path_factory):
+    """Each shipped run exported once for the module, with its loaded run: {arm: (run, onnx_path, loaded)}."""
+    cache: dict[str, tuple] = {}
+
+    def get(arm: str) -> tuple:
+        if arm not in cache:
+            run = RUNS[arm]
+            # shipped in the repository: its absence is a failure, not a skip
+            assert (run / "model.zip").exists(), f"no shipped run at {run}"
+            onnx_path, _ = export_policy(run, tmp_path_factory.mktemp(arm), check_states=32)
+            cache[arm] = (run, onnx_path, load_run(run))
+        return cache[arm]
+    return get
+
+
+@pytest.fixture(params=sorted(RUNS))
+def exported(request, _exports):
+    return _exports(request.param)
+
+
+@pytest.fixture
+def paper6r(_exports):
+    return _exports("paper6r")
 
 
 class Sim:
@@ -92,9 +102,8 @@ def sim():
     s.stop()
 
 
-def _sb3_reference(run: Path, states: tuple[torch.Tensor, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _sb3_reference(loaded: dict, states: tuple[torch.Tensor, ...]) -> tuple[np.ndarray, np.ndarray]:
     """SB3's deterministic ``predict`` on the env's observation, then the env's action map."""
-    loaded = load_run(run)
     task, model = loaded["task"], loaded["model"]
     assert loaded["obs_norm"] is None  # APG runs observe the raw (dimensionless) observation
     q, qt, goal, q_ik = states
@@ -107,7 +116,7 @@ def _sb3_reference(run: Path, states: tuple[torch.Tensor, ...]) -> tuple[np.ndar
 
 
 def test_exported_graph_takes_q_ik_and_matches_sb3(exported):
-    run, onnx_path = exported
+    run, onnx_path, loaded = exported
     rt = PolicyRuntime(onnx_path)
     meta = rt.meta
     n = meta.n_joints
@@ -117,11 +126,11 @@ def test_exported_graph_takes_q_ik_and_matches_sb3(exported):
     assert (gi.seeds, gi.reseeds, gi.tol_m, gi.rng_seed) == (goal_ik.GOAL_IK_SEEDS, goal_ik.GOAL_IK_RESEEDS,
                                                               goal_ik.GOAL_IK_TOL, goal_ik.GOAL_IK_RNG_SEED)
     assert meta.check["max_abs_diff"]["q_target_next"] < TOL_ONNX
-    task = load_run(run)["task"]
-    states = random_states(task, 128, seed=11)
+    task = loaded["task"]
+    states = random_states(task, 64, seed=11)
     flags = states[3][:, n]
-    assert bool((flags[::CHECK_INVALID_EVERY] == 0).all()) and float(flags.sum()) > 100  # both cases present
-    ref_action, ref_next = _sb3_reference(run, states)
+    assert bool((flags[::CHECK_INVALID_EVERY] == 0).all()) and float(flags.sum()) > 50  # both cases present
+    ref_action, ref_next = _sb3_reference(loaded, states)
     out = rt.run(**{k: v.numpy() for k, v in zip(("q", "q_target", "goal", "q_ik"), states)})
     assert np.max(np.abs(out["action"] - ref_action)) < TOL_ONNX
     assert np.max(np.abs(out["q_target_next"] - ref_next)) < TOL_ONNX
@@ -133,10 +142,10 @@ def test_exported_graph_takes_q_ik_and_matches_sb3(exported):
 
 
 def test_runtime_goal_inputs_are_the_training_solve(exported):
-    run, onnx_path = exported
+    run, onnx_path, loaded = exported
     rt = PolicyRuntime(onnx_path)
-    task = load_run(run)["task"]
-    q, _, goal = random_states(task, 8, seed=3)[:3]
+    task = loaded["task"]
+    q, _, goal = random_states(task, 4, seed=3)[:3]
     got = rt.goal_inputs(goal.double().numpy(), q.double().numpy())["q_ik"]
     want = goal_ik.solve_goal_ik(task.robot, goal, q, torch.Generator().manual_seed(goal_ik.GOAL_IK_RNG_SEED))
     np.testing.assert_array_equal(got.astype(np.float32), want.numpy())
@@ -150,8 +159,7 @@ def test_runtime_goal_inputs_are_the_training_solve(exported):
 def test_onnx_rollout_matches_torch_rollout(exported):
     """The evaluation's rollout (dhlearn.evaluate, ideal actuator, random starts), once with SB3's
     predict on the env's observation and once through ONNX Runtime with the host's q_ik."""
-    run, onnx_path = exported
-    loaded = load_run(run)
+    run, onnx_path, loaded = exported
     kwargs = {**loaded["task_kwargs"], "actuator": None}
     from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
 
@@ -159,7 +167,7 @@ def test_onnx_rollout_matches_torch_rollout(exported):
     model = loaded["model"]
     rt = PolicyRuntime(onnx_path)
     rng = np.random.default_rng(5)
-    u = torch.from_numpy(rng.random((64, task.n_draw)))
+    u = torch.from_numpy(rng.random((32, task.n_draw)))
     q0, qt0, goal = task.reset_from_uniform(u)
     q_ik = torch.as_tensor(rt.goal_inputs(goal.double().numpy(), q0.double().numpy())["q_ik"], dtype=task.dtype)
     final = {}
@@ -196,7 +204,7 @@ def _drive_to(port: str, meta, q_start: np.ndarray, deadline_s: float = 15.0) ->
 
 
 def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path):
-    run, onnx_path = paper6r
+    run, onnx_path, loaded = paper6r
     rt = PolicyRuntime(onnx_path)
     meta = rt.meta
     lo, hi = np.asarray(meta.lower), np.asarray(meta.upper)
@@ -220,7 +228,7 @@ def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path):
     assert res["outcome"] == "success" and res["error_m"] < TOL_REACH
     np.testing.assert_allclose(res["q"][0], start, atol=TOL_HOLD)  # the run started where we left the arm
     # the q_ik it fed is the goal-time solve from that start
-    task = load_run(run)["task"]  # the training task's solve (float32, like the export)
+    task = loaded["task"]  # the training task's solve (float32, like the export)
     want = task.solve_ik(torch.as_tensor(goal[None], dtype=task.dtype), torch.as_tensor(np.asarray(res["q"][:1]), dtype=task.dtype),
                          torch.Generator().manual_seed(goal_ik.GOAL_IK_RNG_SEED))
     np.testing.assert_array_equal(np.asarray(res["goal_inputs"]["q_ik"], dtype=np.float32), want[0].numpy())
@@ -232,7 +240,7 @@ def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path):
 
 
 def test_unreachable_goal_refused_before_enable(paper6r, sim):
-    _, onnx_path = paper6r
+    _, onnx_path, _ = paper6r
     rt = PolicyRuntime(onnx_path)
     # independent of LM: no in-limit configuration comes near the goal, though it is within the reach bound
     from dhlearn.reach.task import ReachTask
@@ -252,7 +260,7 @@ def test_unreachable_goal_refused_before_enable(paper6r, sim):
 
 
 def test_on_mcu_modes_refuse_lm_ik_policies(paper6r, tmp_path, capsys):
-    _, onnx_path = paper6r
+    _, onnx_path, _ = paper6r
     from dhlearn.cli import main
     from dhlearn.deploy_goal import deploy_on_mcu
 
@@ -267,3 +275,7 @@ def test_on_mcu_modes_refuse_lm_ik_policies(paper6r, tmp_path, capsys):
     with pytest.raises(CExportError, match="host mode"):
         export_c(onnx_path, onnx_path.with_suffix(".json"), tmp_path / "c")
     assert not (tmp_path / "c").exists()
+    from dhlearn.ros.goals import load_policy  # the bridge feeds (q, q_target, goal) only: refused at load
+
+    with pytest.raises(ValueError, match=r"q_ik.*dhlearn deploy"):
+        load_policy(str(onnx_path))

@@ -14,7 +14,7 @@ from dhlearn.policy.metadata import PolicyError, load_metadata
 from dhlearn.protocol.signing import KeyError_, load_key
 
 NAME = "deploy"
-HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch)"
+HELP = "drive the arm to a goal with an exported policy over the MCU protocol (no torch unless it needs a goal IK)"
 DESCRIPTION = """\
 Run an exported policy (dhlearn export) in closed loop on the microcontroller: each control
 period read JOINT_STATE, run the ONNX graph (observation with FK, policy, scaling and limit
@@ -22,6 +22,11 @@ clipping inside) and send SET_JOINT_TARGETS. The policy's limits hash is checked
 handshake before the arm is enabled. Stops on success (tool within --tol-mm for --hold periods),
 on --timeout, Ctrl-C or link loss (the MCU's watchdog then holds the arm), and prints the final
 tool error in mm.
+
+A policy trained with env.lm_ik (policy.json has goal_ik) also takes the goal's LM IK answer: it is
+solved once, from the measured joints, before ENABLE (this loads torch, for such policies only),
+and a goal with no in-limit answer is refused (exit 2). --on-mcu refuses such policies: the MCU
+runs no LM.
 
 exit codes: 0 reached, 1 timeout, 2 refused (mismatch, bad goal, latched fault), 3 link lost,
 4 MCU fault or e-stop, 130 interrupted.

@@ -17,6 +17,9 @@ normalisation, the deterministic policy, action clipping and scaling and the cli
 limits are all in the graph. policy.json beside it records the robot (config hash, limits hash,
 joint names and limits), the control rate, the observation layout, the action scaling and the
 graph's inputs and outputs. The export is checked against torch on 1,000 random states.
+A run trained with env.lm_ik gets a fourth input, q_ik (the goal's LM IK answer and its valid
+flag), which the deploy host solves when a goal is set (policy.json: goal_ik); --target c refuses
+such runs (the MCU cannot run LM).
 
 examples:
   dhlearn export runs/reach_ppo                 # writes runs/reach_ppo/policy.onnx, policy.json

@@ -55,7 +55,7 @@ class ApgEnvConfig:
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides (evaluation reward)
     actuator: ActuatorOptions = ActuatorOptions()
     obs_slices: tuple[str, ...] | None = None  # observe only these slices (None: all)
-    lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; no export)
+    lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; exported with a q_ik input, host-mode deploy)
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (evaluation and export)."""

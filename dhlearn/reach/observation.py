@@ -39,9 +39,10 @@ slice                     size   meaning
 The ``lm_ik`` feature is the closed-form one for any DH arm: q_ik comes from batched LM IK
 (:func:`dhlearn.reach.goal_ik.solve_goal_ik`, the in-limit answer nearest in travel time),
 solved once when the goal is set and passed to :meth:`ReachObservation.forward` as ``q_ik``
-(B, n + 1) (the answer and its valid flag); the task carries it in its state. It is a training and
-evaluation feature: the exported ONNX graph does not take q_ik, so ``dhlearn export`` refuses
-such runs (a deployed controller would have to solve the IK on the host at goal time).
+(B, n + 1) (the answer and its valid flag); the task carries it in its state. The exported ONNX
+graph of such a run takes ``q_ik`` as an extra input, which the deploy host solves once when a goal
+is set (``policy.json`` ``goal_ik``, :mod:`dhlearn.policy.goal_inputs`); the MCU cannot run LM, so
+such policies deploy in host mode only.
 
 ``dls`` is ``J^T (J J^T + lambda^2 I)^-1 e`` with J the (3, n) position Jacobian at the tool
 point, solved in closed form (3x3 adjugate): the resolved-rate step a kinematic controller would

@@ -181,6 +181,9 @@ def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-
             n_params = 2
         return obj if n_params == 2 else obj()
     rt = PolicyRuntime(spec)
+    if rt.goal_input_names:  # RuntimePolicy feeds (q, q_target, goal) only
+        raise ValueError(f"policy {spec!r} takes goal-time inputs {rt.goal_input_names} (the goal's LM IK answer); "
+                         "the bridge does not solve them: deploy it with dhlearn deploy (host mode)")
     if config is not None:
         meta = rt.meta
         if meta.n_joints != config.n_joints or meta.limits_hash() != config.limits_hash():

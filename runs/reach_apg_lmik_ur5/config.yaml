@@ -1,7 +1,7 @@
 # APG reach with the lm_ik feature: the goal's batched LM IK answer (dhlearn.reach.goal_ik, any DH arm, no closed
 # form), solved once at reset, observed as clip((q_ik - q_target) / step) slices for every joint; the actor starts as
-# "follow those slices" and APG refines it under the randomized actuator and DH table. Training/eval only: the
-# exported graph has no q_ik input, so `dhlearn export` refuses this run. Figures: eval.json, benchmarks/results/learning.md.
+# "follow those slices" and APG refines it under the randomized actuator and DH table. `dhlearn export` gives the graph
+# a q_ik input that the host solves at goal time (host-mode deploy only). Figures: eval.json, benchmarks/results/learning.md.
 name: reach_apg_lmik_ur5
 algo: apg
 seed: 0
