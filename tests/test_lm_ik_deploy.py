@@ -279,3 +279,21 @@ def test_on_mcu_modes_refuse_lm_ik_policies(paper6r, tmp_path, capsys):
 
     with pytest.raises(ValueError, match=r"q_ik.*dhlearn deploy"):
         load_policy(str(onnx_path))
+
+
+def test_goal_ik_metadata_is_checked(paper6r, tmp_path):
+    """A q_ik input with no goal_ik section, or a goal_ik arm edited after export, is refused by name."""
+    from dhlearn.policy.metadata import PolicyError, load_metadata, parse_metadata
+
+    _, onnx_path, _ = paper6r
+    doc = json.loads(onnx_path.with_suffix(".json").read_text())
+    no_section = {k: v for k, v in doc.items() if k != "goal_ik"}
+    with pytest.raises(PolicyError, match=r"inputs\[3\]: 'q_ik' is neither a per-step input"):
+        parse_metadata(no_section, "p.json")
+    edited = json.loads(json.dumps(doc))
+    edited["goal_ik"]["robot_config"]["joints"][1]["a"] += 0.01  # a different arm than robot.config_hash
+    (tmp_path / "policy.json").write_text(json.dumps(edited))
+    from dhlearn.policy.goal_inputs import GoalInputs
+
+    with pytest.raises(PolicyError, match="edited after export"):
+        GoalInputs(load_metadata(tmp_path / "policy.json")).solve((0.3, 0.1, 0.2), [0.0] * 6)
