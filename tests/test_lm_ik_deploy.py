@@ -123,6 +123,7 @@ def test_exported_graph_takes_q_ik_and_matches_sb3(exported):
     assert meta.input_names == ["q", "q_target", "goal", "q_ik"] and rt.goal_input_names == ["q_ik"]
     assert next(i for i in meta.inputs if i.name == "q_ik").shape == ("batch", n + 1)
     gi = meta.goal_ik
+    assert gi.solver == f"{goal_ik.__name__}.{goal_ik.solve_goal_ik.__name__}"
     assert (gi.seeds, gi.reseeds, gi.tol_m, gi.rng_seed) == (goal_ik.GOAL_IK_SEEDS, goal_ik.GOAL_IK_RESEEDS,
                                                               goal_ik.GOAL_IK_TOL, goal_ik.GOAL_IK_RNG_SEED)
     assert meta.check["max_abs_diff"]["q_target_next"] < TOL_ONNX

@@ -57,7 +57,8 @@ from torch import nn
 
 import dhlearn
 from dhlearn.calibrate.geometry import geometry_hash
-from dhlearn.policy.metadata import BATCH_DIM, FORMAT, FORMAT_VERSION, STEP_INPUTS, metadata_path_for, parse_metadata
+from dhlearn.policy.metadata import (BATCH_DIM, FORMAT, FORMAT_VERSION, GOAL_IK_SOLVER, STEP_INPUTS, metadata_path_for,
+                                     parse_metadata)
 from dhlearn.reach import goal_ik
 from dhlearn.reach.task import ReachTask
 from dhlearn.train import load_train_config
@@ -345,7 +346,7 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
                   "onnxruntime": ort.__version__},
     }
     if task.lm_ik:  # the host solves q_ik at goal time exactly as the training task did (no key otherwise)
-        meta["goal_ik"] = {"input": GOAL_IK_INPUT, "solver": f"{goal_ik.__name__}.solve_goal_ik",
+        meta["goal_ik"] = {"input": GOAL_IK_INPUT, "solver": GOAL_IK_SOLVER,
                            "seeds": goal_ik.GOAL_IK_SEEDS, "reseeds": goal_ik.GOAL_IK_RESEEDS, "tol_m": goal_ik.GOAL_IK_TOL,
                            "rng_seed": goal_ik.GOAL_IK_RNG_SEED, "invalid_goal": "refuse", "robot_config": rc.to_dict()}
     parse_metadata(meta, str(meta_path))  # what is written is what load_metadata reads

@@ -23,7 +23,7 @@ from dhlearn.schema import ConfigError, parse, spec
 
 __all__ = ["PolicyError", "PolicyMetadata", "RobotSection", "ControlSection", "TaskSection", "TensorSpec",
            "OnnxSection", "load_metadata", "parse_metadata", "FORMAT", "FORMAT_VERSION", "REQUIRED",
-           "metadata_path_for", "GoalIkSection", "STEP_INPUTS"]
+           "metadata_path_for", "GoalIkSection", "STEP_INPUTS", "GOAL_IK_SOLVER"]
 
 FORMAT = "dhlearn-policy"
 FORMAT_VERSION = 1
@@ -31,6 +31,7 @@ BATCH_DIM = "batch"  # name of the graph's symbolic batch axis
 # the graph inputs the control loop feeds every period; any other input is fixed when a goal is
 # set and named by the section that says how the host computes it (today: goal_ik)
 STEP_INPUTS = ("q", "q_target", "goal")
+GOAL_IK_SOLVER = "dhlearn.reach.goal_ik.solve_goal_ik"  # the one goal-time IK a host knows how to run
 
 
 class PolicyError(ValueError):
@@ -111,7 +112,7 @@ class GoalIkSection:
     before this section existed)."""
 
     input: str = spec("q_ik", nonempty=True, doc="name of the graph input that takes the answer")
-    solver: str = spec("dhlearn.reach.goal_ik.solve_goal_ik")
+    solver: str = spec(GOAL_IK_SOLVER)
     seeds: int = spec(ge=1, doc="warm starts per goal (the measured joints first)")
     reseeds: int = spec(ge=1, doc="random re-seeds of the last warm start")
     tol_m: float = spec(gt=0, doc="m, position tolerance of the answer")
@@ -176,6 +177,8 @@ class PolicyMetadata:
                 ctx.fail("goal_ik.input", f"{gi.input!r} is not one of the graph inputs {names}")
             elif list(spec_in.shape)[1:] != [n + 1]:
                 ctx.fail("goal_ik.input", f"{gi.input!r} must have shape [{BATCH_DIM}, {n + 1}], got {list(spec_in.shape)}")
+            if gi.solver != GOAL_IK_SOLVER:
+                ctx.fail("goal_ik.solver", f"{gi.solver!r} is not a solver this dhlearn runs ({GOAL_IK_SOLVER})")
             if gi.invalid_goal != "refuse":
                 ctx.fail("goal_ik.invalid_goal", f"only 'refuse' is supported, got {gi.invalid_goal!r}")
 
