@@ -597,7 +597,9 @@ def render_c_robot(robot: str = ROBOT) -> str:
          f"#define DHL_ROBOT_GRIPPER_TOLERANCE_M {float(fw['gripper_tolerance_m'])!r}f",
          f"#define DHL_ROBOT_GRIPPER_MAX_OPENING_M {float(cfg.gripper.max_opening)!r}f",
          f"#define DHL_ROBOT_GRIPPER_SPEED_M_S {float(cfg.gripper.speed)!r}f",
-         f"#define DHL_ROBOT_REACH_M {float(rc['reach_m'])!r}f  /* dhlearn.config.reach_bound: SET_GOAL's bound */", ""]
+         f"#define DHL_ROBOT_REACH_M {float(rc['reach_m'])!r}f  /* dhlearn.config.reach_bound: SET_GOAL's bound */",
+         f"#define DHL_ROBOT_REACH_M_F64 {float(rc['reach_m'])!r}  /* the same in float64: the core compares |goal| in"
+         " float64, as the simulator does */", ""]
     L.append("/* joint names: " + ", ".join(cfg.joint_names) + " */")
     L += arr(cfg.lower, "double", "DHL_ROBOT_LOWER_F64", "lower limits, rad (float64, as hashed)")
     L += arr(cfg.upper, "double", "DHL_ROBOT_UPPER_F64", "upper limits, rad (float64, as hashed)")

@@ -42,7 +42,7 @@ const dhl_config_t dhl_board_config = {
     .fw_version = {FW_MAJOR, FW_MINOR, FW_PATCH},
     .implementation = DHL_BOARD_IMPLEMENTATION,
     .control_period_us = (uint32_t)(1e6 / DHL_ROBOT_CONTROL_RATE_HZ + 0.5),
-    .reach_m = DHL_ROBOT_REACH_M,
+    .reach_m = DHL_ROBOT_REACH_M_F64,
     .key = KEY_PTR,
     .key_len = KEY_LEN,
 };

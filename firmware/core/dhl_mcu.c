@@ -7,6 +7,8 @@
 
 _Static_assert(DHL_JOINT_STATE_MAX_LEN <= DHL_MAX_PAYLOAD, "the largest JOINT_STATE fits a frame");
 
+_Static_assert(DHL_SET_GOAL_LEN == DHL_SESSION_PREFIX_LEN + 4u * DHL_GOAL_DIM, "SET_GOAL carries DHL_GOAL_DIM float32 values");
+
 #define SEQ_NONE 0xFFFFu /* last_rx_seq before any frame */
 
 /* ------------------------------------------------------------------ time and motion */
@@ -253,20 +255,34 @@ static void on_gripper(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_gripper
 }
 
 /* SET_GOAL (docs/protocol.md 6.5): goals-only mode, the policy on the MCU */
-static void on_goal(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_goal_t *g)
+uint8_t dhl_goal_refusal(const dhl_config_t *c, const float goal[DHL_GOAL_DIM], uint8_t *detail)
 {
-    const float v[3] = {g->x, g->y, g->z};
-    for (uint8_t i = 0; i < 3; i++) {
-        if (!isfinite(v[i])) {
-            send_nack(m, f, DHL_ERR_NOT_FINITE, i);
-            return;
+    *detail = 0;
+    for (uint8_t i = 0; i < DHL_GOAL_DIM; i++) {
+        if (!isfinite(goal[i])) {
+            *detail = i;
+            return DHL_ERR_NOT_FINITE;
         }
     }
-    if (sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) > m->cfg->reach_m) {
-        send_nack(m, f, DHL_ERR_OUT_OF_RANGE, 0);
+    /* float64, in the simulator's order: a float32 norm rounds and let goals up to a step past
+     * the bound through (host unit test test_goal_refusal); on an M4F this is soft float, once
+     * per SET_GOAL */
+    const double x = (double)goal[0], y = (double)goal[1], z = (double)goal[2];
+    if (sqrt(x * x + y * y + z * z) > c->reach_m)
+        return DHL_ERR_OUT_OF_RANGE;
+    return 0;
+}
+
+static void on_goal(dhl_mcu_t *m, const dhl_frame_t *f, const dhl_set_goal_t *g)
+{
+    const float v[DHL_GOAL_DIM] = {g->x, g->y, g->z};
+    uint8_t detail;
+    uint8_t refusal = dhl_goal_refusal(m->cfg, v, &detail);
+    if (refusal) { /* checked before the state and before the policy ever sees it */
+        send_nack(m, f, refusal, detail);
         return;
     }
-    uint8_t refusal = motion_refusal(m);
+    refusal = motion_refusal(m);
     if (refusal) {
         send_nack(m, f, refusal, 0);
         return;

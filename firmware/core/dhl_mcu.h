@@ -17,6 +17,8 @@
 #include "dhl_frame.h"
 #include "dhl_protocol.h"
 
+#define DHL_GOAL_DIM 3 /* SET_GOAL's tool-point goal: x, y, z */
+
 /* What the firmware enforces, from the robot config (dhl_config.c: the generated dhl_robot.h). */
 typedef struct {
     uint8_t n_joints;
@@ -35,7 +37,7 @@ typedef struct {
     uint8_t fw_version[3];
     uint8_t implementation;       /* DHL_IMPL_*: INFO.implementation, from the board layer */
     uint32_t control_period_us;   /* the robot's control period: the on-board policy's rate */
-    float reach_m;                /* SET_GOAL: |goal| beyond this is OUT_OF_RANGE */
+    double reach_m;               /* m, float64 as the spec's bound: SET_GOAL's |goal| beyond this is OUT_OF_RANGE */
     const uint8_t *key;           /* signing key, DHL_MIN_KEY_LEN..DHL_MAX_KEY_LEN bytes; NULL: none */
     size_t key_len;
 } dhl_config_t;
@@ -83,7 +85,7 @@ typedef struct {
     dhl_policy_fn policy;        /* NULL: no on-board policy (SET_GOAL is NACKed NO_POLICY) */
     void *policy_ctx;
     bool goal_mode;              /* the policy drives the joints toward goal (ends on any hold) */
-    float goal[3];               /* m */
+    float goal[DHL_GOAL_DIM];    /* m */
     uint32_t control_ticks;      /* servo ticks per control period */
     uint64_t next_control_k;     /* servo tick of the next policy step */
     dhl_counters_t counters;
@@ -109,6 +111,11 @@ void dhl_mcu_link_lost(dhl_mcu_t *m, uint64_t now_us);
 void dhl_mcu_restarted(dhl_mcu_t *m);
 
 uint8_t dhl_mcu_status(const dhl_mcu_t *m);
+
+/* SET_GOAL's goal check (docs/protocol.md 6.5 steps 1-2), before the state and the policy:
+ * 0 if goal (x, y, z) m is finite and within c->reach_m of the base, else DHL_ERR_NOT_FINITE
+ * (*detail = the first non-finite axis) or DHL_ERR_OUT_OF_RANGE (*detail = 0). */
+uint8_t dhl_goal_refusal(const dhl_config_t *c, const float goal[DHL_GOAL_DIM], uint8_t *detail);
 
 /* Compile-time board choice: an exported policy whose boot self-test passed (app/main.c). */
 void dhl_mcu_set_policy(dhl_mcu_t *m, dhl_policy_fn policy, void *ctx);

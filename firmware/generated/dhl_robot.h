@@ -31,6 +31,7 @@
 #define DHL_ROBOT_GRIPPER_MAX_OPENING_M 0.08f
 #define DHL_ROBOT_GRIPPER_SPEED_M_S 0.1f
 #define DHL_ROBOT_REACH_M 0.557f  /* dhlearn.config.reach_bound: SET_GOAL's bound */
+#define DHL_ROBOT_REACH_M_F64 0.557  /* the same in float64: the core compares |goal| in float64, as the simulator does */
 
 /* joint names: j1, j2, j3, j4, j5, j6 */
 /* lower limits, rad (float64, as hashed) */

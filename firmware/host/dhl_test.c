@@ -2,6 +2,7 @@
  * (make -C firmware host; run by tests/test_firmware.py). The byte strings are the worked
  * examples of docs/protocol.md, copied from the spec, not produced by any encoder here.
  * Exit status 0 iff every check passed; one line per failure. */
+#include <float.h>
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
@@ -12,6 +13,7 @@
 #include "dhl_frame.h"
 #include "dhl_host.h"
 #include "dhl_mcu.h"
+#include "dhl_robot.h"
 #include "dhl_sha256.h"
 
 static int failures, checks;
@@ -253,6 +255,85 @@ static void test_core_basics(void)
     CHECK(m.session == 0 && m.counters.sessions_ended == 1 && m.state == DHL_STATE_DISABLED);
 }
 
+/* ------------------------------------------------------------------ SET_GOAL's goal check */
+
+/* |g| in long double: the reference the bound is judged by (exact for float32 squares) */
+static long double norm_ld(const float g[DHL_GOAL_DIM])
+{
+    long double s = 0.0L;
+    for (int i = 0; i < DHL_GOAL_DIM; i++) s += (long double)g[i] * (long double)g[i];
+    return sqrtl(s);
+}
+
+static uint8_t refusal(const float g[DHL_GOAL_DIM], uint8_t *detail)
+{
+    *detail = 0xEE; /* must be written */
+    return dhl_goal_refusal(&dhl_board_config, g, detail);
+}
+
+/* The largest float32 value of axis `axis` (sign `sign`, the others as in g) whose goal is
+ * within the reach bound by the long-double reference; g[axis] is left at it. */
+static void to_bound(float g[DHL_GOAL_DIM], int axis, float sign)
+{
+    const long double reach = (long double)dhl_board_config.reach_m;
+    long double rest = 0.0L;
+    for (int i = 0; i < DHL_GOAL_DIM; i++)
+        if (i != axis) rest += (long double)g[i] * (long double)g[i];
+    float a = (float)sqrtl(reach * reach - rest); /* near the bound, then exact float32 steps */
+    g[axis] = sign * a;
+    while (norm_ld(g) > reach) g[axis] = sign * (a = nextafterf(a, 0.0f));
+    for (;;) {
+        g[axis] = sign * nextafterf(a, INFINITY);
+        if (norm_ld(g) > reach) break;
+        a = nextafterf(a, INFINITY);
+    }
+    g[axis] = sign * a;
+}
+
+static void test_goal_refusal(void)
+{
+    const dhl_config_t *c = &dhl_board_config;
+    const long double reach = (long double)c->reach_m;
+    uint8_t d;
+    CHECK(c->reach_m > 0.0 && c->reach_m == DHL_ROBOT_REACH_M_F64); /* the generated float64 bound */
+    const float zero[DHL_GOAL_DIM] = {0.0f, 0.0f, 0.0f}, neg0[DHL_GOAL_DIM] = {-0.0f, 0.0f, -0.0f};
+    const float tiny[DHL_GOAL_DIM] = {FLT_TRUE_MIN, -FLT_MIN, FLT_TRUE_MIN};
+    CHECK(refusal(zero, &d) == 0 && d == 0);
+    CHECK(refusal(neg0, &d) == 0 && d == 0);
+    CHECK(refusal(tiny, &d) == 0 && d == 0);
+    /* at and one float32 step past the reach bound, along each axis and both signs, and with the
+     * other axes at half the reach (the norm's rounding matters there) */
+    const float others[2] = {0.0f, 0.5f};
+    for (int o = 0; o < 2; o++)
+        for (int axis = 0; axis < DHL_GOAL_DIM; axis++)
+            for (int sgn = -1; sgn <= 1; sgn += 2) {
+                float g[DHL_GOAL_DIM];
+                for (int i = 0; i < DHL_GOAL_DIM; i++) g[i] = (float)((long double)others[o] * reach) * (i % 2 ? -1.0f : 1.0f);
+                to_bound(g, axis, (float)sgn);
+                CHECK(norm_ld(g) <= reach);
+                CHECK(refusal(g, &d) == 0 && d == 0);
+                g[axis] = nextafterf(g[axis], (float)sgn * INFINITY);
+                CHECK(norm_ld(g) > reach);
+                CHECK(refusal(g, &d) == DHL_ERR_OUT_OF_RANGE && d == 0);
+            }
+    /* far out, and past float32's range when squared (the check must not overflow into a pass) */
+    const float far[DHL_GOAL_DIM] = {0.0f, 0.0f, -10.0f}, huge[DHL_GOAL_DIM] = {FLT_MAX, -FLT_MAX, FLT_MAX};
+    CHECK(refusal(far, &d) == DHL_ERR_OUT_OF_RANGE && d == 0);
+    CHECK(refusal(huge, &d) == DHL_ERR_OUT_OF_RANGE && d == 0);
+    /* non-finite on each axis, before any range check; detail = the first such axis */
+    const float bad[3] = {NAN, INFINITY, -INFINITY};
+    for (int b = 0; b < 3; b++)
+        for (int axis = 0; axis < DHL_GOAL_DIM; axis++) {
+            float g[DHL_GOAL_DIM] = {0.1f, 0.1f, 0.1f};
+            g[axis] = bad[b];
+            CHECK(refusal(g, &d) == DHL_ERR_NOT_FINITE && d == axis);
+            g[(axis + 1) % DHL_GOAL_DIM] = 100.0f; /* out of range too: NOT_FINITE still */
+            CHECK(refusal(g, &d) == DHL_ERR_NOT_FINITE && d == axis);
+            for (int j = axis + 1; j < DHL_GOAL_DIM; j++) g[j] = NAN; /* the first one is named */
+            CHECK(refusal(g, &d) == DHL_ERR_NOT_FINITE && d == axis);
+        }
+}
+
 static void hex(const char *h, uint8_t *out, size_t n)
 {
     for (size_t i = 0; i < n; i++) {
@@ -293,6 +374,7 @@ int main(void)
     test_decoder_bounds();
     test_actuator();
     test_core_basics();
+    test_goal_refusal();
     test_sha256();
     printf("%d checks, %d failures\n", checks, failures);
     return failures != 0;
