@@ -242,6 +242,7 @@ def test_host_core_session_motion_and_watchdog(host_build):
 
 
 def test_fuzz_a_million_frames_applies_nothing_outside_the_session(host_build):
+    """firmware/host/dhl_fuzz.c under ASan + UBSan: the figures below are from its summary line."""
     r = subprocess.run([str(host_build / "dhl_fuzz"), str(FUZZ_FRAMES), "2026"], capture_output=True, text=True,
                        timeout=240)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -253,6 +254,18 @@ def test_fuzz_a_million_frames_applies_nothing_outside_the_session(host_build):
     assert reached > FUZZ_FRAMES // 2  # structure-aware: most frames pass the CRC and reach the session checks
     assert legit > 10_000  # the legitimate session kept working between the attacks
     assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr
+    # goals-only mode (SET_GOAL): every attacker SET_GOAL that reached the state machine was NACKed,
+    # the host's own refused goals (NaN / inf per axis, a step past the reach bound, stale counter,
+    # wrong session, replay, no session, DISABLED) got their codes, the stub policy ran and its NaN
+    # outputs were held; a broken goal invariant is counted in `violations` above
+    g = re.search(r"goals: (\d+) attacker SET_GOAL reached, (\d+) NACKed; (\d+) attacker frames in goals-only mode; "
+                  r"legitimate host (\d+) goals applied, (\d+) refused as expected; (\d+) policy steps, (\d+) NaN outputs held",
+                  r.stdout)
+    assert g, r.stdout
+    goal_reached, goal_nacked, in_mode, goals, refused, steps, nan_held = map(int, g.groups())
+    assert goal_nacked == goal_reached > FUZZ_FRAMES // 50
+    assert in_mode > FUZZ_FRAMES // 20  # attacks landed while the policy was driving
+    assert goals > 5_000 and refused > 5_000 and steps > goals and nan_held > 50
 
 
 # ----------------------------------------------------------------------------- QEMU
