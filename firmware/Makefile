@@ -49,7 +49,7 @@ endif
 
 # ------------------------------------------------------------------ MPS2 AN386 (QEMU)
 AN386 := $(O)/mps2_an386
-AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/mps2_an386/startup.c board/mps2_an386/board.c $(POLICY_SRC)
+AN386_SRC := $(CORE_SRC) core/dhl_config.c app/main.c app/boot.c board/mps2_an386/startup.c board/mps2_an386/board.c $(POLICY_SRC)
 CPU := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
 ARM_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(WD_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/mps2_an386
 ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm \
@@ -57,7 +57,7 @@ ARM_LDFLAGS := $(CPU) -T board/mps2_an386/link.ld -nostartfiles --specs=nano.spe
 
 # ------------------------------------------------------------------ STM32F405/F407 (real boards; QEMU netduinoplus2)
 F4 := $(O)/stm32f4
-F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c board/stm32f4/startup.c board/stm32f4/board.c $(POLICY_SRC)
+F4_SRC := $(CORE_SRC) core/dhl_config.c app/main.c app/boot.c board/stm32f4/startup.c board/stm32f4/board.c $(POLICY_SRC)
 F4_CFLAGS := $(WARN) $(KEY_DEF) $(POLICY_DEF) $(WD_DEF) $(CPU) -Os -g -ffunction-sections -fdata-sections -fno-common $(INC) -Iboard/stm32f4
 F4_LDFLAGS := $(CPU) -T board/stm32f4/link.ld -nostartfiles --specs=nano.specs -Wl,--gc-sections -lm -Wl,-Map=$(F4)/dhl_fw.map
 
@@ -66,14 +66,14 @@ all: $(AN386)/dhl_fw.elf $(F4)/dhl_fw.elf size
 
 stm32f4: $(F4)/dhl_fw.elf $(F4)/dhl_fw.bin
 
-$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/stm32f4/link.ld Makefile
+$(F4)/dhl_fw.elf: $(F4_SRC) $(wildcard core/*.h app/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/stm32f4/link.ld Makefile
 	@mkdir -p $(F4)
 	$(CROSS)gcc $(F4_CFLAGS) $(F4_SRC) $(F4_LDFLAGS) -o $@
 
 $(F4)/dhl_fw.bin: $(F4)/dhl_fw.elf
 	$(CROSS)objcopy -O binary $< $@
 
-$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/mps2_an386/link.ld Makefile
+$(AN386)/dhl_fw.elf: $(AN386_SRC) $(wildcard core/*.h app/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) board/mps2_an386/link.ld Makefile
 	@mkdir -p $(AN386)
 	$(CROSS)gcc $(ARM_CFLAGS) $(AN386_SRC) $(ARM_LDFLAGS) -o $@
 
@@ -90,7 +90,7 @@ $(KEY_H): $(KEY)
 HOST := $(O)/host
 SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
 HOST_CFLAGS := $(WARN) $(KEY_DEF) $(WD_DEF) -O1 -g $(SAN) $(INC)
-HOST_BINS := $(HOST)/dhl_test $(HOST)/dhl_fuzz $(HOST)/dhl_driver
+HOST_BINS := $(HOST)/dhl_test $(HOST)/dhl_fuzz $(HOST)/dhl_driver $(HOST)/dhl_boot_test
 
 host: $(HOST_BINS)
 
@@ -98,8 +98,15 @@ $(HOST)/%: host/%.c $(CORE_SRC) core/dhl_config.c $(wildcard core/*.h host/*.h) 
 	@mkdir -p $(HOST)
 	$(HOSTCC) $(HOST_CFLAGS) -Ihost $< $(CORE_SRC) core/dhl_config.c -lm -o $@
 
+# the boot (app/boot.c) through the host board stub (host/board_host.c): the reset-cause path
+BOOT_TEST_SRC := host/dhl_boot_test.c host/board_host.c app/boot.c $(CORE_SRC) core/dhl_config.c
+$(HOST)/dhl_boot_test: $(BOOT_TEST_SRC) $(wildcard core/*.h host/*.h app/*.h board/*.h board/*/*.h) $(GEN_H) $(KEY_H) $(OPTS) Makefile
+	@mkdir -p $(HOST)
+	$(HOSTCC) $(HOST_CFLAGS) -Ihost -Iapp $(BOOT_TEST_SRC) -lm -o $@
+
 check: host
 	$(HOST)/dhl_test
+	$(HOST)/dhl_boot_test
 	$(HOST)/dhl_fuzz 20000 1
 
 clean:

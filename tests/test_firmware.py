@@ -140,6 +140,17 @@ def test_host_unit_tests_under_sanitizers(host_build):
     assert int(r.stdout.split()[-4]) > 1000  # it ran its checks
 
 
+def test_host_boot_after_a_restart_latches_restart_until_clear(host_build):
+    """app/boot.c through the host board stub (firmware/host/dhl_boot_test.c): RCC_CSR values
+    from RM0090; a watchdog or software reset boots FAULT with RESTART latched (ENABLE, targets,
+    gripper, goal refused FAULT_LATCHED; a session and its watchdog end leave it; CLEAR clears),
+    a power-on, brown-out or QEMU (0) boot is DISABLED with no fault."""
+    r = subprocess.run([str(host_build / "dhl_boot_test")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and ", 0 failures" in r.stdout, r.stdout + r.stderr
+    assert int(r.stdout.split()[-4]) > 200  # it ran its checks
+    assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr
+
+
 def test_shared_vectors_through_the_c_decoder_and_generated_pack(host_build):
     key = VECTORS["test_key_hex"]
     d = Driver(host_build / "dhl_driver")

@@ -4,6 +4,7 @@
 #include <stdint.h>
 
 #include "board.h"
+#include "boot.h"
 #include "dhl_config.h"
 #include "dhl_mcu.h"
 #ifdef DHL_HAVE_POLICY
@@ -24,27 +25,13 @@ static void run_policy(void *ctx, const float *q, const float *q_target, const f
 
 static dhl_mcu_t mcu;
 
-static int send_to_uart(void *ctx, const uint8_t *p, size_t n)
-{
-    (void)ctx;
-    return board_uart_send(p, n);
-}
-
-static uint32_t entropy(void *ctx)
-{
-    (void)ctx;
-    return board_entropy();
-}
-
 int main(void)
 {
     board_init();
 #ifdef DHL_HAVE_POLICY
     dhl_policy_ok = dhl_policy_selftest();
 #endif
-    dhl_mcu_init(&mcu, &dhl_board_config, board_now_us(), send_to_uart, 0, entropy, 0);
-    if (board_restarted())
-        dhl_mcu_restarted(&mcu);
+    dhl_boot(&mcu); /* FAULT with RESTART latched after a reset without a power cycle */
 #ifdef DHL_HAVE_POLICY
     if (dhl_policy_ok)
         dhl_mcu_set_policy(&mcu, run_policy, 0);

@@ -12,6 +12,7 @@
 #include <stdint.h>
 
 #include "board.h"
+#include "reset_cause.h"
 
 #define REG(addr) (*(volatile uint32_t *)(addr))
 
@@ -21,9 +22,6 @@
 #define RCC_APB1ENR REG(RCC_BASE + 0x40)
 #define RCC_APB2ENR REG(RCC_BASE + 0x44)
 #define RCC_CSR REG(RCC_BASE + 0x74)
-#define RCC_CSR_RMVF (1u << 24)
-/* reset flags of a restart without a power cycle: software, independent and window watchdog */
-#define RCC_CSR_WARM ((1u << 28) | (1u << 29) | (1u << 30))
 #define HSI_HZ 16000000u
 
 #define GPIOA_BASE 0x40020000u
@@ -101,8 +99,8 @@ void SysTick_Handler(void) {}
 void board_init(void)
 {
     boot_count++;
-    restarted = (RCC_CSR & RCC_CSR_WARM) != 0u; /* QEMU netduinoplus2 reads 0 here: a cold boot */
-    RCC_CSR |= RCC_CSR_RMVF;                    /* clear the flags for the next reset */
+    restarted = stm32_reset_was_restart(RCC_CSR); /* QEMU netduinoplus2 reads 0 here: a cold boot */
+    RCC_CSR |= STM32_RCC_CSR_RMVF;                /* clear the flags for the next reset */
     RCC_AHB1ENR |= 1u << 0;  /* GPIOA */
     RCC_AHB2ENR |= 1u << 6;  /* RNG */
     RCC_APB1ENR |= 1u << 0;  /* TIM2 */
