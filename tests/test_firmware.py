@@ -728,6 +728,102 @@ def test_c_core_answers_like_the_python_simulator(host_build):
     assert all(kinds.get(k, 0) > 10 for k in (spec.INFO, spec.JOINT_STATE, spec.ACK, spec.NACK)), kinds
 
 
+GOAL_ULPS = 3  # float32 steps tried on each side of SET_GOAL's reach bound
+
+
+def _goals_at_the_reach_bound(rng: np.random.Generator) -> list[tuple[float, float, float]]:
+    """float32 goals around the reach bound (judged in float64, as docs/protocol.md 6.5 and the
+    simulator do): on each axis, both signs, with the other axes at 0 or half the reach, and in
+    random directions; GOAL_ULPS float32 steps either side of the last goal inside; plus
+    non-finite ones."""
+    from dhlearn.config import reach_bound
+
+    reach = reach_bound(CFG)
+    f32 = np.float32
+
+    def norm(g) -> float:  # type: ignore[no-untyped-def]
+        x, y, z = (float(v) for v in g)
+        return math.sqrt(x * x + y * y + z * z)
+
+    def around(g: np.ndarray, axis: int) -> list[tuple[float, float, float]]:
+        sign = f32(1.0) if g[axis] >= 0 else f32(-1.0)
+        while norm(g) > reach:
+            g[axis] = np.nextafter(g[axis], f32(0.0))
+        while True:
+            h = g.copy()
+            h[axis] = np.nextafter(h[axis], sign * f32(np.inf))
+            if norm(h) > reach:
+                break
+            g = h
+        out = []
+        for k in range(-GOAL_ULPS, GOAL_ULPS + 1):
+            h = g.copy()
+            for _ in range(abs(k)):
+                h[axis] = np.nextafter(h[axis], sign * f32(np.inf) if k > 0 else f32(0.0))
+            out.append(tuple(float(v) for v in h))
+        return out
+
+    goals: list[tuple[float, float, float]] = []
+    for other in (0.0, 0.5):
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                g = np.full(3, f32(other * reach), dtype=np.float32)
+                g[axis] = f32(sign * reach)
+                goals += around(g, axis)
+    for _ in range(40):
+        d = rng.normal(size=3)
+        goals += around((d / np.linalg.norm(d) * reach).astype(np.float32), int(rng.integers(0, 3)))
+    goals += [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0), (0.0, 0.0, -math.inf), (1e30, math.nan, 0.0)]
+    return goals
+
+
+def test_c_goal_check_answers_like_the_python_simulator_at_the_reach_bound(host_build):
+    """Differential at SET_GOAL's bound: the C core (host build, no policy) and the simulator
+    answer every goal around the reach bound alike: OUT_OF_RANGE past it, NO_POLICY inside,
+    NOT_FINITE with the axis. Before the float64 check the C core said NO_POLICY for goals a
+    float32 step past the bound."""
+    from dhlearn.mcu.firmware import Firmware
+
+    sim = Firmware(CFG, now=0.0, entropy=_Lcg(7))
+    d = Driver(host_build / "dhl_driver", seed=7)
+    goals = _goals_at_the_reach_bound(np.random.default_rng(5))
+    codes: dict[int, int] = {}
+    try:
+        d.step(0)
+        # times off the 10 ms stream grid: at exactly t = 50 ms the simulator's float seconds put the
+        # stream a rounding later than the C core's integer microseconds (not what this test is about)
+        seq, t = 0, 1500
+        lcg = _Lcg(7)
+
+        def both(data: bytes) -> list[spec.Reply]:
+            c = d.step(t, data)
+            p = spec.Stream().feed(sim.step(data, t * 1e-6))
+            assert len(c) == len(p) and all(_same_reply(x, y) for x, y in zip(c, p)), (t, data.hex(), c, p)
+            return c
+
+        both(spec.frame(spec.HELLO, seq, spec.p_hello(CFG.limits_hash(), CFG.n_joints)))
+        sid = int.from_bytes(lcg(4), "little")
+        ctr = 1
+        seq, t = seq + 1, t + 1000
+        assert [r.msg_type for r in both(spec.frame(spec.ENABLE, seq, spec.p_session(sid, ctr)))] == [spec.ACK]
+        for g in goals:
+            ctr, seq, t = ctr + 1, seq + 1, t + 1000
+            if ctr % 20 == 0:  # keep the session's watchdog fed (a refused goal does not feed it)
+                both(spec.frame(spec.HEARTBEAT, seq, spec.p_session(sid, ctr)))
+                ctr, seq, t = ctr + 1, seq + 1, t + 1000
+            answers = [r for r in both(spec.frame(spec.SET_GOAL, seq, spec.p_goal(sid, ctr, *g)))
+                       if r.msg_type in (spec.ACK, spec.NACK)]  # the 100 Hz state stream aside
+            assert len(answers) == 1 and answers[0].msg_type == spec.NACK, answers
+            r = answers[0]
+            codes[r.fields["code"]] = codes.get(r.fields["code"], 0) + 1
+    finally:
+        d.close()
+    from dhlearn.protocol.messages import ErrorCode
+
+    assert codes.get(int(ErrorCode.OUT_OF_RANGE), 0) > 100 and codes.get(int(ErrorCode.NO_POLICY), 0) > 100, codes
+    assert codes.get(int(ErrorCode.NOT_FINITE), 0) == 4, codes
+
+
 def test_signing_build_accepts_only_signed_frames(tmp_path):
     """make KEY=file compiles a key in: the signed vectors (published test key) are accepted in
     order of their timestamps, unsigned frames are refused UNSIGNED, a replayed timestamp
