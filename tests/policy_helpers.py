@@ -27,10 +27,16 @@ import torch
 from dhlearn.actuator import clamp_targets, track_targets
 
 
-__all__ = ["make_trained_run", "make_resolved_rate_run", "replay_mcu", "env_targets", "SHIPPED_RUNS"]
+__all__ = ["make_trained_run", "make_resolved_rate_run", "replay_mcu", "env_targets", "SHIPPED_RUNS", "EXPORT_CHECK_STATES",
+           "LM_IK_EXPORT_CHECK_STATES"]
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_RUNS = ROOT / "runs"
+# states of the export's own ONNX-vs-torch check in the session's shared exports (tests/conftest.py
+# shipped_exports); an lm_ik run's states each need its batched LM solve (seconds at 100 on a
+# loaded host), so those take fewer: still 4 rows with an answer marked not converged
+EXPORT_CHECK_STATES = 100
+LM_IK_EXPORT_CHECK_STATES = 32
 
 
 def _config(run: Path, algo: str, net_arch: list[int], activation: str = "tanh") -> None:

@@ -112,10 +112,10 @@ def slow_policy(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
+def shipped(shipped_exports):
     # the policy is shipped in the repository: its absence is a failure, not a skip
     assert (SHIPPED / "model.zip").exists(), f"no shipped policy at {SHIPPED}: run dhlearn train configs/train/reach_ppo.yaml"
-    return SHIPPED, export_policy(SHIPPED, tmp_path_factory.mktemp("shipped"), check_states=100)[0]
+    return SHIPPED, shipped_exports(SHIPPED.name)  # one export for the session (tests/conftest.py)
 
 
 def _goal(seed: int) -> np.ndarray:

@@ -432,13 +432,12 @@ TOL_REPLAY = 1e-6  # rad: a measured state vs the servo-tick replay of the accep
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
-    from dhlearn.policy.export import export_policy
+def shipped(shipped_exports):
     from policy_helpers import SHIPPED_RUNS
 
     run = SHIPPED_RUNS / "reach_ppo"
     assert (run / "model.zip").exists(), f"no shipped policy at {run}"  # shipped: its absence is a failure
-    return run, export_policy(run, tmp_path_factory.mktemp("shipped"), check_states=100)[0]
+    return run, shipped_exports(run.name)  # one export for the session (tests/conftest.py)
 
 
 def _deploy(onnx_path: Path, port: str, goal, out: Path) -> dict:

@@ -56,12 +56,10 @@ needs_qemu = pytest.mark.skipif(not HAVE_TOOLS, reason="gcc-arm-none-eabi or qem
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
-    from dhlearn.policy.export import export_policy
-
+def shipped(shipped_exports):
     run = ROOT / "runs" / "reach_ppo"
     assert (run / "model.zip").exists(), f"no shipped policy at {run}"  # shipped: its absence is a failure
-    return export_policy(run, tmp_path_factory.mktemp("goal_shipped"), check_states=10)[0]
+    return shipped_exports(run.name)  # one export for the session (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,16 @@ goal's batched LM IK answer (dhlearn.reach.goal_ik), solved once when the goal i
   converged answer; ``policy.json``'s ``goal_ik`` section is goal_ik.py's constants;
 - the runtime's goal-time solve is the training task's solve, bit for bit;
 - a 100-step rollout through ONNX Runtime ends where the torch policy's does, goal by goal;
-- ``dhlearn deploy`` over a pty to ``dhlearn mcu-sim`` from a random start: within 1 mm as the
-  simulator's own joints say (FK of its state after the run);
-- an unreachable goal is refused before ENABLE, naming it; ``--on-mcu``, ``mcu-sim --policy``,
-  ``export_c`` and the ROS bridge's ``load_policy`` refuse such a policy with the reason.
+- ``dhlearn deploy`` (the CLI's ``main``, in this process) over a pty to ``dhlearn mcu-sim`` from
+  a random start: within 1 mm as the simulator's own joints say (FK of its state after the run);
+- an unreachable goal is refused before ENABLE, naming it; ``--on-mcu``, ``mcu-sim --policy`` and
+  ``export_c`` refuse such a policy with the reason (the ROS bridge runs it: tests/test_ros_lm_ik.py).
+
+Cost. Each run is exported once for the whole session (``shipped_exports``, tests/conftest.py,
+shared with tests/test_ros_lm_ik.py). Both arms go through the graph-vs-SB3 check and the
+goal-time solve (the graph's constants and the goal_ik arm differ per arm); the rollout, the
+deploy and the refusals run on paper6r only: they exercise the same graph code and loop, and the
+per-step check already pins the UR5 graph to SB3 within TOL_ONNX.
 """
 
 from __future__ import annotations
@@ -27,13 +33,13 @@ import pytest
 import torch
 
 from dhlearn.deploy import DeployError, deploy
-from dhlearn.policy.export import CHECK_INVALID_EVERY, export_policy, load_run, random_states
+from dhlearn.policy.export import CHECK_INVALID_EVERY, load_run, random_states
 from dhlearn.policy.goal_inputs import NOT_ON_MCU
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import McuClient
 from dhlearn.protocol.messages import McuState
 from dhlearn.reach import goal_ik
-from policy_helpers import SHIPPED_RUNS
+from policy_helpers import LM_IK_EXPORT_CHECK_STATES, SHIPPED_RUNS
 
 RUNS = {"paper6r": SHIPPED_RUNS / "reach_apg_lmik", "ur5": SHIPPED_RUNS / "reach_apg_lmik_ur5"}
 TOL_ONNX = 1e-5  # rad (targets) / 1 (actions): ONNX Runtime vs SB3 predict, both float32
@@ -44,23 +50,19 @@ TOL_REACH = 0.001  # m: the deploy run's success radius and the figure asked of 
 TOL_HOLD = 1e-6  # rad: the simulator's joints at the start we drove it to (float32 on the wire)
 UNREACHABLE_GOAL = (0.0, 0.0, -0.05)  # m: inside paper6r's reach bound, 9 cm from any configuration (checked below)
 UNREACHABLE_MARGIN = 0.05  # m: no sampled configuration comes nearer to it than this
-START_S = 30.0  # s: a subprocess's start-up on a loaded 2-core host
 RELAXED_SIM = ("--watchdog-periods", "40")  # a loaded host must not trip the watchdog (tests/test_deploy.py)
 LINK = ("--link-timeout", "2")
 
 
 @pytest.fixture(scope="module")
-def _exports(tmp_path_factory):
-    """Each shipped run exported once for the module, with its loaded run: {arm: (run, onnx_path, loaded)}."""
+def _exports(shipped_exports):
+    """Each shipped run's session export (tests/conftest.py) with its loaded run: get(arm) -> (run, onnx_path, loaded)."""
     cache: dict[str, tuple] = {}
 
     def get(arm: str) -> tuple:
         if arm not in cache:
             run = RUNS[arm]
-            # shipped in the repository: its absence is a failure, not a skip
-            assert (run / "model.zip").exists(), f"no shipped run at {run}"
-            onnx_path, _ = export_policy(run, tmp_path_factory.mktemp(arm), check_states=32)
-            cache[arm] = (run, onnx_path, load_run(run))
+            cache[arm] = (run, shipped_exports(run.name, LM_IK_EXPORT_CHECK_STATES), load_run(run))
         return cache[arm]
     return get
 
@@ -95,8 +97,9 @@ class Sim:
         self.proc.wait(timeout=10)
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def sim():
+    """One simulator for the module's two protocol tests (each leaves it DISABLED; neither needs a fresh one)."""
     s = Sim(*RELAXED_SIM)
     yield s
     s.stop()
@@ -146,7 +149,9 @@ def test_runtime_goal_inputs_are_the_training_solve(exported):
     run, onnx_path, loaded = exported
     rt = PolicyRuntime(onnx_path)
     task = loaded["task"]
-    q, _, goal = random_states(task, 4, seed=3)[:3]
+    g = torch.Generator().manual_seed(3)  # states without random_states' own LM solve (not needed here)
+    q = task.lower + torch.rand((4, task.n), generator=g, dtype=task.dtype) * (task.upper - task.lower)
+    goal = task.goals_from_uniform(torch.rand((4, task.n), generator=g, dtype=torch.float64)).to(task.dtype)
     got = rt.goal_inputs(goal.double().numpy(), q.double().numpy())["q_ik"]
     want = goal_ik.solve_goal_ik(task.robot, goal, q, torch.Generator().manual_seed(goal_ik.GOAL_IK_RNG_SEED))
     np.testing.assert_array_equal(got.astype(np.float32), want.numpy())
@@ -157,10 +162,10 @@ def test_runtime_goal_inputs_are_the_training_solve(exported):
         rt.step(q[0].numpy(), q[0].numpy(), goal[0].numpy())
 
 
-def test_onnx_rollout_matches_torch_rollout(exported):
+def test_onnx_rollout_matches_torch_rollout(paper6r):
     """The evaluation's rollout (dhlearn.evaluate, ideal actuator, random starts), once with SB3's
     predict on the env's observation and once through ONNX Runtime with the host's q_ik."""
-    run, onnx_path, loaded = exported
+    run, onnx_path, loaded = paper6r
     kwargs = {**loaded["task_kwargs"], "actuator": None}
     from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
 
@@ -204,7 +209,7 @@ def _drive_to(port: str, meta, q_start: np.ndarray, deadline_s: float = 15.0) ->
     return st.q
 
 
-def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path):
+def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path, capsys):
     run, onnx_path, loaded = paper6r
     rt = PolicyRuntime(onnx_path)
     meta = rt.meta
@@ -219,12 +224,14 @@ def test_deploy_from_random_start_reaches_within_1mm(paper6r, sim, tmp_path):
     start = _drive_to(sim.port, meta, q_start)
     assert np.linalg.norm(robot.fk(torch.as_tensor(start))[:3, 3].numpy() - goal) > 0.05  # a real move
     out_json = tmp_path / "r.json"
-    proc = subprocess.Popen([sys.executable, "-m", "dhlearn.cli", "deploy", str(onnx_path), "--port", sim.port,
-                             "--goal", *[repr(float(v)) for v in goal], "--tol-mm", str(TOL_REACH * 1e3),
-                             "--timeout", "20", "--json", str(out_json), "--quiet", *LINK],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    out, err = proc.communicate(timeout=START_S + 30)
-    assert proc.returncode == 0, out + err
+    from dhlearn.cli import main
+
+    # the CLI in this process (the mcu-sim subprocess is the other end): argument parsing, the
+    # policy loaded from its file, the goal-time solve, the loop and --json, without a second start-up
+    rc = main(["deploy", str(onnx_path), "--port", sim.port, "--goal", *[repr(float(v)) for v in goal],
+               "--tol-mm", str(TOL_REACH * 1e3), "--timeout", "20", "--json", str(out_json), "--quiet", *LINK])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.out + cap.err
     res = json.loads(out_json.read_text())
     assert res["outcome"] == "success" and res["error_m"] < TOL_REACH
     np.testing.assert_allclose(res["q"][0], start, atol=TOL_HOLD)  # the run started where we left the arm
@@ -276,10 +283,6 @@ def test_on_mcu_modes_refuse_lm_ik_policies(paper6r, tmp_path, capsys):
     with pytest.raises(CExportError, match="host mode"):
         export_c(onnx_path, onnx_path.with_suffix(".json"), tmp_path / "c")
     assert not (tmp_path / "c").exists()
-    from dhlearn.ros.goals import load_policy  # the bridge feeds (q, q_target, goal) only: refused at load
-
-    with pytest.raises(ValueError, match=r"q_ik.*dhlearn deploy"):
-        load_policy(str(onnx_path))
 
 
 def test_goal_ik_metadata_is_checked(paper6r, tmp_path):

@@ -10,20 +10,33 @@ A handler has two calls:
 :class:`IkGoalHandler` (the default) solves IK once and streams that joint target (the MCU's
 velocity-limited tracking moves the arm there). :class:`PolicyGoalHandler` calls a policy every
 tick (closed loop), for exported RL policies; :func:`load_policy` is the hook that loads one.
+
+Goal-time inputs. An exported policy may take inputs fixed when its goal is set (an ``lm_ik``
+policy's ``q_ik``, the goal's LM IK answer; :mod:`dhlearn.policy.goal_inputs`). :class:`RuntimePolicy`
+solves them once per accepted goal in ``set_goal`` (the subscriber's thread, before any motion
+toward the goal), from the measured joints, and feeds them on every step; a goal whose IK does not
+converge is refused like any bad goal. Goals are numbered as they arrive: when two goals are
+solved at once (two subscribers' threads), an answer is installed only if no later goal has been
+installed (or motion stopped) meanwhile, and always together with the goal it was solved for;
+the result is that of handling the goals one at a time in arrival order.
 """
 
 from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Callable, Protocol
+import threading
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from dhlearn.policy import PolicyRuntime
+from dhlearn.policy.goal_inputs import ik_valid
+from dhlearn.policy.metadata import PolicyError
 from dhlearn.ros.validate import CartesianGoal, RejectedMessage
 
-__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyFn", "load_policy", "IK_GOAL_TOL"]
+__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyEpisode", "PolicyFn",
+           "load_policy", "IK_GOAL_TOL"]
 
 IK_GOAL_TOL = 1e-4  # m: an IK solution farther than this from the goal position is refused
 IK_ROT_TOL = 1e-3  # rad: same for the orientation of pose goals
@@ -111,62 +124,122 @@ class PolicyGoalHandler:
     """Reach goals in closed loop with a policy called every control tick.
 
     The goal is checked by the bridge (finite, within reach); the policy's output is checked by
-    the bridge's control loop (finite, clamped) before it is sent.
+    the bridge's control loop (finite, clamped) before it is sent. A policy with a ``start(goal,
+    q_now) -> PolicyEpisode`` method (:class:`RuntimePolicy`) does its per-goal work there, in
+    :meth:`set_goal`; a plain :data:`PolicyFn` is called with the goal (and its ``reset(q_now)``,
+    if any, when the goal is installed).
     """
 
     name = "policy"
 
     def __init__(self, policy: PolicyFn) -> None:
         self.policy = policy
-        self._goal: np.ndarray | None = None
+        self._lock = threading.Lock()
+        self._arrived = 0  # goals numbered as set_goal is entered
+        self._installed = 0  # the newest number installed, or cancelled (stale answers are dropped)
+        self._episode: Callable[[np.ndarray], np.ndarray] | None = None
+
+    @property
+    def episode(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """What :meth:`step` calls for the active goal (a :class:`PolicyEpisode` for a runtime
+        policy), None when there is none."""
+        return self._episode
 
     def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
         if goal.rotation is not None:
             raise RejectedMessage("the policy goal mode takes position goals (PointStamped); use --goal-mode ik for poses")
-        reset = getattr(self.policy, "reset", None)
-        if reset is not None:
-            reset(np.asarray(q_now, dtype=np.float64))
-        self._goal = goal.position.copy()
+        with self._lock:
+            self._arrived += 1
+            number = self._arrived
+        position, q0 = goal.position.copy(), np.asarray(q_now, dtype=np.float64).copy()
+        policy = self.policy
+        start = getattr(policy, "start", None)
+        episode: Callable[[np.ndarray], np.ndarray]
+        if start is not None:
+            episode = start(position, q0)  # the goal-time solve, outside the lock; RejectedMessage refuses
+        else:
+            def episode(q: np.ndarray) -> np.ndarray:
+                return policy(q, position)
+        with self._lock:
+            if number <= self._installed:
+                raise RejectedMessage(f"goal {np.round(position, 4).tolist()} m was superseded while it was being "
+                                      "prepared (a later goal was accepted, or motion was stopped); dropped")
+            self._installed = number
+            reset = getattr(policy, "reset", None) if start is None else None
+            if reset is not None:
+                reset(q0)
+            self._episode = episode
 
     def step(self, q_now: np.ndarray) -> np.ndarray | None:
-        if self._goal is None:
+        episode = self._episode  # one read: the goal and its answers are installed together
+        if episode is None:
             return None
-        return np.asarray(self.policy(np.asarray(q_now, dtype=np.float64), self._goal), dtype=np.float64).reshape(-1)
+        return np.asarray(episode(np.asarray(q_now, dtype=np.float64)), dtype=np.float64).reshape(-1)
 
     def cancel(self) -> None:
-        self._goal = None
+        with self._lock:
+            self._installed = self._arrived  # a solve still running belongs to a stopped motion
+            self._episode = None
 
 
-class RuntimePolicy:
-    """An exported policy (``dhlearn.policy.PolicyRuntime``) as a :data:`PolicyFn`.
+class PolicyEpisode:
+    """One goal of a :class:`RuntimePolicy`: the goal, its goal-time inputs and the targets
+    commanded so far, together. Called with the measured joints (n,) rad -> targets (n,) rad.
 
-    The exported graph also takes the targets currently commanded; this wrapper keeps them:
-    :meth:`reset` (called on every new goal) starts from the measured joints, and each call feeds
-    back the previous output.
+    Attributes:
+        goal: (3,) m. goal_inputs: ``{name: (width,)}`` solved for that goal from ``q_start``.
     """
 
-    def __init__(self, runtime) -> None:  # type: ignore[no-untyped-def]
-        self.runtime = runtime
-        self._q_target: np.ndarray | None = None
+    def __init__(self, runtime: Any, goal: np.ndarray, goal_inputs: dict[str, np.ndarray], q_start: np.ndarray) -> None:
+        self.runtime, self.goal, self.goal_inputs = runtime, goal, goal_inputs
+        self.q_start = q_start
+        self._q_target = q_start.copy()  # the exported graph takes the targets commanded: at start, the joints
 
-    def reset(self, q_now: np.ndarray) -> None:
-        self._q_target = np.asarray(q_now, dtype=np.float64).copy()
-
-    def __call__(self, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        if self._q_target is None:
-            self.reset(q)
-        out = self.runtime.step(q, self._q_target, goal).q_target_next
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        out = self.runtime.step(q, self._q_target, self.goal, **self.goal_inputs).q_target_next
         self._q_target = np.asarray(out, dtype=np.float64)
         return self._q_target
 
 
-def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-def]
+class RuntimePolicy:
+    """An exported policy (``dhlearn.policy.PolicyRuntime``) for :class:`PolicyGoalHandler`.
+
+    :meth:`start` (once per goal, in the subscriber's thread) solves the goal-time inputs from
+    the measured joints (``PolicyRuntime.goal_inputs``: the LM IK answer of an ``lm_ik`` policy,
+    nothing for others) and returns the goal's :class:`PolicyEpisode`; a goal whose IK does not
+    converge is refused. What the solve needs (torch, the arm) is loaded here, at start-up, so
+    the first goal costs only the solve.
+    """
+
+    def __init__(self, runtime) -> None:  # type: ignore[no-untyped-def]
+        self.runtime = runtime
+        runtime.prepare_goal_inputs()
+
+    def start(self, goal: np.ndarray, q_now: np.ndarray) -> PolicyEpisode:
+        goal = np.asarray(goal, dtype=np.float64).reshape(3).copy()
+        q0 = np.asarray(q_now, dtype=np.float64).reshape(-1).copy()
+        try:
+            fixed = self.runtime.goal_inputs(goal, q0)
+        except PolicyError as e:
+            raise RejectedMessage(f"goal {np.round(goal, 4).tolist()} m: {e}") from None
+        valid = ik_valid(self.runtime.meta, fixed)
+        if valid is not None and not bool(valid):
+            gi = self.runtime.meta.goal_ik
+            raise RejectedMessage(
+                f"goal {np.round(goal, 4).tolist()} m has no in-limit IK answer: LM ({gi.seeds} warm starts from the "
+                f"measured joints, {gi.reseeds} re-seeds, tolerance {gi.tol_m:g} m) did not converge, and the policy "
+                "needs that answer (policy.json goal_ik): is it reachable?")
+        return PolicyEpisode(self.runtime, goal, {k: np.asarray(v, dtype=np.float64) for k, v in fixed.items()}, q0)
+
+
+def load_policy(spec: str, config=None) -> PolicyFn | RuntimePolicy:  # type: ignore[no-untyped-def]
     """Load a policy for :class:`PolicyGoalHandler`.
 
     Args:
         spec: ``module:factory`` (a Python callable; ``factory()`` returns a :data:`PolicyFn`,
             or is one if it takes two arguments), or an exported ``policy.onnx`` (with its
-            ``policy.json``), run by ``dhlearn.policy.PolicyRuntime``.
+            ``policy.json``), run by ``dhlearn.policy.PolicyRuntime`` as a :class:`RuntimePolicy`
+            (goal-time inputs, such as an ``lm_ik`` policy's ``q_ik``, solved once per goal).
         config: the bridge's :class:`~dhlearn.config.RobotConfig`; an exported policy must have
             been trained on the same joints and limits (``limits_hash``).
     Raises:
@@ -181,9 +254,6 @@ def load_policy(spec: str, config=None) -> PolicyFn:  # type: ignore[no-untyped-
             n_params = 2
         return obj if n_params == 2 else obj()
     rt = PolicyRuntime(spec)
-    if rt.goal_input_names:  # RuntimePolicy feeds (q, q_target, goal) only
-        raise ValueError(f"policy {spec!r} takes goal-time inputs {rt.goal_input_names} (the goal's LM IK answer); "
-                         "the bridge does not solve them: deploy it with dhlearn deploy (host mode)")
     if config is not None:
         meta = rt.meta
         if meta.n_joints != config.n_joints or meta.limits_hash() != config.limits_hash():
