@@ -17,6 +17,10 @@ The goals are the first (N, n) block of draws and random starts the second, so a
 a random-start evaluation with the same seed use the same goals. A stateful actuator
 (``task_kwargs["actuator"]``) starts at rest; its sensor noise is drawn from a torch generator
 seeded with the goal seed.
+
+:func:`evaluate_onnx` runs the same rollout with an exported policy through ONNX Runtime: the
+graph is fed what a deploy host feeds it (measured joints, commanded targets, goal, and the
+goal-time inputs from ``PolicyRuntime.goal_inputs``), not the observation.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["EVAL_SEED", "DEFAULT_GOALS", "evaluate_policy", "evaluate_model"]
+__all__ = ["EVAL_SEED", "DEFAULT_GOALS", "evaluate_policy", "evaluate_model", "evaluate_onnx"]
 
 EVAL_SEED = 2_000_000_011  # fixed; no training seed range may contain it
 DEFAULT_GOALS = 1000
@@ -38,15 +42,24 @@ def evaluate_policy(
     n_goals: int = DEFAULT_GOALS,
     seed: int = EVAL_SEED,
     max_steps: int | None = None,
+    *,
+    act_on_state: Callable[..., np.ndarray] | None = None,
+    solve_goal: Callable[[Any, Any], Any] | None = None,
 ) -> dict[str, Any]:
     """Roll out a deterministic policy on ``n_goals`` held-out goals at once.
 
     Args:
-        act: maps observations (B, obs_dim) float32 to actions (B, n) in [-1, 1].
+        act: maps observations (B, obs_dim) float32 to actions (B, n) in [-1, 1] (unused with
+            ``act_on_state``).
         task_kwargs: keyword arguments of :class:`dhlearn.reach.task.ReachTask` (robot, start, ...).
         n_goals: number of goals (one episode each).
         seed: goal seed (default :data:`EVAL_SEED`).
         max_steps: episode length (default 100).
+        act_on_state: instead of ``act``, maps the state ``(q_measured (B, n), q_target (B, n),
+            goal (B, 3), q_ik (B, n + 1) or None)`` tensors to actions (B, n): a policy that
+            builds its own observation (an exported graph).
+        solve_goal: instead of the task's own ``lm_ik`` solve, ``(goal (B, 3), q_start (B, n))
+            -> q_ik (B, n + 1) or None`` (a deploy host's goal-time solve).
 
     Returns:
         a JSON-ready dict: success rates, distance statistics (m), episode lengths, timing.
@@ -66,8 +79,12 @@ def evaluate_policy(
     if task.n_draw > task.n:
         u = torch.cat((u, torch.from_numpy(rng.random((n_goals, task.n_draw - task.n)))), 1)
     q, qt, goal = task.reset_from_uniform(u)
-    q_ik = task.solve_ik(goal, q, torch.Generator().manual_seed(int(seed) + 1))  # None without lm_ik
+    if solve_goal is not None:
+        q_ik = solve_goal(goal, q)
+    else:
+        q_ik = task.solve_ik(goal, q, torch.Generator().manual_seed(int(seed) + 1))  # None without lm_ik
     obs = task.observe(q, qt, goal, q_ik)
+    q_obs = q  # the joints as measured (the observation's, and an exported graph's input)
     act_state = task.actuator_state(q, qt)
     noise_gen = torch.Generator().manual_seed(int(seed))
     noisy = task.actuator.noise_std > 0
@@ -77,12 +94,14 @@ def evaluate_policy(
     t0 = time.perf_counter()
     with torch.no_grad():
         for t in range(steps):
-            a = torch.as_tensor(np.asarray(act(obs.numpy().astype(np.float32)), dtype=np.float32))
+            raw = act_on_state(q_obs, qt, goal, q_ik) if act_on_state is not None else act(obs.numpy().astype(np.float32))
+            a = torch.as_tensor(np.asarray(raw, dtype=np.float32))
             noise = torch.randn(q.shape, generator=noise_gen, dtype=q.dtype) if noisy else None
             res = task.step(q, qt, goal, a.reshape(n_goals, task.n), act_state=act_state, noise=noise,
                             q_ik=q_ik)
             act_state = res.act_state
             q, qt, obs = res.q, res.q_target, res.obs
+            q_obs = res.q if res.q_measured is None else res.q_measured
             d = res.distance.double()  # type: ignore[union-attr]
             new = res.success & ~reached  # type: ignore[operator]
             first[new] = t + 1
@@ -126,3 +145,32 @@ def evaluate_model(model: Any, task_kwargs: dict[str, Any] | None = None, n_goal
         return model.predict(obs, deterministic=True)[0]
 
     return evaluate_policy(act, task_kwargs, n_goals, seed)
+
+
+def evaluate_onnx(policy: Any, task_kwargs: dict[str, Any] | None = None, n_goals: int = DEFAULT_GOALS,
+                  seed: int = EVAL_SEED) -> dict[str, Any]:
+    """:func:`evaluate_policy` for an exported policy (``policy.onnx`` path or a
+    :class:`~dhlearn.policy.runtime.PolicyRuntime`) run by ONNX Runtime, batched: each step the
+    graph gets the measured joints, the commanded targets and the goal, plus the goal-time inputs
+    solved once per goal from the start joints by ``PolicyRuntime.goal_inputs`` (an ``lm_ik``
+    policy's ``q_ik``), as a deploy host feeds it. ``task_kwargs``: the run's task (its config)."""
+    # lazy: torch (as in evaluate_policy) and ONNX Runtime (heavy, only for exported policies)
+    import torch
+
+    from dhlearn.policy.runtime import PolicyRuntime
+
+    rt = policy if isinstance(policy, PolicyRuntime) else PolicyRuntime(policy)
+    gi = rt.meta.goal_ik
+    fixed: dict[str, np.ndarray] = {}  # the goal-time inputs of every goal, (B, width)
+
+    def solve_goal(goal: Any, q: Any) -> Any:
+        fixed.update(rt.goal_inputs(goal.double().numpy(), q.double().numpy()))
+        if gi is not None and gi.input in fixed:  # the task observes the same answer (its q_ik slices)
+            return torch.as_tensor(fixed[gi.input], dtype=q.dtype)
+        return None
+
+    def act_on_state(q: Any, qt: Any, goal: Any, q_ik: Any) -> np.ndarray:
+        return rt.run(q=q.numpy(), q_target=qt.numpy(), goal=goal.numpy(), **fixed)["action"]
+
+    return evaluate_policy(None, task_kwargs, n_goals, seed, act_on_state=act_on_state,  # type: ignore[arg-type]
+                           solve_goal=solve_goal if rt.goal_input_names else None)

@@ -132,7 +132,7 @@ class PolicyGoalHandler:
 
     name = "policy"
 
-    def __init__(self, policy: PolicyFn) -> None:
+    def __init__(self, policy: PolicyFn | RuntimePolicy) -> None:
         self.policy = policy
         self._lock = threading.Lock()
         self._arrived = 0  # goals numbered as set_goal is entered
