@@ -13,6 +13,11 @@ Two numbers per goal:
   policy also *holds* the goal; reported as statistics and as ``success_final`` (< 5 mm),
   ``within_1mm_final`` (< 1 mm), < 1 cm and < 5 cm.
 
+Pose tasks (``task_kwargs["pose"]``, :mod:`dhlearn.reach.pose`): ``success`` and ``success_final``
+are the pose's (within 5 mm *and* 2 deg), ``within_1mm_0.5deg_final`` the fine figure,
+``angle_success_final`` and ``position_success_final`` each criterion alone, ``final_angle_deg``
+the angle statistics; the other position keys keep their meaning (distance only).
+
 The goals are the first (N, n) block of draws and random starts the second, so a home-start and
 a random-start evaluation with the same seed use the same goals. A stateful actuator
 (``task_kwargs["actuator"]``) starts at rest; its sensor noise is drawn from a torch generator
@@ -54,6 +59,7 @@ def evaluate_policy(
     # lazy: torch; dhlearn.train imports this module (EVAL_SEED) to validate recipes without torch
     import torch
 
+    from dhlearn.reach.pose import FINE_ANGLE, FINE_DISTANCE
     from dhlearn.reach.task import MAX_EPISODE_STEPS, ReachTask
 
     if n_goals < 1:
@@ -74,6 +80,7 @@ def evaluate_policy(
     reached = torch.zeros(n_goals, dtype=torch.bool)
     first = torch.full((n_goals,), steps, dtype=torch.int64)
     min_dist = torch.full((n_goals,), float("inf"), dtype=torch.float64)
+    ang = None
     t0 = time.perf_counter()
     with torch.no_grad():
         for t in range(steps):
@@ -88,6 +95,8 @@ def evaluate_policy(
             first[new] = t + 1
             reached |= res.success  # type: ignore[arg-type]
             min_dist = torch.minimum(min_dist, d)
+            if res.angle is not None:
+                ang = res.angle.double()
     wall = time.perf_counter() - t0
     final = d.numpy()
     thr = task.success_threshold
@@ -99,6 +108,15 @@ def evaluate_policy(
         }
 
     r = reached.numpy()
+    pose = {}
+    if ang is not None:  # pose tasks: the orientation figures, and success_final is the pose's
+        a = ang.numpy()
+        pose = {"success_final_rate": float(((final < thr) & (a < task.angle_threshold)).mean()),
+                "angle_threshold_deg": float(np.degrees(task.angle_threshold)),
+                "within_1mm_0.5deg_final_rate": float(((final < FINE_DISTANCE) & (a < FINE_ANGLE)).mean()),
+                "angle_success_final_rate": float((a < task.angle_threshold).mean()),
+                "position_success_final_rate": float((final < thr).mean()),
+                "final_angle_deg": stats(np.degrees(a))}
     return {
         "n_goals": int(n_goals),
         "goal_seed": int(seed),
@@ -115,6 +133,7 @@ def evaluate_policy(
         "task": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in kwargs.items()},
         "actuator": task.actuator.describe(),
         "rollout_wall_s": wall,
+        **pose,
     }
 
 

@@ -117,6 +117,7 @@ class ReachEnv(gym.Env):
         self.observation_space = self._make_observation_space()
         self._q = self._q_target = self._goal = None  # (1, n), (1, n), (1, 3) tensors
         self._act = None  # the actuator's state (stateful actuator models only)
+        self._q_ik: torch.Tensor | None = None  # (1, n + 1) the lm_ik feature's answer (lm_ik only)
         self._obs: torch.Tensor | None = None
 
     def _make_observation_space(self) -> spaces.Space:
@@ -138,6 +139,9 @@ class ReachEnv(gym.Env):
             q_target = q.clone()
         self._q, self._q_target, self._goal = q, q_target, goal
         self._act = self.task.actuator_state(q, q_target)  # None for the ideal actuator
+        if self.task.lm_ik:  # the goal's LM IK answer, its warm starts from the env's own stream
+            gen = torch.Generator().manual_seed(int(self.np_random.integers(0, 2**63 - 1)))
+            self._q_ik = self.task.solve_ik(goal, q, gen)
 
     def _observation(self) -> Any:
         return self._obs[0].numpy().astype(np.float32)  # type: ignore[index]
@@ -150,7 +154,7 @@ class ReachEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[override]
         super().reset(seed=seed)
         self._reset_state(options)
-        self._obs = self.task.observe(self._q, self._q_target, self._goal)  # type: ignore[arg-type]
+        self._obs = self.task.observe(self._q, self._q_target, self._goal, self._q_ik)  # type: ignore[arg-type]
         d = self._distance()
         return self._observation(), {"distance": d, "is_success": d < self.task.success_threshold}
 
@@ -162,7 +166,7 @@ class ReachEnv(gym.Env):
         if self.task.actuator.noise_std > 0:  # sensor noise from the env's own stream
             noise = torch.from_numpy(self.np_random.standard_normal((1, self.task.n))).to(self.task.dtype)
         res = self.task.step(self._q, self._q_target, self._goal, a, action_term=action_term,  # type: ignore[arg-type]
-                             act_state=self._act, noise=noise)
+                             act_state=self._act, noise=noise, q_ik=self._q_ik)
         self._q, self._q_target, self._obs, self._act = res.q, res.q_target, res.obs, res.act_state
         info: dict[str, Any] = {k: float(v[0]) for k, v in res.terms.items()}
         info["distance"] = float(res.distance[0])  # type: ignore[index]

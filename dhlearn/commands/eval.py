@@ -12,10 +12,13 @@ from pathlib import Path
 from dhlearn.actuator import ActuatorModel  # light: math and dataclasses only, no torch at import
 
 NAME = "eval"
-HELP = "evaluate a trained run on held-out goals (success rate, final-distance statistics)"
+HELP = "evaluate a trained run on held-out goals (success rate, final-distance and, for pose runs, angle statistics)"
 DESCRIPTION = """\
 Evaluate the policy of a training run (runs/<name>/model.zip with its config.yaml) on held-out
 goals drawn with a fixed seed that training never uses, one deterministic episode per goal.
+
+For a pose run (env.pose, dhlearn.reach.pose) success is within 5 mm and 2 deg of the goal pose;
+the report adds within 1 mm and 0.5 deg and the final-angle statistics.
 
 --start and the actuator options override the run's task: `--start both` evaluates home and
 random starts over the same goals; `--delay 1 --noise-deg 0.1` adds one control period of
@@ -98,9 +101,20 @@ def _print(cfg, rep, seed, start) -> None:  # type: ignore[no-untyped-def]
     mm = 1e3
     print(f"run {cfg.name} ({cfg.algo}), {rep['n_goals']} held-out goals (seed {seed}), {rep['max_steps']} steps each, "
           f"{start} starts, actuator: {rep['actuator']}")
-    print(f"  success (within {rep['success_threshold_m'] * mm:.0f} mm at some step): {rep['success_rate']:.1%}")
-    print(f"  still within {rep['success_threshold_m'] * mm:.0f} mm at the last step:   {rep['success_final_rate']:.1%}"
-          f"   (< 1 mm {rep['within_1mm_final_rate']:.1%}, < 1 cm {rep['within_1cm_final_rate']:.1%}, < 5 cm {rep['within_5cm_final_rate']:.1%})")
+    if "final_angle_deg" in rep:  # a pose run: success is within the radius and the angle
+        fa, deg = rep["final_angle_deg"], rep["angle_threshold_deg"]
+        thr = f"{rep['success_threshold_m'] * mm:.0f} mm and {deg:g} deg"
+        print(f"  pose success (within {thr} at some step): {rep['success_rate']:.1%}")
+        print(f"  still within {thr} at the last step:   {rep['success_final_rate']:.1%}"
+              f"   (within 1 mm and 0.5 deg {rep['within_1mm_0.5deg_final_rate']:.1%}, within {deg:g} deg "
+              f"{rep['angle_success_final_rate']:.1%}, position within {rep['success_threshold_m'] * mm:.0f} mm {rep['position_success_final_rate']:.1%}, "
+              f"< 1 mm {rep['within_1mm_final_rate']:.1%})")
+        print(f"  final angle (deg): mean {fa['mean']:.3f}  median {fa['median']:.3f}  p90 {fa['p90']:.3f}"
+              f"  p99 {fa['p99']:.3f}  max {fa['max']:.3f}")
+    else:
+        print(f"  success (within {rep['success_threshold_m'] * mm:.0f} mm at some step): {rep['success_rate']:.1%}")
+        print(f"  still within {rep['success_threshold_m'] * mm:.0f} mm at the last step:   {rep['success_final_rate']:.1%}"
+              f"   (< 1 mm {rep['within_1mm_final_rate']:.1%}, < 1 cm {rep['within_1cm_final_rate']:.1%}, < 5 cm {rep['within_5cm_final_rate']:.1%})")
     print(f"  final distance (mm): mean {fd['mean'] * mm:.2f}  median {fd['median'] * mm:.2f}  p90 {fd['p90'] * mm:.2f}"
           f"  p99 {fd['p99'] * mm:.2f}  max {fd['max'] * mm:.2f}")
     print(f"  closest approach (mm): median {md['median'] * mm:.2f}  p99 {md['p99'] * mm:.2f}  max {md['max'] * mm:.2f}")

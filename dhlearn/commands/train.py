@@ -43,4 +43,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"trained {rep['timesteps']:,} steps in {rep['train_wall_s']:.0f} s")
     print(f"held-out goals: {rep['n_goals']}  success (< {rep['success_threshold_m'] * 1e3:.0f} mm): "
           f"{rep['success_rate']:.1%}  final distance median {fd['median'] * 1e3:.2f} mm, p99 {fd['p99'] * 1e3:.2f} mm")
+    if "final_angle_deg" in rep:  # pose reach: success is within the radius and the angle
+        print(f"pose: within {rep['success_threshold_m'] * 1e3:.0f} mm and {rep['angle_threshold_deg']:g} deg at the last "
+              f"step {rep['success_final_rate']:.1%}, within 1 mm and 0.5 deg {rep['within_1mm_0.5deg_final_rate']:.1%}, "
+              f"final angle median {rep['final_angle_deg']['median']:.3f} deg")
     return 0

@@ -106,7 +106,7 @@ def _actor_params(policy: Any) -> list[Any]:
     return [p for m in mods for p in m.parameters()]
 
 
-def _plot(points: list[dict[str, Any]], path: Path, title: str) -> None:
+def _plot(points: list[dict[str, Any]], path: Path, title: str, pose: bool = False) -> None:
     # lazy: matplotlib (heavy), only to draw the curve at the end
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -115,8 +115,12 @@ def _plot(points: list[dict[str, Any]], path: Path, title: str) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     t = [p["wall_s"] / 60 for p in points]
-    ax.plot(t, [p["eval_success_final"] for p in points], "-o", ms=3, label="held-out, final < 5 mm")
-    ax.plot(t, [p["eval_within_1mm"] for p in points], "-s", ms=3, label="held-out, final < 1 mm")
+    if pose:
+        ax.plot(t, [p["eval_success_final"] for p in points], "-o", ms=3, label="held-out, final < 5 mm & 2 deg")
+        ax.plot(t, [p["eval_within_1mm_0_5deg"] for p in points], "-s", ms=3, label="held-out, final < 1 mm & 0.5 deg")
+    else:
+        ax.plot(t, [p["eval_success_final"] for p in points], "-o", ms=3, label="held-out, final < 5 mm")
+        ax.plot(t, [p["eval_within_1mm"] for p in points], "-s", ms=3, label="held-out, final < 1 mm")
     ax.set_xlabel("training wall time (min)")
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.02)
@@ -229,6 +233,9 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
               "eval_success_rate": ev["success_rate"], "eval_success_final": ev["success_final_rate"],
               "eval_within_1mm": ev["within_1mm_final_rate"],
               "eval_median_final_distance_m": ev["final_distance_m"]["median"]}
+        if "final_angle_deg" in ev:  # pose tasks: eval_success_final is within 5 mm and 2 deg
+            pt.update(eval_within_1mm_0_5deg=ev["within_1mm_0.5deg_final_rate"],
+                      eval_median_final_angle_deg=ev["final_angle_deg"]["median"])
         points.append(pt)
         writer.add_scalar("eval/success_final_rate", pt["eval_success_final"], steps)
         writer.add_scalar("eval/within_1mm_final_rate", pt["eval_within_1mm"], steps)
@@ -268,6 +275,9 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
             clean = st_clamp(a, -1.0, 1.0)
             per = (L.distance * d + L.precision * torch.log1p(d / L.precision_eps)
                    + L.action * clean.square().mean(-1) + L.saturation * (a.abs() - 1.0).relu().square().mean(-1))
+            if out.angle is not None:  # pose reach: the orientation terms (chordal angle, smooth at 0)
+                ang = out.angle
+                per = per + L.angle * ang + L.angle_precision * torch.log1p(ang / L.angle_eps)
             if env.ik_guidance:  # pseudo-Huber pull of the joints toward the reset's IK solution
                 dq = env.state.q - env.q_ik
                 dl = L.ik_guidance_delta
@@ -312,6 +322,9 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
             ev = _evaluate(model, kw, cfg.eval.goals)
             variants[f"{start}/{name}"] = {k: ev[k] for k in ("success_rate", "success_final_rate", "within_1mm_final_rate")}
             variants[f"{start}/{name}"]["median_final_distance_m"] = ev["final_distance_m"]["median"]
+            if "final_angle_deg" in ev:
+                variants[f"{start}/{name}"].update({"within_1mm_0.5deg_final_rate": ev["within_1mm_0.5deg_final_rate"],
+                                                    "median_final_angle_deg": ev["final_angle_deg"]["median"]})
     report.update(
         run=cfg.name, algo=cfg.algo, seed=cfg.seed, timesteps=steps, iterations=it, train_wall_s=train_wall,
         curve_eval_wall_s=eval_time, stopped_by_max_wall=stopped_by_wall, torch_threads=cfg.torch_threads,
@@ -324,6 +337,10 @@ def train_apg(cfg: Any, out_dir: str | Path = "runs", progress: bool = True, for
     title = (f"{cfg.name}: APG, {cfg.env.num_envs} arms, window {W}, {cfg.env.start} starts, "
              f"{task.actuator.describe()}\nfinal {report['within_1mm_final_rate']:.1%} < 1 mm, "
              f"{report['success_final_rate']:.1%} < 5 mm on {cfg.eval.goals} held-out goals")
-    _plot(points, run / "learning_curve.png", title)
+    if task.pose:
+        title = (f"{cfg.name}: APG pose reach, {cfg.env.num_envs} arms, window {W}, {cfg.env.start} starts, "
+                 f"{task.actuator.describe()}\nfinal {report['success_final_rate']:.1%} within 5 mm & 2 deg, "
+                 f"{report['within_1mm_0.5deg_final_rate']:.1%} within 1 mm & 0.5 deg, {cfg.eval.goals} held-out goals")
+    _plot(points, run / "learning_curve.png", title, pose=task.pose)
     writer.close()
     return run

@@ -6,13 +6,15 @@ hands an ``algo: apg`` recipe to :func:`parse_apg_config`. Errors name the file 
 
     name, algo: apg, seed, torch_threads
     env:        robot, num_envs, start, action_scale, success_threshold, ik_feature, reward{...}, obs_slices,
+                lm_ik, pose, angle_threshold_deg                              # pose: pose reach (5 mm and 2 deg)
                 actuator{delay_steps, lag_tau, accel_limit, noise_std_deg}   # evaluation/deploy actuator
     randomize:  delay_steps [lo, hi], lag_tau [lo, hi], noise_std_deg [lo, hi],  # per arm, each reset
                 dh_length_m, dh_angle_deg                                    # uniform +- DH uncertainty
     policy:     net_arch, activation
     apg:        window, episode_steps, learning_rate, lr_schedule, grad_clip, max_wall_s,
                 iterations, straight_through, gamma, init, warm_start_iterations
-    loss:       distance, precision, precision_eps, action, saturation, ik_guidance, ik_guidance_delta
+    loss:       distance, precision, precision_eps, action, saturation, ik_guidance, ik_guidance_delta,
+                angle, angle_precision, angle_eps                             # orientation terms (pose tasks)
     eval:       goals, curve_goals, curve_every_s
 """
 
@@ -56,15 +58,20 @@ class ApgEnvConfig:
     actuator: ActuatorOptions = ActuatorOptions()
     obs_slices: tuple[str, ...] | None = None  # observe only these slices (None: all)
     lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; no export)
+    pose: bool = False  # pose reach (dhlearn.reach.pose): the goal is a tool pose, success within 5 mm and 2 deg
+    angle_threshold_deg: float = 2.0  # pose success angle (deg)
 
     def task_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :class:`dhlearn.reach.task.ReachTask` (evaluation and export)."""
         from dhlearn.reach.task import RewardWeights  # lazy: torch; recipes validate without it
 
-        return {"robot": self.robot, "start": self.start, "action_scale": self.action_scale,
-                "success_threshold": self.success_threshold, "terminate_on_success": False,
-                "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
-                "actuator": self.actuator.model(), "obs_slices": self.obs_slices, "lm_ik": self.lm_ik}
+        kw = {"robot": self.robot, "start": self.start, "action_scale": self.action_scale,
+              "success_threshold": self.success_threshold, "terminate_on_success": False,
+              "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
+              "actuator": self.actuator.model(), "obs_slices": self.obs_slices, "lm_ik": self.lm_ik}
+        if self.pose:  # only then: position recipes keep their task (and its record in eval.json) unchanged
+            kw.update(pose=True, angle_threshold=math.radians(self.angle_threshold_deg))
+        return kw
 
 
 @dataclass(frozen=True)
@@ -96,6 +103,9 @@ class ApgLoss:
     ik_guidance: float = 0.0  # weight of a joint-space pull toward an in-limit LM IK solution of the goal
     #                           (solved at reset, warm-started from the start): teaches the way around a limit
     ik_guidance_delta: float = 0.05  # rad: the pull is pseudo-Huber, quadratic (weak) within this of the solution
+    angle: float = 0.0  # 1/rad, pose reach: weight of the orientation error (the chordal angle 2 sin(theta / 2))
+    angle_precision: float = 0.0  # pose reach: weight of log(1 + angle / angle_eps)
+    angle_eps: float = 1.0e-4  # rad
 
 
 @dataclass(frozen=True)
@@ -248,6 +258,7 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
     _positive(env.num_envs, src, "env.num_envs")
     _positive(env.action_scale, src, "env.action_scale")
     _positive(env.success_threshold, src, "env.success_threshold")
+    _positive(env.angle_threshold_deg, src, "env.angle_threshold_deg")
     if env.start not in ("home", "random"):
         raise ConfigError(src, "env.start", f"must be 'home' or 'random', got {env.start!r}")
 
@@ -298,6 +309,11 @@ def parse_apg_config(data: Any, source: str = "<memory>") -> ApgConfig:
     for k in ("distance", "precision", "action", "saturation"):
         _positive(getattr(loss, k), src, f"loss.{k}", strict=False)
     _positive(loss.precision_eps, src, "loss.precision_eps")
+    _positive(loss.angle_eps, src, "loss.angle_eps")
+    for k in ("angle", "angle_precision"):
+        _positive(getattr(loss, k), src, f"loss.{k}", strict=False)
+        if getattr(loss, k) > 0 and not env.pose:
+            raise ConfigError(src, f"loss.{k}", "an orientation loss needs a pose task: set env.pose: true")
     _positive(loss.ik_guidance, src, "loss.ik_guidance", strict=False)
     _positive(loss.ik_guidance_delta, src, "loss.ik_guidance_delta")
     ev = _section(ApgEvalConfig, data.get("eval"), src, "eval")

@@ -25,8 +25,9 @@ from torch import Tensor
 
 from dhlearn.actuator import ActuatorModel, ActuatorState, actuator_step
 from dhlearn.ik.lm import solve_lm
-from dhlearn.kinematics.dh import fk_position
+from dhlearn.kinematics.dh import fk_chain, fk_position
 from dhlearn.learn.surrogate import st_clamp
+from dhlearn.reach.pose import chordal_angle, pack_goal
 
 __all__ = ["DiffReach", "StepOut"]
 
@@ -36,6 +37,7 @@ class StepOut:
     obs: Tensor  # (B, obs_dim) the observation the action was computed from
     action: Tensor  # (B, n) raw policy output
     distance: Tensor  # (B,) m, true tool point to goal after the step
+    angle: Tensor | None = None  # (B,) rad, pose tasks: chordal orientation error 2 sin(theta / 2) after the step
 
 
 class DiffReach:
@@ -73,7 +75,7 @@ class DiffReach:
         B, n, dt = self.B, self.n, self.dtype
         self.q_target = torch.zeros((B, n), dtype=dt)
         self.q_meas = torch.zeros((B, n), dtype=dt)
-        self.goal = torch.zeros((B, 3), dtype=dt)
+        self.goal = torch.zeros((B, task.goal_dim), dtype=dt)
         self.elapsed = torch.zeros(B, dtype=torch.int64)
         self.state = self.model.init_state(torch.zeros((B, n), dtype=dt))
         self.delay = torch.full((B,), base.delay_steps, dtype=torch.int64)
@@ -114,7 +116,11 @@ class DiffReach:
                 self.sigma[idx] = lo + self._uniform((k, 1)) * (hi - lo)
         q_goal = t.lower + self._uniform((k, n)) * (t.upper - t.lower)
         dh = tuple(d[idx] for d in self.dh) if self.randomize_dh else self.dh_nominal
-        goal = fk_position(q_goal, *dh, t.robot.convention, t.robot._tool())
+        if t.pose:  # the goal pose of that arm
+            T = fk_chain(q_goal, *dh, t.robot.convention, t.robot._tool())
+            goal = pack_goal(T[:, :3, 3], T[:, :3, :3])  # type: ignore[index]
+        else:
+            goal = fk_position(q_goal, *dh, t.robot.convention, t.robot._tool())
         if t.start == "random":
             q = t.lower + self._uniform((k, n)) * (t.upper - t.lower)
         else:
@@ -136,7 +142,12 @@ class DiffReach:
         it is not (a straight joint-space line to it stays in the limits). (k, 3), (k, n) -> (k, n)."""
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=self.gen))
         with torch.no_grad():
-            res = solve_lm(self.task.robot, goal.double(), q0=q_start.double(), max_seeds=16, seed=seed)
+            target = goal.double()
+            if self.task.pose:  # the full goal pose
+                from dhlearn.reach.goal_ik_pose import goal_pose_matrix  # lazy: pose tasks only
+
+                target = goal_pose_matrix(goal)
+            res = solve_lm(self.task.robot, target, q0=q_start.double(), max_seeds=16, seed=seed)
         return res.q.to(self.dtype)
 
     def detach(self) -> None:
@@ -171,11 +182,17 @@ class DiffReach:
             lag_tau=self.tau if self.lag_on else None,
             noise_std=self.sigma if self.noise_on else None, clip=self.clip)
         dh = self.dh if self.randomize_dh else self.dh_nominal
-        p = fk_position(self.state.q, *dh, t.robot.convention, t.robot._tool())
-        e = self.goal - p
+        angle = None
+        if t.pose:
+            T = fk_chain(self.state.q, *dh, t.robot.convention, t.robot._tool())
+            p = T[:, :3, 3]  # type: ignore[index]
+            angle = chordal_angle(self.goal[:, 3:].reshape(self.B, 3, 3), T[:, :3, :3])  # type: ignore[index]
+        else:
+            p = fk_position(self.state.q, *dh, t.robot.convention, t.robot._tool())
+        e = self.goal[:, :3] - p
         distance = (e.square().sum(-1) + 1e-18).sqrt()  # finite gradient at 0
         self.elapsed += 1
-        return StepOut(obs, a, distance)
+        return StepOut(obs, a, distance, angle)
 
 
 def _put(old: Tensor, idx: Tensor, new: Tensor) -> Tensor:

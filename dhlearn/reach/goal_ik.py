@@ -39,14 +39,16 @@ def _nearest_turn(q: Tensor, q0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
 
 
 def solve_goal_ik(robot, goal: Tensor, q_start: Tensor, generator: torch.Generator | None = None,
-                  seeds: int = GOAL_IK_SEEDS) -> Tensor:
+                  seeds: int = GOAL_IK_SEEDS, rot_tol: float | None = None) -> Tensor:
     """In-limit IK answer of each goal nearest in travel time from ``q_start``.
 
     Args:
         robot: a :class:`dhlearn.robot.Robot`.
-        goal: (B, 3) goal positions (m); q_start: (B, n) current joints (rad).
+        goal: (B, 3) goal positions (m), or (B, 4, 4) goal poses (full-pose LM;
+            :func:`dhlearn.reach.goal_ik_pose.solve_goal_ik_pose`); q_start: (B, n) current joints (rad).
         generator: CPU generator of the random warm starts (None: a fixed seed).
         seeds: warm starts per goal.
+        rot_tol: LM's rotation tolerance (rad) for pose goals (None: its default).
     Returns:
         (B, n + 1): the answer (rad) and its valid flag, dtype of q_start.
     """
@@ -58,13 +60,15 @@ def solve_goal_ik(robot, goal: Tensor, q_start: Tensor, generator: torch.Generat
     q0 = q_start.detach().to(torch.float64)
     starts = [q0] + [lo + torch.rand((B, n), generator=gen, dtype=torch.float64) * (hi - lo) for _ in range(seeds - 1)]
     g = goal.detach().to(torch.float64)
+    extra = {} if rot_tol is None else {"rot_tol": rot_tol}
     best_t = torch.full((B,), torch.inf, dtype=torch.float64)
     best_q = q0.clone()
     with torch.no_grad():
         for i, s in enumerate(starts):  # a few warm starts, each a batched solve over all B goals
             # the last one re-seeds up to GOAL_IK_RESEEDS times, so hard goals still get an answer
             res = solve_lm(robot, g, q0=s, max_seeds=GOAL_IK_RESEEDS if i == len(starts) - 1 else 1,
-                           pos_tol=GOAL_IK_TOL, refine_iters=0, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+                           pos_tol=GOAL_IK_TOL, refine_iters=0, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=gen)),
+                           **extra)
             q = _nearest_turn(res.q, q0, lo, hi)
             t = ((q - q0).abs() / v).amax(-1)
             t = torch.where(res.converged, t, torch.full_like(t, torch.inf))

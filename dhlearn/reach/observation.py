@@ -6,7 +6,8 @@ the DH kernels: they trace into one ONNX graph (opset 17) together with the poli
 deployed controller feeds the raw joint state and the goal and gets joint targets back, with no
 observation code of its own.
 
-Observation layout (``obs_dim = 4 n + 13``, ``+ 7`` with the IK feature; all dimensionless;
+Observation layout (``obs_dim = 4 n + 13``, ``+ 7`` with the IK feature, ``+ 13`` with ``pose``,
+``+ 2 n + 1`` with ``lm_ik``; all dimensionless;
 :func:`observation_layout` is the same table as data, used by the env's bounds and the export):
 
 ========================  =====  ===============================================================
@@ -30,11 +31,23 @@ slice                     size   meaning
                                  the last millimetres
 ``ik_valid``              1      1 if the goal has an in-limit IK solution, else 0 (then both IK
                                  slices are 0)
+``goal_rot``              6      only with ``pose``: the goal rotation's x and y axes (its first two
+                                 columns, base frame)
+``rot_error``             3      ``w / pi``, w the rotation vector of ``R_goal R^T`` (base frame; its
+                                 norm is the geodesic angle)
+``rot_error_fine``        3      ``clip(w / 4 deg, -1, 1)``: amplifies sub-degree errors (as ``error_mm``)
+``log_angle``             1      ``log10(|w| + 1e-4 rad) / 4``
 ``lm_ik_step``            n      only with ``lm_ik``: ``clip((q_ik - q_target) / step, -1, 1)`` for
                                  every joint, q_ik the LM IK answer solved at reset (below)
 ``lm_ik_fine``            n      the same divided by ``IK_FINE`` before clipping
 ``lm_ik_valid``           1      1 if LM converged for the goal, else 0 (then both slices are 0)
 ========================  =====  ===============================================================
+
+Pose reach (``pose``, :mod:`dhlearn.reach.pose`): the goal is a tool pose ``(B, 12)`` (position,
+then the rotation matrix row by row); the position slices read its position, the four orientation
+slices (``+ 13``) follow the closed-form IK ones, and ``lm_ik``'s answer solves the full pose
+(:func:`dhlearn.reach.goal_ik_pose.solve_goal_ik_pose`), so the joints at q_ik put the tool on the
+goal pose. ``dls`` and ``dls_unit`` stay the position step.
 
 The ``lm_ik`` feature is the closed-form one for any DH arm: q_ik comes from batched LM IK
 (:func:`dhlearn.reach.goal_ik.solve_goal_ik`, the in-limit answer nearest in travel time),
@@ -64,6 +77,7 @@ and a tool offset of zero.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -73,11 +87,12 @@ from torch import Tensor, nn
 from dhlearn.actuator import clamp_targets
 from dhlearn.config import reach_bound
 from dhlearn.ik.analytic import WristGeometry, wrist_centre_branches
-from dhlearn.kinematics.dh import fk_position, position_jacobian_columns
+from dhlearn.kinematics.dh import fk_chain, fk_position, position_jacobian_columns
+from dhlearn.reach.pose import ANGLE_EPS, ROT_ERROR_SCALE, rotation_error
 from dhlearn.robot import Robot
 
 __all__ = ["ReachObservation", "ActionToTargets", "obs_dim", "observation_layout", "ik_feature_available",
-           "resolve_ik_feature", "observation_bounds", "check_slices", "SLICE_NAMES", "ERROR_SCALE", "DLS_DAMPING",
+           "resolve_ik_feature", "observation_bounds", "pose_slices", "check_slices", "SLICE_NAMES", "ERROR_SCALE", "DLS_DAMPING",
            "IK_FINE", "IK_JOINTS"]
 
 ERROR_SCALE = 0.01  # m: errors are amplified by 1/ERROR_SCALE (100x) before clipping
@@ -105,6 +120,12 @@ _IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
     ("ik_fine", str(IK_JOINTS), 1.0, f"clip((q_ik - q_target)[:{IK_JOINTS}] / ({IK_FINE:g} step), -1, 1)"),
     ("ik_valid", "1", 1.0, "1 if an in-limit IK branch exists, else 0 (then the IK slices are 0)"),
 )
+_POSE_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
+    ("goal_rot", "6", 1.0, "the goal rotation's first two columns (its x and y axes), base frame"),
+    ("rot_error", "3", 1.0, "rotation vector of R_goal R^T / pi (base frame)"),
+    ("rot_error_fine", "3", 1.0, "clip(rotation vector / 4 deg, -1, 1): amplifies sub-degree errors"),
+    ("log_angle", "1", None, "log10(angle + 1e-4 rad) / 4"),
+)
 _LM_IK_LAYOUT: tuple[tuple[str, str, float | None, str], ...] = (
     ("lm_ik_step", "n", 1.0, "clip((q_ik - q_target) / step, -1, 1), q_ik the LM IK answer solved at reset"),
     ("lm_ik_fine", "n", 1.0, f"clip((q_ik - q_target) / ({IK_FINE:g} step), -1, 1)"),
@@ -126,14 +147,17 @@ def check_slices(slices: Any) -> tuple[str, ...] | None:
     return tuple(x for x in SLICE_NAMES if x in names)
 
 
-def observation_layout(n: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False) -> list[dict[str, Any]]:
+def observation_layout(n: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False,
+                       pose: bool = False) -> list[dict[str, Any]]:
     """The observation's slices: ``name``, ``start``, ``size``, ``bound`` (Box bound, +-; None: unbounded) and ``meaning``.
 
     ``slices``: only these (names of the table, kept in its order); None: all of them.
-    ``lm_ik``: append the LM IK slices (last)."""
+    ``pose``: append the orientation slices (after the closed-form IK ones). ``lm_ik``: append the
+    LM IK slices (last)."""
     keep = check_slices(slices)
     out, start = [], 0
-    for name, size, bound, meaning in _LAYOUT + (_IK_LAYOUT if ik_feature else ()) + (_LM_IK_LAYOUT if lm_ik else ()):
+    for name, size, bound, meaning in (_LAYOUT + (_IK_LAYOUT if ik_feature else ()) + (_POSE_LAYOUT if pose else ())
+                                       + (_LM_IK_LAYOUT if lm_ik else ())):
         if keep is not None and name in SLICE_NAMES and name not in keep:
             continue
         k = n if size == "n" else int(size)
@@ -149,10 +173,10 @@ def observation_bounds(layout: list[dict[str, Any]]) -> tuple[np.ndarray, np.nda
     return -high, high
 
 
-def obs_dim(n_joints: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False) -> int:
+def obs_dim(n_joints: int, ik_feature: bool = False, slices: Any = None, lm_ik: bool = False, pose: bool = False) -> int:
     """Length of the observation vector for an ``n_joints`` arm (``4 n + 13``, ``+ 7`` with the IK feature,
-    ``+ 2 n + 1`` with ``lm_ik``; less with ``slices``)."""
-    return sum(part["size"] for part in observation_layout(n_joints, ik_feature, slices, lm_ik))
+    ``+ 13`` with ``pose``, ``+ 2 n + 1`` with ``lm_ik``; less with ``slices``)."""
+    return sum(part["size"] for part in observation_layout(n_joints, ik_feature, slices, lm_ik, pose))
 
 
 def ik_feature_available(robot: Robot) -> str | None:
@@ -225,21 +249,26 @@ class ReachObservation(nn.Module):
         slices: compute only these slices of the table (None: all); without ``dls`` and ``dls_unit``
             no Jacobian is computed, only the tool point.
         lm_ik: append the LM IK slices; forward then needs ``q_ik``.
+        pose: a pose goal (:mod:`dhlearn.reach.pose`): append the orientation slices; the position
+            slices read the goal's position.
 
     Forward:
         q: (B, n) joint positions (rad); q_target: (B, n) joint targets (rad);
-        goal: (B, 3) goal position in the base frame (m); q_ik: (B, n + 1) with ``lm_ik``, the LM IK
-        answer and its valid flag (:func:`dhlearn.reach.goal_ik.solve_goal_ik`). -> (B, obs_dim), dtype of q.
+        goal: (B, 3) goal position in the base frame (m), or with ``pose`` (B, 12) the goal pose
+        ``[p, R row-major]`` (:func:`dhlearn.reach.pose.pack_goal`); q_ik: (B, n + 1) with ``lm_ik``, the LM IK
+        answer and its valid flag (:func:`dhlearn.reach.goal_ik.solve_goal_ik`, or
+        :func:`dhlearn.reach.goal_ik_pose.solve_goal_ik_pose` with ``pose``). -> (B, obs_dim), dtype of q.
     """
 
     def __init__(self, robot: Robot, step: Tensor, ik_feature: bool | None = None, slices: Any = None,
-                 lm_ik: bool = False) -> None:
+                 lm_ik: bool = False, pose: bool = False) -> None:
         super().__init__()
         self.robot = robot
         self.ik_feature = resolve_ik_feature(robot, ik_feature)
         self.lm_ik = bool(lm_ik)
+        self.pose = bool(pose)
         self.slices = check_slices(slices)
-        self.layout = observation_layout(robot.config.n_joints, self.ik_feature, self.slices, self.lm_ik)
+        self.layout = observation_layout(robot.config.n_joints, self.ik_feature, self.slices, self.lm_ik, self.pose)
         self._names = frozenset(self.slices if self.slices is not None else SLICE_NAMES)
         self.reach = reach_bound(robot.config)
         lo, hi = robot.lower, robot.upper
@@ -300,6 +329,9 @@ class ReachObservation(nn.Module):
         if dh is not None and self.ik_feature:
             raise ValueError("the IK feature reads one arm's geometry: it cannot take per-arm DH parameters")
         args = (self.robot._dh() if dh is None else dh)
+        goal_pose = goal
+        if self.pose:
+            goal = goal_pose[:, :3]  # the position slices read the goal's position
         # the kernels' components-first layout (rows of B): no 4x4 assembly, no transposes
         if need_j:
             p, Jp = position_jacobian_columns(q, *args, self.robot.convention, self.robot._tool())  # (3, B), (3, n, B)
@@ -334,6 +366,8 @@ class ReachObservation(nn.Module):
                 feats.append(r / m.clamp(min=1e-12))  # its direction, largest component +-1 at any error size
         if self.ik_feature:
             feats += self.ik_slices(q, q_target, goal)
+        if self.pose:
+            feats += pose_slices(q, goal_pose, args, self.robot)
         if self.lm_ik:
             if q_ik is None:
                 raise ValueError("the lm_ik feature needs q_ik (B, n + 1): the goal's LM IK answer, solved at reset")
@@ -342,6 +376,17 @@ class ReachObservation(nn.Module):
             delta = (q_ik[:, :n].to(q) - q_target) / step * ok
             feats += [delta.clamp(-1.0, 1.0), (delta / IK_FINE).clamp(-1.0, 1.0), ok]
         return torch.cat(feats, dim=-1)
+
+
+def pose_slices(q: Tensor, goal: Tensor, dh: tuple, robot: Robot) -> list[Tensor]:
+    """The orientation slices ``[goal_rot (B, 6), rot_error (B, 3), rot_error_fine (B, 3), log_angle (B, 1)]``.
+
+    q: (B, n) rad; goal: (B, 12) pose goal; dh: the kernels' DH arguments (one arm or per arm)."""
+    R = fk_chain(q, *dh, robot.convention, robot._tool())[:, :3, :3]  # type: ignore[index]
+    R_goal = goal[:, 3:].reshape(goal.shape[0], 3, 3)
+    w, theta = rotation_error(R_goal, R)
+    return [R_goal[:, :, :2].transpose(-1, -2).reshape(goal.shape[0], 6), w * (1.0 / math.pi),
+            (w / ROT_ERROR_SCALE).clamp(-1.0, 1.0), (torch.log10(theta + ANGLE_EPS) / 4.0).unsqueeze(-1)]
 
 
 class ActionToTargets(nn.Module):

@@ -24,6 +24,10 @@ success is never worse than lingering):
 - ``reward_success   = w_success * [d < threshold]``;
 - ``reward_action    = -w_action * mean(a^2)`` (smoothness; 0 in the goal-conditioned env, whose reward
   must be a function of the goals alone for HER).
+
+With ``pose=True`` (pose reach, :mod:`dhlearn.reach.pose`) the goal is a tool pose ``(B, 12)``,
+success needs the angle of ``R_goal R^T`` below ``angle_threshold`` (2 deg) too, and the terms
+``reward_angle`` and ``reward_angle_precision`` are added (``POSE_REWARD_TERMS``).
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ from dhlearn.actuator import ActuatorModel, ActuatorState, actuator_step, track_
 from dhlearn.config import RobotConfig, load_robot_config
 from dhlearn.reach.goal_ik import solve_goal_ik
 from dhlearn.reach.observation import ActionToTargets, ReachObservation, obs_dim
+from dhlearn.reach.pose import (ANGLE_THRESHOLD, GOAL_DIM, POSE_REWARD_TERMS, PoseRewardWeights, geodesic_angle, pack_goal,
+                                pose_reward_terms)
 from dhlearn.robot import Robot
 
 __all__ = ["sum_terms", "RewardWeights", "ReachTask", "StepResult", "REWARD_TERMS", "MAX_EPISODE_STEPS", "SUCCESS_THRESHOLD"]
@@ -77,6 +83,7 @@ class StepResult:
     success: Tensor | None = None  # (B,) bool
     act_state: ActuatorState | None = None  # the actuator's state (stateful actuator models only)
     q_measured: Tensor | None = None  # (B, n) rad: the joints as observed (q plus the sensor noise)
+    angle: Tensor | None = None  # (B,) rad: orientation error (pose tasks only)
 
 
 def _as_robot(robot: str | RobotConfig | Robot) -> Robot:
@@ -109,6 +116,10 @@ class ReachTask:
         lm_ik: add the LM IK slices (any DH arm; :mod:`dhlearn.reach.goal_ik`): the caller solves
             :meth:`solve_ik` when it sets a goal and passes its answer as ``q_ik`` to
             :meth:`observe` and :meth:`step`.
+        pose: pose reach (:mod:`dhlearn.reach.pose`): goals are tool poses ``(B, 12)``, the
+            observation has the orientation slices, ``lm_ik`` solves the full pose.
+        angle_threshold: pose success angle (rad; pose tasks).
+        pose_reward: weights of the orientation reward terms (pose tasks).
     """
 
     def __init__(
@@ -125,6 +136,9 @@ class ReachTask:
         actuator: ActuatorModel | None = None,
         obs_slices: tuple[str, ...] | list[str] | None = None,
         lm_ik: bool = False,
+        pose: bool = False,
+        angle_threshold: float = ANGLE_THRESHOLD,
+        pose_reward: PoseRewardWeights = PoseRewardWeights(),
     ) -> None:
         if start not in ("home", "random"):
             raise ValueError(f"start must be 'home' or 'random', got {start!r}")
@@ -148,11 +162,17 @@ class ReachTask:
         self.v_max = self.robot.velocity_limit.to(dtype)
         self.home = self.robot.home.to(dtype)
         step = self.robot.velocity_limit * self.dt * self.action_scale
-        self.observation = ReachObservation(self.robot, step, ik_feature, obs_slices, lm_ik)
+        if not angle_threshold > 0:
+            raise ValueError(f"angle_threshold must be > 0 rad, got {angle_threshold}")
+        self.pose = bool(pose)
+        self.angle_threshold = float(angle_threshold)
+        self.pose_weights = pose_reward
+        self.goal_dim = GOAL_DIM if self.pose else 3
+        self.observation = ReachObservation(self.robot, step, ik_feature, obs_slices, lm_ik, self.pose)
         self.ik_feature = self.observation.ik_feature
         self.lm_ik = self.observation.lm_ik
         self.action_map = ActionToTargets(self.robot.lower, self.robot.upper, step)
-        self.obs_dim = obs_dim(self.n, self.ik_feature, self.observation.slices, self.lm_ik)
+        self.obs_dim = obs_dim(self.n, self.ik_feature, self.observation.slices, self.lm_ik, self.pose)
         err = next((p for p in self.observation.layout if p["name"] == "error"), None)
         self._error_slice = None if err is None else slice(err["start"], err["start"] + err["size"])
         # uniform draws per reset: n for the goal configuration (+ n for a random start)
@@ -160,12 +180,16 @@ class ReachTask:
 
     # ------------------------------------------------------------------ sampling
     def goals_from_uniform(self, u: Tensor) -> Tensor:
-        """Reachable goals: FK of in-limit configurations. u: (B, n) in [0, 1) -> (B, 3) m."""
+        """Reachable goals: FK of in-limit configurations. u: (B, n) in [0, 1) -> (B, 3) m
+        (pose tasks: the tool pose, (B, 12))."""
         q = self.lower + u.to(self.dtype) * (self.upper - self.lower)
+        if self.pose:
+            T = self.robot.fk(q)
+            return pack_goal(T[:, :3, 3], T[:, :3, :3])  # type: ignore[index]
         return self.tool_position(q)
 
     def reset_from_uniform(self, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Initial state from uniform draws u: (B, n_draw) -> (q, q_target (B, n) rad, goal (B, 3) m)."""
+        """Initial state from uniform draws u: (B, n_draw) -> (q, q_target (B, n) rad, goal (B, goal_dim))."""
         u = u.to(self.dtype)
         goal = self.goals_from_uniform(u[:, : self.n])
         if self.start == "random":
@@ -187,6 +211,10 @@ class ReachTask:
         """The ``lm_ik`` feature's answer for new goals: (B, 3) m, (B, n) rad -> (B, n + 1); None without ``lm_ik``."""
         if not self.lm_ik:
             return None
+        if self.pose:
+            from dhlearn.reach.goal_ik_pose import solve_goal_ik_pose  # lazy: only pose tasks solve the full pose
+
+            return solve_goal_ik_pose(self.robot, goal, q_start, generator)
         return solve_goal_ik(self.robot, goal, q_start, generator)
 
     def reward_terms(self, distance: Tensor, action: Tensor | None = None) -> dict[str, Tensor]:
@@ -229,6 +257,8 @@ class ReachTask:
             act_state, q_meas = actuator_step(self.actuator, act_state, q_target, self.v_max, self.dt, noise=noise)
             q = act_state.q
         obs = self.observe(q_meas, q_target, goal, q_ik)
+        if self.pose:
+            return self._pose_result(q, q_target, goal, obs, clean if action_term else None, act_state, q_meas)
         if q_meas is q and self._error_slice is not None:
             # the observation's error slice is (goal - p) / reach: reuse it, no second FK
             e = obs[:, self._error_slice] * self.observation.reach
@@ -239,3 +269,19 @@ class ReachTask:
         reward = sum_terms(terms)
         return StepResult(q, q_target, obs, reward, terms, distance, distance < self.success_threshold,
                           act_state, q_meas)
+
+    def pose_error(self, q: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        """Pose tasks: ``(distance (B,) m, angle (B,) rad)`` of the tool at q (B, n) from the goal (B, 12)."""
+        T = self.robot.fk(q)
+        distance = (goal[:, :3] - T[:, :3, 3]).square().sum(-1).sqrt()  # type: ignore[index]
+        return distance, geodesic_angle(goal[:, 3:].reshape(-1, 3, 3), T[:, :3, :3])  # type: ignore[index]
+
+    def _pose_result(self, q: Tensor, q_target: Tensor, goal: Tensor, obs: Tensor, action: Tensor | None,
+                     act_state: ActuatorState | None, q_meas: Tensor) -> StepResult:
+        distance, angle = self.pose_error(q, goal)
+        success = (distance < self.success_threshold) & (angle < self.angle_threshold)
+        terms = self.reward_terms(distance, action)
+        terms["reward_success"] = self.weights.success * success.to(distance.dtype)  # the pose's success
+        terms.update(pose_reward_terms(angle, self.pose_weights))
+        reward = sum_terms(terms) + terms[POSE_REWARD_TERMS[0]] + terms[POSE_REWARD_TERMS[1]]
+        return StepResult(q, q_target, obs, reward, terms, distance, success, act_state, q_meas, angle)

@@ -52,7 +52,8 @@ class ReachVecEnv(VecEnv):
             separate generator, so env streams (and the equality with single envs at 0) are kept.
         hard_goal_buffer: capacity of that ring buffer.
 
-    The state is public as tensors: ``q``, ``q_target`` (N, n) rad, ``goal`` (N, 3) m,
+    The state is public as tensors: ``q``, ``q_target`` (N, n) rad, ``goal`` (N, 3) m (pose tasks: (N, 12),
+    :mod:`dhlearn.reach.pose`),
     ``elapsed`` (N,) steps.
     """
 
@@ -90,7 +91,7 @@ class ReachVecEnv(VecEnv):
         self.max_episode_steps = int(max_episode_steps)
         self.q = torch.zeros((num_envs, n), dtype=dtype)
         self.q_target = torch.zeros((num_envs, n), dtype=dtype)
-        self.goal = torch.zeros((num_envs, 3), dtype=dtype)
+        self.goal = torch.zeros((num_envs, self.task.goal_dim), dtype=dtype)
         # the lm_ik feature's answer per env, solved when its goal is set (None without lm_ik)
         self.q_ik = torch.zeros((num_envs, n + 1), dtype=dtype) if self.task.lm_ik else None
         self.elapsed = torch.zeros(num_envs, dtype=torch.int64)
@@ -100,7 +101,7 @@ class ReachVecEnv(VecEnv):
         self._draws = np.zeros((num_envs, _BLOCK, self.task.n_draw))
         self._next = np.zeros(num_envs, dtype=np.int64)
         self.hard_goal_fraction = float(hard_goal_fraction)
-        self._hard = torch.zeros((int(hard_goal_buffer), 3), dtype=dtype)
+        self._hard = torch.zeros((int(hard_goal_buffer), self.task.goal_dim), dtype=dtype)
         self._hard_count = 0  # goals ever stored (the ring holds the last len(_hard))
         self._hard_rng = np.random.default_rng(None if seed is None else [seed, 0x4A2D])
         if seed is not None:
@@ -199,6 +200,8 @@ class ReachVecEnv(VecEnv):
                     "is_success": bool(succ[i]),
                     "distance": float(dist[i]),
                 }
+                if res.angle is not None:
+                    infos[i]["angle"] = float(res.angle[i])
             self._reset_envs(idx)
             obs[idx] = self._obs[torch.from_numpy(idx)].numpy()
         return obs, rewards, dones, infos
@@ -210,13 +213,13 @@ class ReachVecEnv(VecEnv):
         if self.render_mode != "rgb_array":
             return [None] * self.num_envs
 
-        return [render_arm(self.task.robot, self.q[i], self.goal[i]) for i in range(self.num_envs)]
+        return [render_arm(self.task.robot, self.q[i], self.goal[i, :3]) for i in range(self.num_envs)]
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
 
-        return render_arm(self.task.robot, self.q[0], self.goal[0])
+        return render_arm(self.task.robot, self.q[0], self.goal[0, :3])
 
     # attribute plumbing: there are no sub-envs; attributes live on this object
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
