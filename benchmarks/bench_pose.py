@@ -84,8 +84,9 @@ def _pct(v: Any) -> str:
     return "-" if v is None else f"{100 * v:.1f} %"
 
 
-def _num(v: Any, digits: int = 4) -> str:
-    return "-" if v is None else (f"{v:.{digits}f}" if v < 0.1 else f"{v:.2f}")
+def _num(v: Any, digits: int = 3) -> str:
+    """Significant digits: the medians span 1e-6 to 1e2."""
+    return "-" if v is None else (f"{v:.{digits}g}" if v < 100 else f"{v:.0f}")
 
 
 def _wall(v: Any) -> str:
@@ -126,7 +127,7 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
                     continue
                 la = r.get("train_load")
                 lines.append(f"| {r['controller']} | {_pct(r['pose_5mm_2deg'])} | {_pct(r['pose_1mm_0.5deg'])} | "
-                             f"{_num(r['median_mm'])} | {_num(r['median_deg'], 5)} | {_num(r['max_deg'], 4)} | "
+                             f"{_num(r['median_mm'])} | {_num(r['median_deg'])} | {_num(r['max_deg'])} | "
                              f"{_wall(r['train_wall_s'])} | {_steps(r['env_steps'])} | "
                              f"{'-' if not la else ' '.join(f'{x:.1f}' for x in la)} |")
             learned = [r for r in rows if "pose_5mm_2deg" in r and r["train_wall_s"] is not None]
@@ -141,9 +142,9 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
                     lines.append(f"**A fixed controller beats the learned policy here** (1 mm & 0.5 deg): {', '.join(beat)}.")
                 elif more_precise:
                     lines.append("**At equal success, the fixed controller is more precise** (median distance / angle): "
-                                 + ", ".join(f"{f['controller']} {_num(f['median_mm'])} mm / {_num(f['median_deg'], 5)} deg"
+                                 + ", ".join(f"{f['controller']} {_num(f['median_mm'])} mm / {_num(f['median_deg'])} deg"
                                              for f in more_precise)
-                                 + f" vs {best['controller']} {_num(best['median_mm'])} mm / {_num(best['median_deg'], 5)} deg.")
+                                 + f" vs {best['controller']} {_num(best['median_mm'])} mm / {_num(best['median_deg'])} deg.")
                 else:
                     lines.append("No fixed controller beats or out-precises the learned policy here.")
             lines.append("")

@@ -297,3 +297,18 @@ def test_the_shipped_pose_policy_reaches_the_figure_and_eval_reports_it(capsys):
     assert main(["eval", str(SHIPPED), "--goals", "20"]) == 0
     out = capsys.readouterr().out
     assert "2 deg" in out and "0.5 deg" in out
+
+
+def test_the_batched_vec_env_runs_the_pose_task():
+    from dhlearn.reach.vec_env import ReachVecEnv
+
+    venv = ReachVecEnv(4, start="random", ik_feature=False, lm_ik=True, pose=True, seed=3, hard_goal_fraction=0.5)
+    obs = venv.reset()
+    assert obs.shape == (4, 63) and venv.goal.shape == (4, 12) and venv.q_ik.shape == (4, 7)
+    task = venv.task
+    assert np.array_equal(obs, task.observe(venv.q, venv.q_target, venv.goal, venv.q_ik).numpy().astype(np.float32))
+    venv.max_episode_steps = 2  # every env ends (unsolved) and is reset; the failed goal poses go to the buffer
+    for _ in range(2):
+        obs, rew, dones, infos = venv.step(np.zeros((4, 6), np.float32))
+    assert dones.all() and all("angle" in i and i["angle"] > 0 for i in infos)
+    assert venv._hard_count == 4 and venv._hard.shape[1] == 12

@@ -4,6 +4,8 @@
   traced into the ONNX graph) and the observation layout as data;
 - :mod:`dhlearn.reach.task`: sampling, one control step, the reward terms;
 - :mod:`dhlearn.reach.vec_env`: the batched SB3 ``VecEnv`` over the task (N arms at once);
+- :mod:`dhlearn.reach.pose`: pose reach (goal poses, orientation error, its reward terms);
+  :mod:`dhlearn.reach.goal_ik_pose`: the full-pose ``lm_ik`` answer;
 - :mod:`dhlearn.reach.render`: an ``rgb_array`` stick figure of the arm.
 
 The Gymnasium envs (``dhlearn/Reach-v*``, ``dhlearn/ReachGoal-v*``) are a thin adapter over these
