@@ -57,7 +57,7 @@ class ApgEnvConfig:
     reward: dict[str, float] = field(default_factory=dict)  # RewardWeights overrides (evaluation reward)
     actuator: ActuatorOptions = ActuatorOptions()
     obs_slices: tuple[str, ...] | None = None  # observe only these slices (None: all)
-    lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; no export)
+    lm_ik: bool = False  # LM IK answer of the goal, solved at reset, as observation slices (any DH arm; exported with a q_ik input, host-mode deploy)
     pose: bool = False  # pose reach (dhlearn.reach.pose): the goal is a tool pose, success within 5 mm and 2 deg
     angle_threshold_deg: float = 2.0  # pose success angle (deg)
 
