@@ -132,6 +132,7 @@ class DeployResult:
     mcu: dict[str, Any] = field(default_factory=dict)
     link: dict[str, int] = field(default_factory=dict)
     goal_inputs: dict[str, np.ndarray] = field(default_factory=dict)  # fixed for the goal (q_ik), fed every step
+    angle: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) rad, pose-reach policies: tool angle from the goal
 
     @property
     def ok(self) -> bool:
@@ -153,6 +154,11 @@ class DeployResult:
         return float(np.linalg.norm(self.goal - self.tool[-1])) if len(self.tool) else math.nan
 
     @property
+    def angle_rad(self) -> float:
+        """Pose-reach policies: the last measured tool orientation's angle from the goal's (rad); NaN otherwise."""
+        return float(self.angle[-1]) if len(self.angle) else math.nan
+
+    @property
     def rate_hz(self) -> float:
         """Mean control rate achieved over the run (Hz)."""
         return (len(self.t) - 1) / (self.t[-1] - self.t[0]) if len(self.t) > 1 and self.t[-1] > self.t[0] else math.nan
@@ -171,12 +177,15 @@ class DeployResult:
             "t_s": self.t.tolist(), "targets": self.targets.tolist(), "mcu_t_us": self.mcu_t_us.tolist(),
             "accept_t_us": self.accept_t_us.tolist(), "mcu": self.mcu, "link": self.link,
             "goal_inputs": {k: np.asarray(v).tolist() for k, v in self.goal_inputs.items()},
+            **({"angle_rad": self.angle.tolist(), "error_deg": math.degrees(self.angle_rad)} if len(self.angle) else {}),
         }
 
     def summary(self) -> str:
         lat = self.latency_s
         s = (f"{self.outcome}: {self.message}\n"
-             f"final tool error {self.error_m * 1e3:.2f} mm after {self.steps} steps in {self.wall_s:.2f} s "
+             f"final tool error {self.error_m * 1e3:.2f} mm"
+             + (f", {math.degrees(self.angle_rad):.3f} deg" if len(self.angle) else "")
+             + f" after {self.steps} steps in {self.wall_s:.2f} s "
              f"({self.rate_hz:.1f} Hz)")
         if lat.size:
             s += (f"\nstep latency (state in -> frame out) p50 {np.median(lat) * 1e3:.3f} ms, "
@@ -256,6 +265,8 @@ def deploy(
     stop_on_success: bool = True,
     echo: Callable[[str], None] | None = None,
     key: bytes | None = None,
+    rotation: Any = None,
+    tol_deg: float | None = None,
 ) -> DeployResult:
     """Drive the arm to ``goal`` with an exported policy. See the module docstring.
 
@@ -272,6 +283,9 @@ def deploy(
         stop_on_success: False runs until ``timeout_s`` (benchmarks).
         echo: progress lines (e.g. ``print``); None: silent.
         key: the MCU's signing key (when ``port`` is a path), None: unsigned.
+        rotation: (3, 3) goal orientation of the tool (base frame), for a pose-reach policy
+            (``policy.json`` ``goal_pose``; required there, refused for a position policy); success
+            then also needs the tool within ``tol_deg`` (default: the angle it was trained for) of it.
 
     Returns:
         :class:`DeployResult`. Raises :class:`DeployError` (nothing enabled) on a bad goal, a
@@ -288,6 +302,15 @@ def deploy(
     g = _check_goal(goal, meta.reach)
     if not (tol_m > 0 and hold_periods >= 1 and timeout_s > 0 and link_timeout_s > 0):
         raise DeployError("tol_m, timeout_s and link_timeout_s must be > 0 and hold_periods >= 1")
+    tol_rad = None
+    if (meta.goal_pose is None) != (rotation is None):
+        raise DeployError(f"{meta.source}: a pose-reach policy (goal_pose) needs the goal orientation (--rpy R P Y)"
+                          if rotation is None else
+                          f"{meta.source} reaches positions only (no goal_pose): it takes no goal orientation (--rpy)")
+    if meta.goal_pose is not None:  # pose reach: the goal has an orientation, success an angle
+        tol_rad = math.radians(meta.goal_pose.angle_tol_deg if tol_deg is None else float(tol_deg))
+        if not tol_rad > 0:
+            raise DeployError(f"tol_deg must be > 0, got {tol_deg!r}")
     rate = float(rate_hz) if rate_hz is not None else meta.rate_hz
     if not (math.isfinite(rate) and rate > 0):
         raise DeployError(f"rate_hz must be > 0, got {rate_hz!r}")
@@ -304,7 +327,7 @@ def deploy(
     port_name = client.port_url
     try:
         return _run(rt, client, g, dt, timeout_s, tol_m, hold_periods, link_timeout_s, settle, stop_on_success,
-                    echo, t_wall, port_name)
+                    echo, t_wall, port_name, rotation, tol_rad)
     finally:
         if own:
             client.close()  # ends the session (the MCU holds, disables); harmless on a dead link
@@ -352,11 +375,11 @@ def _handshake(rt: PolicyRuntime, client: McuClient, dt: float, link_timeout_s: 
     return info
 
 
-def _solve_goal_inputs(rt: PolicyRuntime, goal: np.ndarray, q: np.ndarray) -> dict[str, np.ndarray]:
+def _solve_goal_inputs(rt: PolicyRuntime, goal: np.ndarray, q: np.ndarray, rotation: Any = None) -> dict[str, np.ndarray]:
     """The policy's goal-time inputs from the measured joints (step 4 of the module docstring);
     :class:`DeployError` for a goal whose IK did not converge (before ENABLE)."""
     try:
-        fixed = rt.goal_inputs(goal, q)
+        fixed = rt.goal_inputs(goal, q, rotation)
     except PolicyError as e:
         raise DeployError(str(e)) from e
     valid = ik_valid(rt.meta, fixed)
@@ -371,7 +394,8 @@ def _solve_goal_inputs(rt: PolicyRuntime, goal: np.ndarray, q: np.ndarray) -> di
 
 def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, timeout_s: float, tol_m: float,
          hold_periods: int, link_timeout_s: float, settle: bool, stop_on_success: bool,
-         echo: Callable[[str], None] | None, t_wall: float, port_name: str) -> DeployResult:
+         echo: Callable[[str], None] | None, t_wall: float, port_name: str, rotation: Any = None,
+         tol_rad: float | None = None) -> DeployResult:
     info = _handshake(rt, client, dt, link_timeout_s)
     mcu = {"fw_version": info.fw_version, "limits_hash": f"0x{info.limits_hash:08x}", "servo_rate_hz": info.servo_rate_hz,
            "state_rate_hz": info.state_rate_hz, "watchdog_ms": info.watchdog_ms}
@@ -382,7 +406,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     if st.state in (McuState.FAULT, McuState.ESTOP):
         raise DeployError(f"{_fault_text(st, info.watchdog_ms)}; check the arm, then clear it "
                           f"(dhlearn mcu clear --port {port_name}) and deploy again")
-    fixed = _solve_goal_inputs(rt, goal, st.q)  # the arm is disabled and holds: these joints are the start
+    fixed = _solve_goal_inputs(rt, goal, st.q, rotation)  # the arm is disabled and holds: these joints are the start
+    R_goal = None if tol_rad is None else np.asarray(rotation, dtype=np.float64).reshape(3, 3)
     try:
         try:
             client.enable(timeout=link_timeout_s)
@@ -406,6 +431,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     sent: list[np.ndarray] = []
     lat: list[float] = []
     cyc: list[float] = []
+    angles: list[float] = []
     waits = overruns = 0
     within = 0
     q_target: np.ndarray | None = None
@@ -448,9 +474,16 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             ps.append(out.tool_position)
             ts.append(time.monotonic() - t0)
             t_mcu.append(st.t_us)
-            within = within + 1 if d < tol_m else 0
+            inside = d < tol_m
+            if R_goal is not None:  # pose reach: the angle of R_goal R^T (geodesic), from the graph's tool_rotation
+                M = R_goal @ out.tool_rotation.T  # type: ignore[union-attr]
+                v = 0.5 * np.array((M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
+                angles.append(math.atan2(float(np.linalg.norm(v)), 0.5 * (float(np.trace(M)) - 1.0)))
+                inside = inside and angles[-1] < tol_rad  # type: ignore[operator]
+            within = within + 1 if inside else 0
             end = _end_of_period(within, ts[-1], stop_on_success=stop_on_success, hold_periods=hold_periods,
-                                 timeout_s=timeout_s, tol_m=tol_m)
+                                 timeout_s=timeout_s, tol_m=tol_m,
+                                 where="" if tol_rad is None else f" and {math.degrees(tol_rad):g} deg of its orientation")
             if end is not None:
                 outcome, message = end
                 finish(True)
@@ -466,7 +499,8 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             t_acc.append(t_accept_us)
             if echo is not None and ts[-1] - (last_echo - t0) >= 0.5:
                 last_echo = time.monotonic()
-                echo(f"t {ts[-1]:5.2f} s  step {len(sent):4d}  tool error {d * 1e3:8.2f} mm")
+                echo(f"t {ts[-1]:5.2f} s  step {len(sent):4d}  tool error {d * 1e3:8.2f} mm"
+                     + (f"  {math.degrees(angles[-1]):7.3f} deg" if angles else ""))
             t_next += dt
             now = time.monotonic()
             if t_next < now - dt:  # more than a period late: restart the schedule, do not burst
@@ -493,5 +527,5 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         t=np.asarray(ts, dtype=np.float64), targets=np.asarray(sent, dtype=np.float64).reshape(-1, n),
         latency_s=np.asarray(lat, dtype=np.float64), cycle_s=np.asarray(cyc, dtype=np.float64), settle_waits=waits, overruns=overruns,
         mcu_t_us=np.asarray(t_mcu, dtype=np.int64), accept_t_us=np.asarray(t_acc, dtype=np.int64),
-        wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats, goal_inputs=fixed,
+        wall_s=time.perf_counter() - t_wall, mcu=mcu, link=stats, goal_inputs=fixed, angle=np.asarray(angles),
     )

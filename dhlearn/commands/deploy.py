@@ -31,9 +31,13 @@ runs no LM.
 exit codes: 0 reached, 1 timeout, 2 refused (mismatch, bad goal, latched fault), 3 link lost,
 4 MCU fault or e-stop, 130 interrupted.
 
+A pose-reach policy (trained with env.pose; policy.json has goal_pose) takes the goal orientation
+too, --rpy R P Y (rad; --deg for degrees), and succeeds within --tol-mm and --tol-deg of the pose.
+
 example:
   dhlearn mcu-sim &                      # prints /dev/pts/N
   dhlearn deploy runs/reach_ppo/policy.onnx --port /dev/pts/N --goal 0.30 0.10 -0.20
+  dhlearn deploy runs/pose_apg/export/policy.onnx --port /dev/pts/N --goal 0.30 0.10 -0.20 --rpy 0 60 30 --deg
 """
 
 
@@ -42,6 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", required=True, help="MCU port: device, pty path or pyserial URL (socket://host:port)")
     p.add_argument("--goal", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
                    help="goal of the tool point in the base frame (m)")
+    p.add_argument("--rpy", type=float, nargs=3, default=None, metavar=("R", "P", "Y"),
+                   help="goal orientation of the tool, roll pitch yaw in rad (R = Rz(yaw) Ry(pitch) Rx(roll), as "
+                        "dhlearn ik; deg with --deg): for pose-reach policies (policy.json goal_pose), which need it")
+    p.add_argument("--deg", action="store_true", help="--rpy in degrees")
+    p.add_argument("--tol-deg", type=float, default=None,
+                   help="pose-reach policies: success angle (deg, default: the one it was trained for, 2)")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="give up after S seconds (default 10)")
     p.add_argument("--tol-mm", type=float, default=5.0, help="success radius (mm, default 5)")
     p.add_argument("--hold", type=int, default=1, metavar="N",
@@ -93,6 +103,22 @@ def run(args: argparse.Namespace) -> int:
     elif args.strict:
         print("dhlearn deploy: refused: --strict needs --robot (the MCU's config) to compare geometry with", file=sys.stderr)
         return EXIT_CODES["refused"]
+    rotation = None
+    if args.rpy is not None:
+        # lazy: numpy stays out of `dhlearn --help`
+        import math
+
+        from dhlearn.rotations import rpy_to_matrix
+
+        rpy = [math.radians(v) for v in args.rpy] if args.deg else list(args.rpy)
+        if not all(math.isfinite(v) for v in rpy):
+            print(f"dhlearn deploy: refused: --rpy must be 3 finite numbers, got {args.rpy}", file=sys.stderr)
+            return EXIT_CODES["refused"]
+        rotation = rpy_to_matrix(rpy)
+        if args.on_mcu:
+            print("dhlearn deploy: refused: --rpy is for pose-reach policies, which deploy in host mode (no --on-mcu)",
+                  file=sys.stderr)
+            return EXIT_CODES["refused"]
     try:
         key = None
         if args.key is not None:
@@ -110,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             res = deploy(args.policy, args.port, args.goal, timeout_s=args.timeout, tol_m=args.tol_mm * 1e-3,
                          hold_periods=args.hold, link_timeout_s=args.link_timeout, key=key,
-                         echo=None if args.quiet else print)
+                         echo=None if args.quiet else print, rotation=rotation, tol_deg=args.tol_deg)
     except DeployError as e:
         print(f"dhlearn deploy: refused: {e}", file=sys.stderr)
         return EXIT_CODES["refused"]

@@ -23,11 +23,14 @@ input/output   shape      meaning
 q              (B, n)     measured joint positions (rad)
 q_target       (B, n)     the joint targets currently commanded (rad)
 goal           (B, 3)     goal position of the tool point, base frame (m)
+goal_rot       (B, 9)     only for ``env.pose`` runs (pose reach): the goal orientation, its
+                          rotation matrix row-major, base frame (``policy.json`` goal_pose)
 q_ik           (B, n + 1) only for ``env.lm_ik`` runs: the goal's LM IK answer (rad) and
                           its valid flag, solved on the host when the goal is set
 q_target_next  (B, n)     the next joint targets (rad), inside the joint limits
 tool_position  (B, 3)     tool point of ``q`` (m)
 action         (B, n)     the policy's action after post-processing, in [-1, 1]
+tool_rotation  (B, 9)     only for ``env.pose`` runs: the tool orientation of ``q``, row-major
 ============== ========== =======================================================
 
 ``policy.json`` next to it: see :mod:`dhlearn.policy.metadata`. For ``lm_ik`` runs its
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import pickle
 import time
 import warnings
@@ -57,17 +61,19 @@ from torch import nn
 
 import dhlearn
 from dhlearn.calibrate.geometry import geometry_hash
-from dhlearn.policy.metadata import (BATCH_DIM, FORMAT, FORMAT_VERSION, GOAL_IK_SOLVER, STEP_INPUTS, metadata_path_for,
-                                     parse_metadata)
+from dhlearn.policy.metadata import (BATCH_DIM, FORMAT, FORMAT_VERSION, GOAL_IK_POSE_SOLVER, GOAL_IK_SOLVER, STEP_INPUTS,
+                                     metadata_path_for, parse_metadata)
 from dhlearn.reach import goal_ik
 from dhlearn.reach.task import ReachTask
 from dhlearn.train import load_train_config
 
-__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "graph_inputs", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL", "CHECK_INVALID_EVERY"]
+__all__ = ["export_policy", "ExportedReachPolicy", "build_exportable", "load_run", "random_states", "graph_inputs", "graph_outputs", "OPSET", "INPUTS", "OUTPUTS", "EXPORT_CHECK_TOL", "CHECK_INVALID_EVERY"]
 
 OPSET = 17
 INPUTS = STEP_INPUTS  # every graph's first inputs; graph_inputs() adds the goal-time ones
 GOAL_IK_INPUT = "q_ik"
+GOAL_ROT_INPUT = "goal_rot"  # pose-reach policies: the goal orientation, given with the goal
+TOOL_ROTATION_OUTPUT = "tool_rotation"  # pose-reach policies: the tool orientation of q (B, 9)
 CHECK_INVALID_EVERY = 8  # every 8th check state has an lm_ik answer marked not converged (flag 0)
 OUTPUTS = ("q_target_next", "tool_position", "action")
 EXPORT_CHECK_TOL = 1e-5  # rad: ONNX Runtime vs torch on the exporter's own check states
@@ -75,8 +81,15 @@ VECNORMALIZE_FILE = "vecnormalize.pkl"  # SB3's conventional name for VecNormali
 
 
 def graph_inputs(task: Any) -> tuple[str, ...]:
-    """The exported graph's input names for ``task``: ``(q, q_target, goal)``, then ``q_ik`` with ``lm_ik``."""
-    return INPUTS + ((GOAL_IK_INPUT,) if getattr(task, "lm_ik", False) else ())
+    """The exported graph's input names for ``task``: ``(q, q_target, goal)``, then ``goal_rot`` for a
+    pose task (``env.pose``), then ``q_ik`` with ``lm_ik``."""
+    return (INPUTS + ((GOAL_ROT_INPUT,) if getattr(task, "pose", False) else ())
+            + ((GOAL_IK_INPUT,) if getattr(task, "lm_ik", False) else ()))
+
+
+def graph_outputs(task: Any) -> tuple[str, ...]:
+    """The exported graph's output names: :data:`OUTPUTS`, then ``tool_rotation`` for a pose task."""
+    return OUTPUTS + ((TOOL_ROTATION_OUTPUT,) if getattr(task, "pose", False) else ())
 
 
 def build_exportable(policy: Any, task: Any, obs_norm: dict[str, Any] | None = None) -> "ExportedReachPolicy":
@@ -119,6 +132,7 @@ class ExportedReachPolicy(nn.Module):
         self.observation = task.observation
         self.action_map = task.action_map
         self.robot = task.robot
+        self.goal_time = graph_inputs(task)[len(INPUTS):]
         dt = task.dtype
         space = policy.action_space
         low = torch.as_tensor(space.low, dtype=dt)
@@ -153,16 +167,22 @@ class ExportedReachPolicy(nn.Module):
             return self.act_low + 0.5 * (raw + 1.0) * (self.act_high - self.act_low)
         return torch.minimum(torch.maximum(raw, self.act_low), self.act_high)  # predict()'s np.clip
 
-    def forward(self, q: torch.Tensor, q_target: torch.Tensor, goal: torch.Tensor, q_ik: torch.Tensor | None = None):
-        obs = self.observation(q, q_target, goal, q_ik=q_ik)
+    def forward(self, q: torch.Tensor, q_target: torch.Tensor, goal: torch.Tensor, *goal_time: torch.Tensor):
+        # the goal-time inputs in graph_inputs() order: goal_rot (B, 9) for a pose task, then q_ik
+        extra = dict(zip(self.goal_time, goal_time))
+        if GOAL_ROT_INPUT in extra:  # the pose task's goal: position then the rotation row-major
+            goal = torch.cat((goal, extra[GOAL_ROT_INPUT].to(goal.dtype)), -1)
+        obs = self.observation(q, q_target, goal, q_ik=extra.get(GOAL_IK_INPUT))
         if self.normalize:
             obs = ((obs - self.obs_mean) * self.obs_inv_std).clamp(-self.obs_clip, self.obs_clip)
         action = self.actor(obs)
         # the action as the env applies it (ActionToTargets: NaN -> 0, clipped to [-1, 1]), cleaned once
         applied = self.action_map.clean(action.to(q_target.dtype))
         q_next = self.action_map.apply(q_target, applied)
-        tool = self.robot.fk(q)[:, :3, 3]
-        return q_next, tool, applied
+        T = self.robot.fk(q)
+        if GOAL_ROT_INPUT in extra:  # a pose policy also outputs the tool's orientation (deploy's angle)
+            return q_next, T[:, :3, 3], applied, T[:, :3, :3].reshape(-1, 9)
+        return q_next, T[:, :3, 3], applied
 
 
 # ----------------------------------------------------------------------------- runs
@@ -224,11 +244,14 @@ def random_states(task: Any, n: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     step = task.action_map.step.to(dt)
     qt = (q + (torch.rand((n, task.n), generator=g, dtype=dt) * 3.0 - 1.5) * step).clamp(lo, hi)
     goal = task.goals_from_uniform(torch.rand((n, task.n), generator=g, dtype=torch.float64)).to(dt)
+    out = (q, qt, goal[:, :3])
+    if getattr(task, "pose", False):  # the goal pose's rotation, row-major: the goal_rot input
+        out += (goal[:, 3:],)
     if not getattr(task, "lm_ik", False):
-        return q, qt, goal
-    q_ik = goal_ik.solve_goal_ik(task.robot, goal, q, g)
+        return out
+    q_ik = task.solve_ik(goal, q, g)  # the full pose for a pose task
     q_ik[::CHECK_INVALID_EVERY] = torch.cat((q[::CHECK_INVALID_EVERY], torch.zeros_like(q[::CHECK_INVALID_EVERY, :1])), -1)
-    return q, qt, goal, q_ik
+    return out + (q_ik,)
 
 
 def _sha256(path: Path) -> str:
@@ -264,19 +287,20 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
     module = ExportedReachPolicy(model.policy, task, loaded["obs_norm"]).eval()
     n = task.n
     names = graph_inputs(task)
-    dyn = {k: {0: BATCH_DIM} for k in names + OUTPUTS}
+    outs = graph_outputs(task)
+    dyn = {k: {0: BATCH_DIM} for k in names + outs}
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # TorchScript exporter deprecation and tracer notes
         torch.onnx.export(module, random_states(task, 4, seed), str(onnx_path), dynamo=False, opset_version=OPSET,
-                          input_names=list(names), output_names=list(OUTPUTS), dynamic_axes=dyn)
+                          input_names=list(names), output_names=list(outs), dynamic_axes=dyn)
 
     # check: ONNX Runtime against the torch module on random states (q_ik too: valid and not)
     states = random_states(task, check_states, seed + 1)
     with torch.no_grad():
         ref = [t.numpy() for t in module(*states)]
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = sess.run(list(OUTPUTS), {k: v.numpy() for k, v in zip(names, states)})
-    diffs = {name: float(np.max(np.abs(r - g))) for name, r, g in zip(OUTPUTS, ref, got)}
+    got = sess.run(list(outs), {k: v.numpy() for k, v in zip(names, states)})
+    diffs = {name: float(np.max(np.abs(r - g))) for name, r, g in zip(outs, ref, got)}
     if not all(np.all(np.isfinite(g)) for g in got) or diffs["q_target_next"] > EXPORT_CHECK_TOL:
         raise RuntimeError(f"ONNX Runtime disagrees with torch after export: max differences {diffs}")
 
@@ -312,7 +336,10 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
              "meaning": "joint targets currently commanded (at start: q)"},
             {"name": "goal", "shape": [BATCH_DIM, 3], "dtype": "float32", "unit": "m",
              "meaning": "goal position of the tool point in the base frame"},
-        ] + ([{"name": GOAL_IK_INPUT, "shape": [BATCH_DIM, n + 1], "dtype": "float32", "unit": "rad, then 1",
+        ] + ([{"name": GOAL_ROT_INPUT, "shape": [BATCH_DIM, 9], "dtype": "float32", "unit": "1",
+               "meaning": "goal orientation of the tool in the base frame: its rotation matrix, row-major; fixed for the "
+                          "goal (see goal_pose)"}] if task.pose else [])
+          + ([{"name": GOAL_IK_INPUT, "shape": [BATCH_DIM, n + 1], "dtype": "float32", "unit": "rad, then 1",
                "meaning": "the goal's LM IK answer from the joints when the goal was set, then its valid flag "
                           "(1 converged, 0 not); fixed for the goal (see goal_ik)"}] if task.lm_ik else []),
         "outputs": [
@@ -322,7 +349,8 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
              "meaning": "tool point of the input q (forward kinematics)"},
             {"name": "action", "shape": [BATCH_DIM, n], "dtype": "float32", "unit": "1",
              "meaning": "the policy's action as applied, in [-1, 1]"},
-        ],
+        ] + ([{"name": TOOL_ROTATION_OUTPUT, "shape": [BATCH_DIM, 9], "dtype": "float32", "unit": "1",
+               "meaning": "tool orientation of the input q (rotation matrix, row-major, base frame)"}] if task.pose else []),
         "observation": {
             "dim": int(task.obs_dim),
             "layout": task.observation.layout,
@@ -349,6 +377,14 @@ def export_policy(run_dir: str | Path, out_dir: str | Path | None = None, *, che
         meta["goal_ik"] = {"input": GOAL_IK_INPUT, "solver": GOAL_IK_SOLVER,
                            "seeds": goal_ik.GOAL_IK_SEEDS, "reseeds": goal_ik.GOAL_IK_RESEEDS, "tol_m": goal_ik.GOAL_IK_TOL,
                            "rng_seed": goal_ik.GOAL_IK_RNG_SEED, "invalid_goal": "refuse", "robot_config": rc.to_dict()}
+        if task.pose:  # the full goal pose (dhlearn.reach.goal_ik_pose)
+            from dhlearn.reach import goal_ik_pose  # lazy: only pose policies record its tolerance
+
+            meta["goal_ik"].update(target="pose", solver=GOAL_IK_POSE_SOLVER, rot_tol_rad=goal_ik_pose.GOAL_IK_ROT_TOL)
+    if task.pose:  # the orientation is given with the goal (deploy --rpy) and fed as goal_rot (no key otherwise)
+        meta["goal_pose"] = {"input": GOAL_ROT_INPUT, "layout": "rotation matrix, row-major, base frame",
+                             "rpy": "R = Rz(yaw) Ry(pitch) Rx(roll), rad (dhlearn.rotations.rpy_to_matrix)",
+                             "angle_tol_deg": math.degrees(task.angle_threshold)}
     parse_metadata(meta, str(meta_path))  # what is written is what load_metadata reads
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")
     return onnx_path, meta_path

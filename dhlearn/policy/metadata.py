@@ -23,7 +23,8 @@ from dhlearn.schema import ConfigError, parse, spec
 
 __all__ = ["PolicyError", "PolicyMetadata", "RobotSection", "ControlSection", "TaskSection", "TensorSpec",
            "OnnxSection", "load_metadata", "parse_metadata", "FORMAT", "FORMAT_VERSION", "REQUIRED",
-           "metadata_path_for", "GoalIkSection", "STEP_INPUTS", "GOAL_IK_SOLVER"]
+           "metadata_path_for", "GoalIkSection", "GoalPoseSection", "STEP_INPUTS", "GOAL_IK_SOLVER",
+           "GOAL_IK_POSE_SOLVER"]
 
 FORMAT = "dhlearn-policy"
 FORMAT_VERSION = 1
@@ -31,7 +32,8 @@ BATCH_DIM = "batch"  # name of the graph's symbolic batch axis
 # the graph inputs the control loop feeds every period; any other input is fixed when a goal is
 # set and named by the section that says how the host computes it (today: goal_ik)
 STEP_INPUTS = ("q", "q_target", "goal")
-GOAL_IK_SOLVER = "dhlearn.reach.goal_ik.solve_goal_ik"  # the one goal-time IK a host knows how to run
+GOAL_IK_SOLVER = "dhlearn.reach.goal_ik.solve_goal_ik"  # the goal-time IK a host runs for a position goal
+GOAL_IK_POSE_SOLVER = "dhlearn.reach.goal_ik_pose.solve_goal_ik_pose"  # and for a goal pose (goal_ik target: pose)
 
 
 class PolicyError(ValueError):
@@ -119,6 +121,22 @@ class GoalIkSection:
     rng_seed: int = spec(ge=0, doc="seed of the random warm starts (torch.Generator)")
     invalid_goal: str = spec("refuse", doc="deploy refuses a goal whose valid flag is 0, before ENABLE")
     robot_config: dict[str, Any] = spec(doc="RobotConfig.to_dict() of the arm the IK is solved on")
+    target: str = spec("position", doc="position (the goal point) or pose (the goal pose: goal and goal_pose's input; "
+                                        "dhlearn.reach.goal_ik_pose)")
+    rot_tol_rad: float = spec(1e-7, gt=0, doc="rad, orientation tolerance of a pose answer")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GoalPoseSection:
+    """``goal_pose``: a pose-reach policy (the run's ``env.pose``): the goal has an orientation,
+    given with the goal (``dhlearn deploy --rpy``) and fed as the graph input ``input`` (B, 9), the
+    goal rotation matrix row-major in the base frame, on every step. Success is within the
+    position tolerance and ``angle_tol_deg`` of the goal pose. Absent: a position goal."""
+
+    input: str = spec("goal_rot", nonempty=True, doc="name of the graph input that takes the goal rotation")
+    layout: str = spec("rotation matrix, row-major, base frame")
+    rpy: str = spec("R = Rz(yaw) Ry(pitch) Rx(roll), rad (dhlearn.rotations.rpy_to_matrix)")
+    angle_tol_deg: float = spec(2.0, gt=0, doc="deg, the success angle the policy was trained for")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,6 +171,7 @@ class PolicyMetadata:
     action: dict[str, Any] = spec()
     onnx: OnnxSection = spec()
     goal_ik: GoalIkSection | None = spec(None, doc="present when the policy needs a goal-time IK (lm_ik)")
+    goal_pose: GoalPoseSection | None = spec(None, doc="present for a pose-reach policy (goal orientation input)")
     check: dict[str, Any] = spec(default_factory=dict)
     raw: dict[str, Any] = spec(default_factory=dict, in_file=False)
     source: str = spec("<memory>", in_file=False)
@@ -164,11 +183,18 @@ class PolicyMetadata:
         if v["format_version"] != FORMAT_VERSION:
             ctx.fail("format_version", f"{v['format_version']!r} is not supported (this dhlearn reads {FORMAT_VERSION})")
         names = [i.name for i in v["inputs"]]
-        provided = {v["goal_ik"].input} if v.get("goal_ik") is not None else set()
+        provided = {sec.input for sec in (v.get("goal_ik"), v.get("goal_pose")) if sec is not None}
         for i, name in enumerate(names):
             if name not in STEP_INPUTS and name not in provided:
                 ctx.fail(f"inputs[{i}]", f"{name!r} is neither a per-step input {list(STEP_INPUTS)} nor one a "
-                         "section says how to compute (goal_ik.input)")
+                         "section says how to compute (goal_ik.input, goal_pose.input)")
+        gp = v.get("goal_pose")
+        if gp is not None:
+            spec_rot = next((t for t in v["inputs"] if t.name == gp.input), None)
+            if spec_rot is None:
+                ctx.fail("goal_pose.input", f"{gp.input!r} is not one of the graph inputs {names}")
+            elif list(spec_rot.shape)[1:] != [9]:
+                ctx.fail("goal_pose.input", f"{gp.input!r} must have shape [{BATCH_DIM}, 9], got {list(spec_rot.shape)}")
         gi = v.get("goal_ik")
         if gi is not None:
             n = v["robot"].n_joints
@@ -177,10 +203,15 @@ class PolicyMetadata:
                 ctx.fail("goal_ik.input", f"{gi.input!r} is not one of the graph inputs {names}")
             elif list(spec_in.shape)[1:] != [n + 1]:
                 ctx.fail("goal_ik.input", f"{gi.input!r} must have shape [{BATCH_DIM}, {n + 1}], got {list(spec_in.shape)}")
-            if gi.solver != GOAL_IK_SOLVER:
-                ctx.fail("goal_ik.solver", f"{gi.solver!r} is not a solver this dhlearn runs ({GOAL_IK_SOLVER})")
+            want = GOAL_IK_POSE_SOLVER if gi.target == "pose" else GOAL_IK_SOLVER
+            if gi.solver != want:
+                ctx.fail("goal_ik.solver", f"{gi.solver!r} is not a solver this dhlearn runs for target {gi.target!r} ({want})")
             if gi.invalid_goal != "refuse":
                 ctx.fail("goal_ik.invalid_goal", f"only 'refuse' is supported, got {gi.invalid_goal!r}")
+            if gi.target not in ("position", "pose"):
+                ctx.fail("goal_ik.target", f"must be 'position' or 'pose', got {gi.target!r}")
+            elif gi.target == "pose" and gp is None:
+                ctx.fail("goal_ik.target", "a pose IK needs the goal orientation: the goal_pose section is missing")
 
     # ---------------------------------------------------------------- robot
     @property

@@ -43,6 +43,7 @@ class PolicyStep:
     q_target_next: np.ndarray  # rad, float64
     tool_position: np.ndarray  # m, tool point of the input q
     action: np.ndarray  # in [-1, 1]
+    tool_rotation: np.ndarray | None = None  # pose-reach policies: (3, 3) or (B, 3, 3) tool orientation of q
 
 
 class PolicyRuntime:
@@ -113,12 +114,14 @@ class PolicyRuntime:
         opens a session with the MCU)."""
         self._goal_inputs.prepare()
 
-    def goal_inputs(self, goal: Any, q: Any) -> dict[str, np.ndarray]:
+    def goal_inputs(self, goal: Any, q: Any, rotation: Any = None) -> dict[str, np.ndarray]:
         """Solve the goal-time inputs once, when ``goal`` (3,) or (B, 3) m is set, from the
         measured joints ``q`` (n,) or (B, n) rad; pass the dict to every :meth:`step` for that
         goal. ``{}`` for policies without any. A goal IK that does not converge gives its flag 0
-        (as in training); :func:`dhlearn.deploy.deploy` refuses such a goal before ENABLE."""
-        return self._goal_inputs.solve(goal, q)
+        (as in training); :func:`dhlearn.deploy.deploy` refuses such a goal before ENABLE.
+        ``rotation`` (3, 3) or (B, 3, 3): the goal orientation, for a pose-reach policy only
+        (``meta.goal_pose``; it becomes the ``goal_rot`` input)."""
+        return self._goal_inputs.solve(goal, q, rotation)
 
     # ------------------------------------------------------------------ stepping
     def _as_input(self, name: str, x: Any) -> np.ndarray:
@@ -169,9 +172,10 @@ class PolicyRuntime:
         """
         single = np.ndim(q) == 1
         r = self.run(q=q, q_target=q_target, goal=goal, **fixed)
+        rot = r["tool_rotation"].reshape(-1, 3, 3) if "tool_rotation" in r else None
         if single:
-            return PolicyStep(r["q_target_next"][0], r["tool_position"][0], r["action"][0])
-        return PolicyStep(r["q_target_next"], r["tool_position"], r["action"])
+            return PolicyStep(r["q_target_next"][0], r["tool_position"][0], r["action"][0], None if rot is None else rot[0])
+        return PolicyStep(r["q_target_next"], r["tool_position"], r["action"], rot)
 
     def tool_position(self, q: Any) -> np.ndarray:
         """Forward kinematics through the graph: (n,) or (B, n) rad -> (3,) or (B, 3) m."""

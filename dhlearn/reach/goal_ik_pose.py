@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from dhlearn.reach.goal_ik import GOAL_IK_SEEDS, solve_goal_ik
+from dhlearn.reach.goal_ik import GOAL_IK_RESEEDS, GOAL_IK_SEEDS, GOAL_IK_TOL, solve_goal_ik
 from dhlearn.reach.pose import unpack_goal
 
 __all__ = ["solve_goal_ik_pose", "goal_pose_matrix", "GOAL_IK_ROT_TOL"]
@@ -31,15 +31,18 @@ def goal_pose_matrix(goal: Tensor) -> Tensor:
 
 
 def solve_goal_ik_pose(robot, goal: Tensor, q_start: Tensor, generator: torch.Generator | None = None,
-                       seeds: int = GOAL_IK_SEEDS) -> Tensor:
+                       seeds: int = GOAL_IK_SEEDS, *, reseeds: int = GOAL_IK_RESEEDS, tol: float = GOAL_IK_TOL,
+                       rot_tol: float = GOAL_IK_ROT_TOL) -> Tensor:
     """In-limit full-pose IK answer of each goal nearest in travel time from ``q_start``.
 
     Args:
         robot: a :class:`dhlearn.robot.Robot`.
         goal: (B, 12) goal poses (:func:`dhlearn.reach.pose.pack_goal`); q_start: (B, n) rad.
         generator: CPU generator of the random warm starts (None: a fixed seed).
-        seeds: warm starts per goal.
+        seeds, reseeds, tol: as :func:`dhlearn.reach.goal_ik.solve_goal_ik`; rot_tol: orientation
+            tolerance (rad). An exported policy records them (``policy.json`` ``goal_ik``).
     Returns:
         (B, n + 1): the answer (rad) and its valid flag, dtype of q_start.
     """
-    return solve_goal_ik(robot, goal_pose_matrix(goal), q_start, generator, seeds, rot_tol=GOAL_IK_ROT_TOL)
+    return solve_goal_ik(robot, goal_pose_matrix(goal), q_start, generator, seeds, reseeds=reseeds, tol=tol,
+                         rot_tol=rot_tol)
