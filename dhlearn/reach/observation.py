@@ -47,7 +47,9 @@ Pose reach (``pose``, :mod:`dhlearn.reach.pose`): the goal is a tool pose ``(B, 
 then the rotation matrix row by row); the position slices read its position, the four orientation
 slices (``+ 13``) follow the closed-form IK ones, and ``lm_ik``'s answer solves the full pose
 (:func:`dhlearn.reach.goal_ik_pose.solve_goal_ik_pose`), so the joints at q_ik put the tool on the
-goal pose. ``dls`` and ``dls_unit`` stay the position step.
+goal pose. ``dls`` and ``dls_unit`` stay the position step. Exported, the goal pose enters as two
+graph inputs, ``goal`` (B, 3) and ``goal_rot`` (B, 9) (``policy.json`` ``goal_pose``), concatenated
+into the ``(B, 12)`` goal in the graph.
 
 The ``lm_ik`` feature is the closed-form one for any DH arm: q_ik comes from batched LM IK
 (:func:`dhlearn.reach.goal_ik.solve_goal_ik`, the in-limit answer nearest in travel time),
