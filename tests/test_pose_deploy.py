@@ -132,3 +132,21 @@ def test_deploy_refuses_a_missing_or_a_stray_orientation_before_connecting(expor
         deploy(onnx_path, "/dev/null/none", [0.3, 0.1, -0.2])
     with pytest.raises(DeployError, match="tol_deg"):
         deploy(onnx_path, "/dev/null/none", [0.3, 0.1, -0.2], rotation=np.eye(3), tol_deg=0.0)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda m: m.pop("goal_pose"), "goal_ik.target"),  # a pose IK with no orientation to solve for
+    (lambda m: m["goal_ik"].update(target="sideways"), "goal_ik.target"),
+    (lambda m: m["inputs"][3].update(shape=["batch", 3]), "goal_pose.input"),
+    (lambda m: m["goal_pose"].update(angle_tol_deg=0), "goal_pose.angle_tol_deg"),
+])
+def test_bad_pose_metadata_is_refused_by_field(exported, edit, field):
+    from dhlearn.policy.metadata import PolicyError, parse_metadata
+
+    _, meta_path, _ = exported
+    meta = json.loads(meta_path.read_text())
+    edit(meta)
+    if field == "goal_ik.target" and "goal_pose" not in meta:  # its input then has no section either
+        meta["inputs"] = [i for i in meta["inputs"] if i["name"] != "goal_rot"]
+    with pytest.raises(PolicyError, match=field.replace(".", r"\.")):
+        parse_metadata(meta, "policy.json")
