@@ -51,6 +51,9 @@ def test_the_graph_takes_the_goal_orientation_and_matches_sb3(exported):
     assert rt.meta.output_names[-1] == "tool_rotation"
     assert meta["goal_pose"]["angle_tol_deg"] == pytest.approx(TOL_REACH_DEG)
     assert meta["goal_ik"]["target"] == "pose"
+    from dhlearn.reach.goal_ik_pose import solve_goal_ik_pose
+
+    assert meta["goal_ik"]["solver"] == f"{solve_goal_ik_pose.__module__}.{solve_goal_ik_pose.__name__}"
     task, model = loaded["task"], loaded["model"]
     q, qt, goal, goal_rot, q_ik = random_states(task, 64, seed=5)
     assert bool((q_ik[:, -1] == 0).any() and (q_ik[:, -1] == 1).any())  # both cases checked
@@ -139,6 +142,7 @@ def test_deploy_refuses_a_missing_or_a_stray_orientation_before_connecting(expor
     (lambda m: m["goal_ik"].update(target="sideways"), "goal_ik.target"),
     (lambda m: m["inputs"][3].update(shape=["batch", 3]), "goal_pose.input"),
     (lambda m: m["goal_pose"].update(angle_tol_deg=0), "goal_pose.angle_tol_deg"),
+    (lambda m: m["goal_ik"].update(solver="dhlearn.reach.goal_ik.solve_goal_ik"), "goal_ik.solver"),  # wrong for a pose
 ])
 def test_bad_pose_metadata_is_refused_by_field(exported, edit, field):
     from dhlearn.policy.metadata import PolicyError, parse_metadata

@@ -203,14 +203,14 @@ class PolicyMetadata:
                 ctx.fail("goal_ik.input", f"{gi.input!r} is not one of the graph inputs {names}")
             elif list(spec_in.shape)[1:] != [n + 1]:
                 ctx.fail("goal_ik.input", f"{gi.input!r} must have shape [{BATCH_DIM}, {n + 1}], got {list(spec_in.shape)}")
+            if gi.target not in ("position", "pose"):
+                ctx.fail("goal_ik.target", f"must be 'position' or 'pose', got {gi.target!r}")
             want = GOAL_IK_POSE_SOLVER if gi.target == "pose" else GOAL_IK_SOLVER
             if gi.solver != want:
                 ctx.fail("goal_ik.solver", f"{gi.solver!r} is not a solver this dhlearn runs for target {gi.target!r} ({want})")
             if gi.invalid_goal != "refuse":
                 ctx.fail("goal_ik.invalid_goal", f"only 'refuse' is supported, got {gi.invalid_goal!r}")
-            if gi.target not in ("position", "pose"):
-                ctx.fail("goal_ik.target", f"must be 'position' or 'pose', got {gi.target!r}")
-            elif gi.target == "pose" and gp is None:
+            if gi.target == "pose" and gp is None:
                 ctx.fail("goal_ik.target", "a pose IK needs the goal orientation: the goal_pose section is missing")
 
     # ---------------------------------------------------------------- robot

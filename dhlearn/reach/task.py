@@ -208,7 +208,8 @@ class ReachTask:
         return self.observation(q, q_target, goal, q_ik=q_ik)
 
     def solve_ik(self, goal: Tensor, q_start: Tensor, generator: torch.Generator | None = None) -> Tensor | None:
-        """The ``lm_ik`` feature's answer for new goals: (B, 3) m, (B, n) rad -> (B, n + 1); None without ``lm_ik``."""
+        """The ``lm_ik`` feature's answer for new goals: (B, 3) m (pose tasks: (B, 12), the full pose), (B, n) rad
+        -> (B, n + 1); None without ``lm_ik``."""
         if not self.lm_ik:
             return None
         if self.pose:
