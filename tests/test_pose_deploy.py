@@ -129,8 +129,15 @@ def test_deploy_rpy_reaches_the_pose_on_mcu_sim(exported, tmp_path):
         sim.stop()
 
 
-def test_deploy_refuses_a_missing_or_a_stray_orientation_before_connecting(exported):
+def test_deploy_refuses_a_missing_or_a_stray_orientation_before_connecting(exported, capsys):
+    from dhlearn.cli import main
+
     onnx_path, _, _ = exported
+    assert main(["deploy", str(onnx_path), "--port", "/dev/null/none", "--goal", "0.3", "0.1", "-0.2"]) == 2
+    assert "needs the goal orientation" in capsys.readouterr().err
+    assert main(["deploy", str(onnx_path), "--port", "/dev/null/none", "--goal", "0.3", "0.1", "-0.2",
+                 "--rpy", "0", "0", "0", "--on-mcu"]) == 2
+    assert "host mode" in capsys.readouterr().err
     with pytest.raises(DeployError, match="needs the goal orientation"):
         deploy(onnx_path, "/dev/null/none", [0.3, 0.1, -0.2])
     with pytest.raises(DeployError, match="tol_deg"):
@@ -154,3 +161,18 @@ def test_bad_pose_metadata_is_refused_by_field(exported, edit, field):
         meta["inputs"] = [i for i in meta["inputs"] if i["name"] != "goal_rot"]
     with pytest.raises(PolicyError, match=field.replace(".", r"\.")):
         parse_metadata(meta, "policy.json")
+
+
+def test_the_mcu_side_refuses_a_pose_policy(exported, tmp_path):
+    """SET_GOAL carries a position only: export --target c refuses a graph with a goal orientation,
+    with or without the goal IK (a policy.json without goal_ik reaches the goal_pose check)."""
+    from dhlearn.policy.export_c import CExportError, export_c
+
+    onnx_path, meta_path, _ = exported
+    meta = json.loads(meta_path.read_text())
+    meta.pop("goal_ik")
+    edited = tmp_path / "policy.json"
+    edited.write_text(json.dumps(meta))
+    with pytest.raises(CExportError, match="goal orientation"):
+        export_c(onnx_path, edited, tmp_path / "c")
+    assert not (tmp_path / "c").exists()  # nothing written

@@ -361,6 +361,9 @@ def export_c(onnx_path: str | Path, meta_path: str | Path | None, out_dir: str |
     meta: dict[str, Any] = json.loads(Path(meta_path).read_text()) if meta_path else {}
     if meta.get("goal_ik") is not None:  # before anything is written
         raise CExportError(f"{meta_path}: {NOT_ON_MCU}")
+    if meta.get("goal_pose") is not None:  # a pose-reach graph: SET_GOAL carries a position only
+        raise CExportError(f"{meta_path}: the policy takes the goal orientation (goal_rot, policy.json goal_pose), which "
+                           "SET_GOAL does not carry: deploy it in host mode (dhlearn deploy --rpy)")
     out.mkdir(parents=True, exist_ok=True)
     model = fold_batch1(onnx_path)
     e = _Emitter(model)
