@@ -22,7 +22,10 @@ Before anything moves:
    slices 0) it falls back to a greedy move that training never had to make precise. Training
    keeps such goals (flag 0) because it draws them from reachable configurations, where LM
    missing one is a solver miss; a goal typed on a command line may simply be unreachable.
-   This import of torch (the LM solver) happens only for such policies.
+   This import of torch (the LM solver) happens only for such policies. A pose-reach policy
+   (``goal_pose``) takes the goal orientation as well (``rotation``, ``dhlearn deploy --rpy``; its
+   ``q_ik`` is the full-pose answer) and succeeds only within ``tol_deg`` of it too, the angle of
+   ``R_goal R^T`` from the graph's ``tool_rotation`` output.
 
 Then ENABLE, and one period per control step (``1 / control.rate_hz``, 50 ms for paper6r)::
 
