@@ -26,7 +26,7 @@ from dhlearn.protocol.messages import McuState
 from dhlearn.reach import goal_ik
 from dhlearn.rotations import matrix_to_rpy, rpy_to_matrix
 from policy_helpers import SHIPPED_RUNS
-from test_deploy import LINK, RELAXED_SIM, Sim
+from test_deploy import RELAXED_SIM, Sim
 
 RUN = SHIPPED_RUNS / "pose_apg"
 TOL_ONNX = 1e-5  # rad (targets) / 1 (actions): ONNX Runtime vs SB3 predict, both float32
@@ -34,6 +34,9 @@ TOL_FK = 1e-6  # m and 1: the graph's tool position and rotation vs float64 FK (
 TOL_REACH_M = 0.005  # m: the pose success, position
 TOL_REACH_DEG = 2.0  # deg: and orientation
 START_S = 30.0  # s: a subprocess's start-up on a loaded 2-core host
+# s: the deploy's link timeout. tests/test_deploy.py's 2 s once saw no INFO within 2 s in a whole-suite run at
+# load 8 (nice 10; this test alone passed at that load); a slower answer still fails here, a lost one too
+LINK = ("--link-timeout", "5")
 
 
 @pytest.fixture(scope="module")
