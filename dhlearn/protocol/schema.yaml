@@ -57,6 +57,10 @@ firmware:
   range_tolerance_rad: 0.01   # targets up to this far outside a joint limit are clamped; further: OUT_OF_RANGE
   gripper_tolerance_m: 0.002  # the same for the gripper opening
   watchdog_periods: 5         # session watchdog = this many control periods of the robot (control.rate_hz)
+  # test builds only, never shipped: the watchdog of tests that are not about the watchdog, so that a
+  # loaded host starving the MCU process does not trip it (make -C firmware WATCHDOG=test,
+  # mcu-sim --watchdog-periods TEST_WATCHDOG_PERIODS); the watchdog's own tests keep watchdog_periods
+  test_watchdog_periods: 40
   servo_rate_hz: 1000         # default servo tick of the simulator
   state_rate_hz: 100          # default JOINT_STATE stream rate of the simulator
 
@@ -103,7 +107,7 @@ enums:
   McuState:
     DISABLED: {value: 0, doc: "motors hold position; targets refused (boot state)"}
     ENABLED:  {value: 1, doc: "joints track the last accepted target"}
-    FAULT:    {value: 2, doc: "watchdog tripped: holding, latched until CLEAR"}
+    FAULT:    {value: 2, doc: "watchdog tripped, or a restart without a power cycle (faults say which): holding, latched until CLEAR"}
     ESTOP:    {value: 3, doc: "e-stop: holding (motor power cut on hardware), latched until CLEAR"}
   Implementation:
     UNKNOWN:         {value: 0, doc: "not said (a host build of the C core, a foreign implementation)"}
@@ -122,6 +126,7 @@ flags:
   FaultFlags:
     WATCHDOG: {bit: 0, doc: "the session watchdog tripped while ENABLED (latched)"}
     ESTOP:    {bit: 1, doc: "an e-stop was received (latched)"}
+    RESTART:  {bit: 2, doc: "the MCU restarted without a power cycle (its hardware watchdog, or a software reset): it boots in FAULT, holding (latched)"}
   TargetFlags:
     ACK_REQUESTED: {bit: 0, doc: "also answer an accepted SET_JOINT_TARGETS with ACK"}
   InfoFlags:
