@@ -179,3 +179,13 @@ def test_the_mcu_side_refuses_a_pose_policy(exported, tmp_path):
     with pytest.raises(CExportError, match="goal orientation"):
         export_c(onnx_path, edited, tmp_path / "c")
     assert not (tmp_path / "c").exists()  # nothing written
+
+
+def test_the_ros_bridge_refuses_a_pose_policy_at_load(exported):
+    """The bridge's policy goal mode takes position goals (PointStamped): a pose policy is refused when
+    it is loaded, by name, not at its first goal."""
+    from dhlearn.ros.goals import load_policy
+
+    onnx_path, _, _ = exported
+    with pytest.raises(ValueError, match="pose-reach policy.*goal_rot"):
+        load_policy(str(onnx_path))

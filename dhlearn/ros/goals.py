@@ -254,6 +254,10 @@ def load_policy(spec: str, config=None) -> PolicyFn | RuntimePolicy:  # type: ig
             n_params = 2
         return obj if n_params == 2 else obj()
     rt = PolicyRuntime(spec)
+    if rt.meta.goal_pose is not None:  # the policy goal mode takes PointStamped: no orientation to feed
+        raise ValueError(f"policy {spec!r} is a pose-reach policy (its graph takes the goal orientation "
+                         f"{rt.meta.goal_pose.input!r}); the bridge's policy goal mode takes position goals only: "
+                         "use `dhlearn deploy --goal X Y Z --rpy R P Y`, or --goal-mode ik for poses")
     if config is not None:
         meta = rt.meta
         if meta.n_joints != config.n_joints or meta.limits_hash() != config.limits_hash():
