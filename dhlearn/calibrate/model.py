@@ -200,6 +200,7 @@ class Geometry:
         if name in TOOL_PARAMS:
             return float(self.tool_xyz[TOOL_PARAMS.index(name)])
         for k in DH_KINDS:
-            if name.startswith(k) and name[len(k):].isdigit():
+            # joints count from 1: "d0" or "d7" of a 6-joint arm is no parameter (not d6 by wrap-around)
+            if name.startswith(k) and name[len(k):].isdigit() and 1 <= int(name[len(k):]) <= self.n_joints:
                 return float(self.dh[_ROW[k], int(name[len(k):]) - 1])
         raise KeyError(name)
