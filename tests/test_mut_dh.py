@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from dhlearn.convention import DHConvention
+import dhlearn.kinematics.dh as dh
 from dhlearn.kinematics.dh import _HALF_PI, dh_transform, fk_chain, fk_position, jacobian_chain
 from test_kinematics_edges import ARMS, CHAIN_TOL, JAC_TOL, TOOLS, _elem, joint_batch, params, reference_frames
 
@@ -172,3 +173,67 @@ def test_twist_exactly_half_pi_is_folded_exactly():
         q = torch.zeros(5, 1, dtype=F64)
         T = fk_chain(q, *params(A, False), DHConvention.MODIFIED)
         assert torch.equal(T[0, :3, :3], torch.tensor([[1.0, 0, 0], [0, 0, -sign], [0, sign, 0]], dtype=F64))
+
+
+@pytest.mark.parametrize("B", [2, 9])  # the 4x4 path (<= _FEW configurations) and the column walk
+def test_the_tool_transform_follows_q_device_and_dtype(B):
+    """q decides dtype and device: a float64 CPU tool transform with a float32 meta q is moved to
+    q's device and dtype (the meta device stands in for an accelerator)."""
+    A, tool = ARMS["folded"], TOOLS["rotated"]
+    assert tool.device.type == "cpu" and tool.dtype == F64
+    q = torch.zeros(B, 7, device="meta")
+    for conv in DHConvention:
+        T = fk_chain(q, *params(A, False), conv, tool)
+        assert T.device.type == "meta" and T.dtype == torch.float32
+        assert fk_position(q, *params(A, False), conv, tool).device.type == "meta"
+        assert jacobian_chain(q, *params(A, False), conv, tool).device.type == "meta"
+
+
+@pytest.mark.parametrize("shape", [(), (3,), (2, 3)])
+def test_fk_and_jacobian_for_every_batch_rank(shape):
+    """The one-pass pose and Jacobian keep the whole batch shape (not only its first axis)."""
+    A, tool = ARMS["folded"], TOOLS["rotated"]
+    q = joint_batch(7, shape, seed=36)
+    for conv in DHConvention:
+        T, J = dh.fk_and_jacobian(q, *params(A, False), conv, tool)
+        assert T.shape == tuple(shape) + (4, 4) and J.shape == tuple(shape) + (6, 7)
+        _, T_ref = reference_frames(q, A, conv, tool)
+        assert torch.allclose(T, T_ref, rtol=0, atol=CHAIN_TOL)
+        assert torch.allclose(J, jacobian_chain(q, *params(A, False), conv, tool), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", ["floats", "one_arm", "per_configuration"])
+def test_a_list_q_is_refused_naming_the_arms_joint_count(kind):
+    """A list of angles gets the named TypeError with the arm's n, whatever form the DH table has:
+    Python floats, (n,) tensors, or (B, n) tensors (one arm per configuration, B != n here)."""
+    A = ARMS["offsets_zero"]  # n = 6
+    P = params(A, kind != "floats")
+    if kind == "per_configuration":
+        P = tuple(p.expand(4, 6) for p in P)
+    with pytest.raises(TypeError, match=r"^q must be a torch\.Tensor of shape \(\.\.\., 6\), got list$"):
+        fk_chain([0.0] * 6, *P, DHConvention.MODIFIED)
+
+
+@pytest.mark.parametrize("convention", list(DHConvention))
+def test_lengths_of_exactly_one_metre_and_zero(convention):
+    """Constant lengths are folded: 0 adds nothing, anything else (1.0 m included) is added once."""
+    A = dict(alpha=[0.3, -0.7, 1.1], a=[1.0, 0.0, 1.0], d=[0.0, 1.0, -1.0], off=[0.0, 0.0, 0.0])
+    q = joint_batch(3, (6,), seed=37)
+    _, T_ref = reference_frames(q, A, convention, None)
+    assert torch.allclose(fk_chain(q, *params(A, False), convention), T_ref, rtol=0, atol=CHAIN_TOL)
+    assert torch.allclose(fk_position(q, *params(A, False), convention), T_ref[:, :3, 3], rtol=0, atol=CHAIN_TOL)
+
+
+def test_one_arm_per_configuration_follows_q_dtype():
+    """float64 (B, n) DH parameters with a float32 q: the result is float32 (q decides), and equals
+    the float32 parameters' result to float32 rounding."""
+    A, tool = ARMS["offsets_zero"], TOOLS["rotated"]
+    q = joint_batch(6, (5,), seed=38).float()
+    P64 = tuple(p.expand(5, 6).clone() for p in params(A, True))
+    for conv in DHConvention:
+        T = fk_chain(q, *P64, conv, tool)
+        p = fk_position(q, *P64, conv, tool)
+        J = jacobian_chain(q, *P64, conv, tool)
+        assert T.dtype == p.dtype == J.dtype == torch.float32
+        T32 = fk_chain(q, *(t.float() for t in P64), conv, tool)
+        assert torch.allclose(T, T32, atol=1e-5)
