@@ -20,7 +20,8 @@ import torch
 import dhlearn
 import dhlearn.reach.goal_ik as goal_ik
 from dhlearn.ik.result import IKResult
-from dhlearn.reach.goal_ik import GOAL_IK_RESEEDS, GOAL_IK_SEEDS, GOAL_IK_TOL, _nearest_turn, solve_goal_ik
+from dhlearn.reach.goal_ik import (GOAL_IK_RESEEDS, GOAL_IK_RNG_SEED, GOAL_IK_SEEDS, GOAL_IK_TOL, _nearest_turn,
+                                  solve_goal_ik)
 
 F64 = torch.float64
 TWO_PI = 2 * math.pi
@@ -142,13 +143,20 @@ def test_what_it_asks_of_lm(paper, monkeypatch):
     solve_goal_ik(paper, goal, q_start.float(), torch.Generator().manual_seed(2), seeds=5)
     assert [c["seed"] for c in stub2.calls] == [c["seed"] for c in stub.calls]
     assert all(torch.equal(a["q0"], b["q0"]) for a, b in zip(stub.calls, stub2.calls))
-    # no generator: a fixed seed (deterministic)
+    # no generator: one seeded with GOAL_IK_RNG_SEED (what a deploy host reproduces)
     stub3, stub4 = (_Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)]) for _ in range(2))
-    for s in (stub3, stub4):
-        monkeypatch.setattr(goal_ik, "solve_lm", s)
-        solve_goal_ik(paper, goal, q_start, None)
+    monkeypatch.setattr(goal_ik, "solve_lm", stub3)
+    solve_goal_ik(paper, goal, q_start, None)
+    monkeypatch.setattr(goal_ik, "solve_lm", stub4)
+    solve_goal_ik(paper, goal, q_start, torch.Generator().manual_seed(GOAL_IK_RNG_SEED))
     assert len(stub3.calls) == GOAL_IK_SEEDS
     assert [c["seed"] for c in stub3.calls] == [c["seed"] for c in stub4.calls]
+    assert all(torch.equal(a["q0"], b["q0"]) for a, b in zip(stub3.calls, stub4.calls))
+    # the re-seeds of the last start and the tolerance are handed on as given
+    stub5 = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
+    monkeypatch.setattr(goal_ik, "solve_lm", stub5)
+    solve_goal_ik(paper, goal, q_start, None, seeds=3, reseeds=7, tol=3e-6)
+    assert [c["max_seeds"] for c in stub5.calls] == [1, 1, 7] and all(c["pos_tol"] == 3e-6 for c in stub5.calls)
 
 
 def test_real_answers_are_in_limit_solutions_of_the_goal(paper):
