@@ -178,3 +178,65 @@ def test_a_float32_target_solved_in_float64_is_remeasured_in_float32(paper, near
     assert torch.equal(res.converged, (res.pos_err <= 1e-4) & (res.rot_err <= 1e-4))
     assert bool(res.converged.all())
     assert bool((res.q >= paper.lower.float()).all()) and bool((res.q <= paper.upper.float()).all())
+
+
+def test_iterations_count_every_search_iteration(paper, near, monkeypatch):
+    """One target, one seed, no re-seeding: the reported iterations are the search iterations run
+    (counted by wrapping _Search.iterate), not the last one's."""
+    import dhlearn.ik.lm as lm
+
+    qs, goal, q0, lo, hi = near
+    calls = []
+    real = lm._Search.iterate
+    monkeypatch.setattr(lm._Search, "iterate", lambda self: calls.append(1) or real(self))
+    res = lm.solve_lm(paper, goal[:1], q0=q0[:1], max_seeds=1, seed=0)
+    assert bool(res.converged[0]) and len(calls) > 1
+    assert int(res.iterations[0]) == len(calls) and int(res.seeds[0]) == 1
+
+
+def test_the_search_takes_its_tolerances_as_inclusive_bounds(paper, near):
+    """A warm start whose errors are exactly the tolerances is a solution at the first iteration
+    (no step, no re-seed, no fallback); one ulp tighter in either, it is not: the seed has to step
+    (a seed this close gets up to 3 x max_iter iterations) before it is accepted."""
+    from dhlearn.ik.lm import solve_lm
+
+    qs, goal, _, lo, hi = near
+    shifted = goal[:1].clone()
+    shifted[:, :3, 3] += torch.tensor([2e-6, -1e-6, 1e-6], dtype=F64)
+    shifted[:, :3, :3] = shifted[:, :3, :3] @ torch.linalg.matrix_exp(
+        torch.tensor([[0.0, -3e-6, 0.0], [3e-6, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=F64))
+    T, _ = paper.fk_and_jacobian(qs[:1])  # the search measures with the one-pass FK
+    dp, dw = _errors(T, shifted, True)
+    pt, rt = float(dp.norm(dim=-1)), float(dw.norm(dim=-1))
+    kw = dict(q0=qs[:1], max_seeds=1, max_iter=1, refine_iters=0, polish=False, seed=0)
+    res = solve_lm(paper, shifted, pos_tol=pt, rot_tol=rt, **kw)
+    assert bool(res.converged[0]) and int(res.iterations[0]) == 1 and int(res.seeds[0]) == 1
+    assert float(res.pos_err[0]) == pt and float(res.rot_err[0]) == rt
+    for tols in ((math.nextafter(pt, 0.0), rt), (pt, math.nextafter(rt, 0.0))):
+        res = solve_lm(paper, shifted, pos_tol=tols[0], rot_tol=tols[1], **kw)
+        assert int(res.iterations[0]) > 1, tols
+        assert bool(res.converged[0]) == (float(res.pos_err[0]) <= tols[0] and float(res.rot_err[0]) <= tols[1])
+
+
+def test_polish_never_takes_a_step_out_of_the_limits(paper):
+    """Target 0's exact solution is 0.01 rad past joint 1's upper limit and its solution sits on the
+    limit: the polish step (towards the exact solution) would lower both errors but leave the limits,
+    so it is not taken. Target 1 is an ordinary solution a little off: its polish is taken."""
+    from dhlearn.ik.lm import LMOptions, _Search
+
+    hi = paper.upper.to(F64)
+    q_star = paper.home.to(F64).repeat(2, 1)
+    q_star[0, 1] = float(hi[1]) + 0.01
+    goal = paper.fk(q_star)
+    q_sol = q_star.clone()
+    q_sol[0, 1] = float(hi[1])  # on the limit
+    q_sol[1] += 1e-4  # near its (in-limit) solution
+    s = _Search(paper, goal, torch.Size([2]), True, LMOptions(), None)
+    pe0, re0 = _measured(paper, q_sol, goal)
+    s.solved[:] = True
+    s.q_sol[:] = q_sol
+    s.pe_sol[:], s.re_sol[:] = pe0, re0
+    s.polish()
+    assert torch.equal(s.q_sol[0], q_sol[0]) and float(s.pe_sol[0]) == float(pe0[0])
+    assert bool((s.q_sol <= hi).all()) and bool((s.q_sol >= paper.lower.to(F64)).all())
+    assert not torch.equal(s.q_sol[1], q_sol[1]) and float(s.pe_sol[1]) < float(pe0[1])
