@@ -347,8 +347,23 @@ class McuClient:
         """
         self.info, self.config, self._n = None, None, None
         want_hash = int(config.limits_hash())
-        what = f"config {getattr(config, 'name', '?')!r} ({getattr(config, 'source', '?')})"
         info = self.hello(want_hash, config.n_joints, timeout)
+        try:
+            self._check_info(info, config, want_hash)
+        except HandshakeError:
+            # hello() adopted whatever session the INFO named: a session this host refuses to
+            # use is forgotten, so that no command (not even DISABLE or HEARTBEAT) goes out in it
+            self._session, self._counter = 0, 0
+            raise
+        self.info, self.config, self._n = info, config, config.n_joints
+        self._session, self._counter = info.session_id, 0
+        self._target_seqs.clear()  # counters restart in the new session
+        self._first_echo.clear()
+        return info
+
+    @staticmethod
+    def _check_info(info: Info, config, want_hash: int) -> None:  # type: ignore[no-untyped-def]
+        what = f"config {getattr(config, 'name', '?')!r} ({getattr(config, 'source', '?')})"
         if info.protocol_version != PROTOCOL_VERSION:
             raise ProtocolVersionError(
                 f"MCU reports protocol version {info.protocol_version}, this host speaks {PROTOCOL_VERSION}"
@@ -364,16 +379,13 @@ class McuClient:
             )
         if not info.hello_ok or not info.session_id:
             raise HandshakeError("MCU refused the HELLO (hello_ok = 0, no session)")
-        self.info, self.config, self._n = info, config, config.n_joints
-        self._session, self._counter = info.session_id, 0
-        self._target_seqs.clear()  # counters restart in the new session
-        self._first_echo.clear()
-        return info
 
     def _require_handshake(self) -> int:
-        if self._n is None or not self._session:
+        if self._n is None:
+            # an explicit raise, not _tag(): a session opened by a bare hello() is no handshake
+            raise NotHandshakenError("call handshake(config) first: no motion before a checked handshake")
+        if not self._session:
             self._tag()  # raises NotHandshakenError with the reason
-        assert self._n is not None
         return self._n
 
     # ------------------------------------------------------------------ commands

@@ -1,0 +1,761 @@
+"""The host client at its edges (issue 16), in process and fast: no pty, no subprocess.
+
+Two stand-ins for the serial port:
+
+- :class:`SimPort` carries the simulated firmware (``Firmware.step``) on a manual clock: what
+  the client writes is stepped through it at once and its answer is what the client reads;
+- :class:`ScriptPort` answers with bytes a test builds with the spec's own encoder
+  (tests/conformance/spec_codec.py), so every guard of the client is reachable by a frame of its
+  own: foreign versions, NACKs, wrong INFOs, sequence gaps at 1, 0x7FFF, 0x8000, corrupted bytes.
+
+The bytes the client sends are decoded with the spec's decoder and compared field by field.
+These are the tests scripts/mutation.sh runs against dhlearn/protocol/client.py.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+import tty
+
+import numpy as np
+import pytest
+
+from conformance import spec_codec as spec  # tests/ is on sys.path
+from dhlearn.config import load_robot_config
+from dhlearn.mcu.firmware import Firmware, FirmwareSettings
+from dhlearn.protocol.client import (
+    ClientStats,
+    HandshakeError,
+    LimitsMismatchError,
+    McuClient,
+    McuLinkError,
+    McuNackError,
+    McuTimeoutError,
+    NotHandshakenError,
+    ProtocolVersionError,
+)
+from dhlearn.protocol.framing import FrameDecoder
+from dhlearn.protocol.messages import ErrorCode, Nack
+
+CFG = load_robot_config("paper6r")
+HASH = CFG.limits_hash()
+KEY = bytes(range(0x20, 0x40))
+SHORT = 0.05  # s: a timeout for answers that come at once (the ports below answer inside write)
+
+
+class Clock:
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class ScriptPort:
+    """A pyserial-like port with no fd: ``rx`` is what the client will read; ``on_write(data)``
+    may append to it. Records every frame the client wrote (decoded)."""
+
+    def __init__(self, on_write=None) -> None:  # type: ignore[no-untyped-def]
+        self.rx = bytearray()
+        self.tx = bytearray()
+        self.on_write = on_write
+        self.frames: list = []
+        self._dec = FrameDecoder()
+        self.closed = False
+        self.flushed = 0
+
+    def write(self, data: bytes) -> int:
+        self.tx += data
+        self.frames += self._dec.feed(data)
+        if self.on_write is not None:
+            self.on_write(self, bytes(data))
+        return len(data)
+
+    def read(self, n: int) -> bytes:
+        out = bytes(self.rx[:n])
+        del self.rx[:n]
+        return out
+
+    def flush(self) -> None:
+        self.flushed += 1
+
+    def close(self) -> None:
+        self.closed = True
+
+    def reset_input_buffer(self) -> None:
+        self.rx.clear()
+
+
+class SimPort(ScriptPort):
+    """The simulated firmware behind a port: each write is one ``step`` at the clock's time."""
+
+    def __init__(self, fw: Firmware, clock: Clock) -> None:
+        super().__init__(on_write=lambda port, data: port.rx.extend(fw.step(data, clock())))
+        self.fw = fw
+
+
+def sim(**kw):  # type: ignore[no-untyped-def]
+    clock = Clock()
+    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0, watchdog_periods=1000), now=0.0, **kw)
+    port = SimPort(fw, clock)
+    return McuClient("sim", timeout=SHORT, serial_port=port), port, fw
+
+
+def reply(msg_type: int, seq: int, payload: bytes, **kw) -> bytes:  # type: ignore[no-untyped-def]
+    return spec.frame(msg_type, seq, payload, **kw)
+
+
+def info_fields(**kw) -> dict:  # type: ignore[no-untyped-def]
+    f = dict(protocol_version=2, fw_major=0, fw_minor=3, fw_patch=0, n_joints=6, hello_ok=1, max_frame=281,
+             limits_hash=HASH, servo_rate_hz=1000, state_rate_hz=100, watchdog_ms=250, flags=0, implementation=1,
+             session_id=0x5EC01D01)
+    f.update(kw)
+    return f
+
+
+def js_fields(**kw) -> dict:  # type: ignore[no-untyped-def]
+    f = dict(t_us=1, last_target_counter=0, last_rx_seq=0, faults=0, rx_dropped=0, state=1, status=1, gripper=0.0,
+             positions=[0.0] * 6, velocities=[0.0] * 6)
+    f.update(kw)
+    return f
+
+
+def answer_hello(**kw):  # type: ignore[no-untyped-def]
+    """on_write: answer every HELLO with an INFO of these fields (echoing nothing else)."""
+    def on_write(port, data):  # type: ignore[no-untyped-def]
+        for f in FrameDecoder().feed(data):
+            if f.msg_type == spec.HELLO:
+                port.rx += reply(spec.INFO, 0, spec.p_info(info_fields(**kw)))
+    return on_write
+
+
+def script_client(on_write=None, **kw):  # type: ignore[no-untyped-def]
+    port = ScriptPort(on_write)
+    return McuClient("script", timeout=SHORT, serial_port=port, **kw), port
+
+
+def sent(port: ScriptPort):  # type: ignore[no-untyped-def]
+    """The last frame the client wrote: (msg_type, seq, payload)."""
+    f = port.frames[-1]
+    return f.msg_type, f.seq, f.payload
+
+
+# ----------------------------------------------------------------------------- construction and closing
+
+
+@pytest.mark.parametrize("timeout", [0.0, -1.0, math.nan, math.inf, -math.inf])
+def test_timeout_must_be_finite_and_positive(timeout):
+    with pytest.raises(ValueError) as e:
+        McuClient("x", timeout=timeout, serial_port=ScriptPort())
+    assert str(e.value) == f"timeout must be a finite number of seconds > 0, got {timeout!r}"
+
+
+def test_smallest_positive_timeout_is_accepted_and_is_the_default_wait():
+    c, port = script_client()
+    c2 = McuClient("x", timeout=5e-324, serial_port=ScriptPort())
+    assert c2.timeout == 5e-324
+    with pytest.raises(McuTimeoutError) as e:
+        c2.get_state()
+    assert "within 0.000 s" in str(e.value) and c2.stats.timeouts == 1
+
+
+def test_construction_writes_one_delimiter_and_starts_clean():
+    c, port = script_client()
+    assert bytes(port.tx) == b"\x00"
+    s = c.stats
+    assert s == ClientStats(bytes_tx=1) and s.as_dict()["bytes_tx"] == 1
+    assert c.is_open and c.n_joints is None and c.session_id == 0 and not c.signing
+    assert c.latest_state is None and math.isnan(c.latest_state_time) and c.info is None and c.config is None
+    assert c.port_url == "script" and c.timeout == SHORT and c.disable_on_close
+
+
+def test_a_port_that_cannot_be_opened_is_a_link_error():
+    with pytest.raises(McuLinkError) as e:
+        McuClient("/nonexistent/tty-for-a-test", timeout=0.1)
+    assert str(e.value).startswith("cannot open '/nonexistent/tty-for-a-test': ")
+
+
+def test_pyserial_url_without_an_fd_is_polled():
+    c = McuClient("loop://", timeout=SHORT)
+    try:
+        assert c._fd is None
+        with pytest.raises(McuTimeoutError):
+            c.read_state(timeout=0.01)
+    finally:
+        c.close()
+    assert not c.is_open
+
+
+def test_port_errors_on_fileno_reset_flush_and_close_are_tolerated():
+    class Awkward(ScriptPort):
+        def fileno(self):  # type: ignore[no-untyped-def]
+            raise OSError("no fd")
+
+        def reset_input_buffer(self):  # type: ignore[no-untyped-def]
+            raise OSError("cannot reset")
+
+        def flush(self):  # type: ignore[no-untyped-def]
+            raise OSError("cannot flush")
+
+        def close(self):  # type: ignore[no-untyped-def]
+            raise OSError("cannot close")
+
+    port = Awkward(answer_hello())
+    c = McuClient("awk", timeout=SHORT, serial_port=port)
+    assert c._fd is None
+    c.handshake(CFG)
+    c.close()  # END_SESSION written; flush and close failed quietly
+    assert port.frames[-1].msg_type == spec.END_SESSION and not c.is_open
+
+
+def test_close_ends_the_session_once_and_then_the_client_refuses_io():
+    c, port = script_client(answer_hello(session_id=0xA5A5A5A5))
+    c.handshake(CFG)
+    c.close()
+    t, _, p = sent(port)
+    assert t == spec.END_SESSION and p == spec.p_session(0xA5A5A5A5, 1)
+    assert port.closed and port.flushed == 1 and c.session_id == 0 and not c.is_open
+    n = len(port.frames)
+    c.close()
+    assert len(port.frames) == n
+    with pytest.raises(McuLinkError, match="client is closed"):
+        c._write(b"\x00")
+    with pytest.raises(McuLinkError, match="client is closed"):
+        c.poll()
+
+
+def test_close_without_a_session_or_with_disable_on_close_off_sends_nothing():
+    c, port = script_client()
+    c.close()
+    assert port.frames == [] and port.flushed == 0 and port.closed
+    port2 = ScriptPort(answer_hello())
+    c2 = McuClient("x", timeout=SHORT, serial_port=port2, disable_on_close=False)
+    c2.handshake(CFG)
+    with c2:
+        pass
+    assert [f.msg_type for f in port2.frames] == [spec.HELLO] and port2.closed
+
+
+def test_close_after_a_failing_write_still_closes():
+    class Broken(ScriptPort):
+        fail = False
+
+        def write(self, data):  # type: ignore[no-untyped-def]
+            if self.fail:
+                raise OSError("unplugged")
+            return super().write(data)
+
+    port = Broken(answer_hello())
+    c = McuClient("b", timeout=SHORT, serial_port=port)
+    c.handshake(CFG)
+    port.fail = True
+    with pytest.raises(McuLinkError) as e:
+        c.heartbeat()
+    assert str(e.value) == "write to 'b' failed: unplugged"
+    c.close()
+    assert port.closed and not c.is_open
+
+
+# ----------------------------------------------------------------------------- handshake: every check
+
+
+def test_handshake_opens_a_session_and_the_commands_carry_it():
+    c, port, fw = sim()
+    info = c.handshake(CFG)
+    assert info.hello_ok == 1 and info.session_id == fw._session != 0
+    t, seq, p = sent(port)
+    assert (t, seq, p) == (spec.HELLO, 0, spec.p_hello(HASH, 6))
+    assert c.session_id == info.session_id and c.n_joints == 6 and c.info == info and c.config is CFG
+    sid = info.session_id
+    ack = c.enable()
+    assert sent(port) == (spec.ENABLE, 1, spec.p_session(sid, 1)) and int(ack.state) == 1 and ack.counter == 1
+    c.heartbeat()
+    assert sent(port) == (spec.HEARTBEAT, 2, spec.p_session(sid, 2))
+    assert c.set_joint_targets(CFG.home) == 3
+    assert sent(port)[2] == spec.p_targets(sid, 3, list(np.float32(CFG.home)), 0)
+    c.set_gripper(0.01)
+    assert sent(port)[:2] == (spec.SET_GRIPPER, 4)
+    assert sent(port)[2] == spec.p_gripper(sid, 4, 0.01)
+    c.disable()
+    assert sent(port) == (spec.DISABLE, 5, spec.p_session(sid, 5))
+    c.clear()
+    assert sent(port) == (spec.CLEAR, 6, spec.p_session(sid, 6))
+    c.estop()
+    assert sent(port) == (spec.ESTOP, 7, b"")
+    ack = c.end_session()
+    assert sent(port) == (spec.END_SESSION, 8, spec.p_session(sid, 7))
+    assert ack.counter == 7 and c.session_id == 0 and fw._session == 0
+    assert c.stats.frames_tx == 9 and c.stats.nacks == 0
+
+
+@pytest.mark.parametrize("field, value, error, text", [
+    ("protocol_version", 3, ProtocolVersionError, "MCU reports protocol version 3, this host speaks 2"),
+    ("protocol_version", 1, ProtocolVersionError, "MCU reports protocol version 1, this host speaks 2"),
+    ("n_joints", 5, LimitsMismatchError, "MCU has 5 joints, config 'paper6r' ("),
+    ("n_joints", 7, LimitsMismatchError, "MCU has 7 joints, config 'paper6r' ("),
+    ("limits_hash", HASH ^ 1, LimitsMismatchError, f"MCU limits hash 0x{HASH ^ 1:08x} != 0x{HASH:08x} of config 'paper6r'"),
+    ("hello_ok", 0, HandshakeError, "MCU refused the HELLO (hello_ok = 0, no session)"),
+    ("session_id", 0, HandshakeError, "MCU refused the HELLO (hello_ok = 0, no session)"),
+])
+def test_each_handshake_check_refuses_on_its_own(field, value, error, text):
+    c, port = script_client(answer_hello(**{field: value}))
+    with pytest.raises(error) as e:
+        c.handshake(CFG)
+    assert type(e.value) is error and str(e.value).startswith(text)
+    assert c.info is None and c.config is None and c.n_joints is None
+    # the INFO named a session (hello_ok 1) in most cases: the client must not use it
+    assert c.session_id == 0
+    for call in (c.enable, c.disable, c.heartbeat, c.clear, c.end_session, lambda: c.set_joint_targets(CFG.home),
+                 lambda: c.set_gripper(0.0), lambda: c.set_goal([0.1, 0.0, 0.3])):
+        with pytest.raises(NotHandshakenError, match="call handshake"):
+            call()
+    assert [f.msg_type for f in port.frames] == [spec.HELLO]
+
+
+def test_a_failed_handshake_forgets_the_previous_one():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    port.on_write = answer_hello(limits_hash=HASH ^ 0x80000000)
+    with pytest.raises(LimitsMismatchError):
+        c.handshake(CFG)
+    assert c.n_joints is None and c.info is None
+    with pytest.raises(NotHandshakenError) as e:
+        c.enable()
+    assert str(e.value) == "call handshake(config) first: no motion before a checked handshake"
+
+
+def test_handshake_accepts_any_config_like_object_and_masks_the_hash():
+    class Meta:
+        n_joints = 6
+
+        def limits_hash(self):  # type: ignore[no-untyped-def]
+            return HASH - (1 << 32)  # a negative Python int for the same u32
+
+    c, port = script_client(answer_hello(limits_hash=HASH))
+    with pytest.raises(LimitsMismatchError) as e:
+        c.handshake(Meta())  # the host's own value is compared unmasked
+    assert "of config '?' (?)" in str(e.value)
+    assert sent(port)[2] == spec.p_hello(HASH, 6)  # but sent as its u32
+
+
+def test_hello_without_a_handshake_keeps_the_session_it_opened():
+    c, port = script_client(answer_hello(session_id=77))
+    info = c.hello(HASH, 6)
+    assert info.session_id == 77 and c.session_id == 77 and c.n_joints is None
+    assert sent(port) == (spec.HELLO, 0, spec.p_hello(HASH, 6))
+    port.on_write = answer_hello(session_id=78, hello_ok=0)
+    c.hello()
+    assert c.session_id == 0 and sent(port)[2] == spec.p_hello(0, 0)
+    port.on_write = answer_hello(session_id=0, hello_ok=1)
+    c.hello()
+    assert c.session_id == 0
+
+
+def test_hello_answered_with_a_nack():
+    def nack(code, detail):  # type: ignore[no-untyped-def]
+        def on_write(port, data):  # type: ignore[no-untyped-def]
+            for f in FrameDecoder().feed(data):
+                if f.msg_type == spec.HELLO:
+                    # a NACK of another type and of another seq first: not the answer
+                    port.rx += reply(spec.NACK, 0, struct.pack("<HBBBB", f.seq, spec.ENABLE, code, detail, 0))
+                    port.rx += reply(spec.NACK, 1, struct.pack("<HBBBB", f.seq + 1, spec.HELLO, code, detail, 0))
+                    port.rx += reply(spec.NACK, 2, struct.pack("<HBBBB", f.seq, spec.HELLO, code, detail, 0))
+        return on_write
+
+    c, port = script_client(nack(int(ErrorCode.VERSION_MISMATCH), 3))
+    with pytest.raises(ProtocolVersionError) as e:
+        c.hello()
+    assert str(e.value) == "MCU speaks protocol version 3, this host speaks 2"
+    c, port = script_client(nack(int(ErrorCode.UNSIGNED), 0))
+    with pytest.raises(McuNackError) as e2:
+        c.hello()
+    assert e2.value.nack.code == ErrorCode.UNSIGNED and "HELLO" in str(e2.value)
+    assert type(e2.value) is McuNackError
+
+
+def test_hello_answered_in_another_protocol_version():
+    def v1(port, data):  # type: ignore[no-untyped-def]
+        if any(f.msg_type == spec.HELLO for f in FrameDecoder().feed(data)):
+            port.rx += reply(spec.INFO, 0, spec.p_info(info_fields(protocol_version=1)), version=1)
+
+    c, port = script_client(v1)
+    with pytest.raises(ProtocolVersionError) as e:
+        c.hello()
+    assert str(e.value) == "MCU speaks protocol version 1, this host speaks 2"
+    assert c.stats.version_mismatch == 1 and c.stats.dropped == 1
+    # the next HELLO starts without the old verdict
+    port.on_write = answer_hello()
+    assert c.hello().hello_ok == 1
+
+
+def test_hello_with_no_answer_times_out_and_names_the_port():
+    c, port = script_client()
+    with pytest.raises(McuTimeoutError) as e:
+        c.hello(timeout=0.02)
+    assert str(e.value) == ("no INFO (answer to HELLO); is a dhlearn MCU on this port? from 'script' within 0.020 s")
+    assert c.stats.timeouts == 1
+
+
+# ----------------------------------------------------------------------------- the session's counter
+
+
+def test_counter_runs_up_to_the_last_u32_and_then_needs_a_handshake():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    c._counter = 0xFFFFFFFE
+    c.heartbeat()
+    assert sent(port)[2] == spec.p_session(0x5EC01D01, 0xFFFFFFFF)
+    with pytest.raises(NotHandshakenError) as e:
+        c.heartbeat()
+    assert str(e.value) == "the session's counter is used up (2**32 - 1 commands): handshake again"
+    c.handshake(CFG)  # a new session: counters from 1
+    c.heartbeat()
+    assert sent(port)[2] == spec.p_session(0x5EC01D01, 1)
+
+
+def test_no_session_after_a_handshake_names_the_ended_session():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    c.forget_session()
+    assert c.session_id == 0
+    for call in (c.enable, c.disable, c.clear, c.heartbeat, c.end_session, lambda: c.set_gripper(0.0),
+                 lambda: c.set_goal([0.1, 0.0, 0.3]), lambda: c.set_joint_targets(CFG.home)):
+        with pytest.raises(NotHandshakenError) as e:
+            call()
+        assert str(e.value) == "no session: call handshake(config) first (the previous session ended)"
+    assert [f.msg_type for f in port.frames] == [spec.HELLO]
+
+
+def test_estop_needs_no_session():
+    c, port, fw = sim()
+    ack = c.estop()
+    assert sent(port) == (spec.ESTOP, 0, b"") and int(ack.state) == 3 and fw.state == 3
+
+
+# ----------------------------------------------------------------------------- targets, goals, gripper: checked here
+
+
+def test_targets_are_checked_before_anything_is_sent():
+    c, port, fw = sim()
+    c.handshake(CFG)
+    c.enable()
+    n = len(port.frames)
+    q = np.asarray(CFG.home, dtype=np.float64)
+    for bad, text in [(q[:5], "expected 6 joint targets, got shape (5,)"),
+                      (np.append(q, 0.0), "expected 6 joint targets, got shape (7,)"),
+                      (q.reshape(1, 6), "expected 6 joint targets, got shape (1, 6)")]:
+        with pytest.raises(ValueError) as e:
+            c.set_joint_targets(bad)
+        assert str(e.value) == text
+    for i in (0, 5):
+        for v in (math.nan, math.inf, -math.inf):
+            b = q.copy()
+            b[i] = v
+            with pytest.raises(ValueError, match="joint targets must be finite"):
+                c.set_joint_targets(b)
+    for v in (3.0000001e38, -3.0000001e38, 1e300):
+        b = q.copy()
+        b[3] = v
+        with pytest.raises(ValueError, match="joint targets do not fit float32"):
+            c.set_joint_targets(b)
+    assert len(port.frames) == n
+    # exactly 3.0e38 fits float32: sent (and refused by the MCU as out of range)
+    b = q.copy()
+    b[3] = 3.0e38
+    counter = c.set_joint_targets(b)
+    c.poll()
+    assert len(port.frames) == n + 1 and c.nacks[-1].code == ErrorCode.OUT_OF_RANGE and c.nacks[-1].detail == 3
+    with pytest.raises(McuNackError) as e:
+        c.wait_state(counter)
+    assert e.value.nack.code == ErrorCode.OUT_OF_RANGE
+    # the counter was used (and checked by the MCU): the next frame carries the next one
+    assert c.set_joint_targets(q) == counter + 1
+
+
+def test_exchange_returns_the_echo_and_wait_ack_waits_for_the_ack():
+    c, port, fw = sim()
+    c.handshake(CFG)
+    c.enable()
+    q = np.asarray(CFG.home) + 0.01
+    st = c.exchange(q)
+    assert st.last_target_counter == c._counter and np.allclose(fw.target, q)
+    counter = c.set_joint_targets(q - 0.02, wait_ack=True)
+    assert sent(port)[2][8] == 1  # flags: ACK_REQUESTED
+    assert c.wait_state(counter).last_target_counter == counter
+    assert c.set_joint_targets(q) and sent(port)[2][8] == 0
+    with pytest.raises(McuTimeoutError):
+        c.wait_state(12345, timeout=0.01)  # a counter nobody sent
+
+
+def test_wait_ack_raises_on_nack():
+    c, port, fw = sim()
+    c.handshake(CFG)  # not enabled: targets are refused NOT_ENABLED
+    with pytest.raises(McuNackError) as e:
+        c.set_joint_targets(CFG.home, wait_ack=True)
+    assert e.value.nack.code == ErrorCode.NOT_ENABLED and "SET_JOINT_TARGETS" in str(e.value)
+
+
+def test_target_and_echo_books_are_bounded():
+    c, port, fw = sim()
+    c.handshake(CFG)
+    c.enable()
+    q = np.asarray(CFG.home)
+    counters = [c.set_joint_targets(q) for _ in range(70)]
+    assert len(c._target_seqs) == 64 and list(c._target_seqs) == counters[-64:]
+    c.poll()
+    assert len(c._first_echo) <= 64
+    assert c.wait_state(counters[-1]).last_target_counter == counters[-1]
+    # the oldest echoes were dropped (nobody waited for them), the newest kept
+    assert counters[0] not in c._first_echo
+
+
+def test_first_echo_book_keeps_the_newest_64():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    for k in range(1, 70):
+        c._target_seqs[k] = k
+    port.rx += b"".join(reply(spec.JOINT_STATE, k, spec.p_joint_state(js_fields(last_target_counter=k)))
+                        for k in range(1, 70))
+    c.poll()
+    assert len(c._first_echo) == 64 and sorted(c._first_echo) == list(range(6, 70))
+    # a second echo of the same counter does not replace the first (the MCU's reply)
+    port.rx += reply(spec.JOINT_STATE, 70, spec.p_joint_state(js_fields(last_target_counter=69, t_us=999)))
+    c.poll()
+    assert c._first_echo[69].t_us == 1 and c.latest_state.t_us == 999
+
+
+@pytest.mark.parametrize("goal", [[0.1, 0.0], [0.1, 0.0, 0.3, 0.0], [math.nan, 0.0, 0.3], [0.1, math.inf, 0.3],
+                                  [0.1, 0.0, -math.inf]])
+def test_goal_must_be_three_finite_numbers(goal):
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    with pytest.raises(ValueError) as e:
+        c.set_goal(goal)
+    assert str(e.value) == f"the goal must be 3 finite numbers (x y z, m), got {goal!r}"
+    assert [f.msg_type for f in port.frames] == [spec.HELLO]
+
+
+def test_goal_is_sent_as_the_spec_layout():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    with pytest.raises(McuTimeoutError) as e:
+        c.set_goal(np.array([[0.25], [-0.125], [0.5]]), timeout=0.01)
+    assert sent(port) == (spec.SET_GOAL, 1, spec.p_goal(0x5EC01D01, 1, 0.25, -0.125, 0.5))
+    assert str(e.value) == "no ACK of SETGOAL (seq 1) from 'script' within 0.010 s"
+
+
+@pytest.mark.parametrize("opening", [math.nan, math.inf, -math.inf])
+def test_gripper_opening_must_be_finite(opening):
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    with pytest.raises(ValueError) as e:
+        c.set_gripper(opening)
+    assert str(e.value) == f"gripper opening must be finite, got {opening!r}"
+    assert len(port.frames) == 1
+
+
+def test_gripper_needs_a_handshake():
+    c, port = script_client()
+    with pytest.raises(NotHandshakenError):
+        c.set_gripper(0.0)
+    with pytest.raises(NotHandshakenError):
+        c.set_goal([0.1, 0.0, 0.3])
+    assert port.frames == []
+
+
+# ----------------------------------------------------------------------------- replies and states
+
+
+def test_replies_are_matched_by_seq_and_a_nack_raises_with_the_command_name():
+    def on_write(port, data):  # type: ignore[no-untyped-def]
+        for f in FrameDecoder().feed(data):
+            if f.msg_type == spec.HELLO:
+                port.rx += reply(spec.INFO, 0, spec.p_info(info_fields()))
+            elif f.msg_type == spec.ENABLE:
+                # an ACK of another seq, then the NACK of this one
+                port.rx += reply(spec.ACK, 1, struct.pack("<HBBI", f.seq + 7, f.msg_type, 1, 0))
+                port.rx += reply(spec.NACK, 2, struct.pack("<HBBBB", f.seq, f.msg_type, int(ErrorCode.FAULT_LATCHED), 0, 0))
+
+    c, port = script_client(on_write)
+    c.handshake(CFG)
+    with pytest.raises(McuNackError) as e:
+        c.enable()
+    assert e.value.nack == Nack(seq=1, msg_type=spec.ENABLE, code=int(ErrorCode.FAULT_LATCHED), detail=0)
+    assert "ENABLE" in str(e.value) and c.stats.nacks == 1 and list(c.nacks) == [e.value.nack]
+    assert not c._enabled_here
+    assert len(c._replies) == 1 and c._replies[0].seq == 8  # the other ACK stays for its own waiter
+
+
+@pytest.mark.parametrize("code, lost", [(ErrorCode.NO_SESSION, True), (ErrorCode.BAD_SESSION, True),
+                                        (ErrorCode.STALE_COUNTER, False), (ErrorCode.NOT_ENABLED, False)])
+def test_nacks_that_say_the_session_is_gone_forget_it(code, lost):
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    port.rx += reply(spec.NACK, 5, struct.pack("<HBBBB", 99, spec.HEARTBEAT, int(code), 0, 0))
+    assert c.poll() == 1
+    assert (c.session_id == 0) == lost and c.stats.nacks == 1
+
+
+def test_read_state_returns_each_state_once_and_get_state_asks_for_a_new_one():
+    c, port, fw = sim()
+    with pytest.raises(McuTimeoutError) as e:
+        c.read_state(timeout=0.01)
+    assert str(e.value) == "no JOINT_STATE from 'sim' within 0.010 s"
+    st = c.get_state()
+    assert sent(port) == (spec.GET_STATE, 0, b"") and st.state == 0 and c.latest_state == st
+    assert c.stats.states == 1 and c.latest_state_time > 0
+    with pytest.raises(McuTimeoutError):
+        c.read_state(timeout=0.01)  # already returned
+    port.rx += port.fw.step(spec.frame(spec.GET_STATE, 50, b""), 0.0)
+    assert c.read_state().t_us == st.t_us
+    # get_state skips a state already waiting: it returns the answer to its own GET_STATE
+    port.rx += reply(spec.JOINT_STATE, 1, spec.p_joint_state(js_fields(t_us=424242)))
+    assert c.get_state().t_us != 424242
+
+
+# ----------------------------------------------------------------------------- what comes in: counted
+
+
+@pytest.mark.parametrize("first, second, gaps, lost, ooo", [
+    (10, 11, 0, 0, 0), (10, 12, 1, 1, 0), (0xFFFF, 0, 0, 0, 0), (0xFFFF, 1, 1, 1, 0),
+    (0, 0x7FFF, 1, 0x7FFE, 0), (0, 0x8000, 1, 0x7FFF, 0), (0, 0x8001, 0, 0, 1), (10, 10, 0, 0, 1), (10, 9, 0, 0, 1),
+])
+def test_sequence_gaps_at_their_bounds(first, second, gaps, lost, ooo):
+    c, port = script_client()
+    for seq in (first, second):
+        port.rx += reply(spec.JOINT_STATE, seq, spec.p_joint_state(js_fields()))
+    assert c.poll() == 2
+    s = c.stats
+    assert (s.seq_gaps, s.frames_lost, s.out_of_order, s.frames_rx, s.states) == (gaps, lost, ooo, 2, 2)
+
+
+def test_every_kind_of_unusable_input_is_counted_and_dropped():
+    c, port = script_client()
+    good = reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields()))
+    body = bytearray(spec.body(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields())))
+    body[-1] ^= 0x01
+    port.rx += (spec.wire(bytes(body))  # CRC error
+                + b"\x05ab\x00"  # COBS error
+                + spec.wire(spec.body(spec.HELLO, 1, b"")[:5])  # too short
+                + b"\x01" * 300 + b"\x00"  # oversize
+                + reply(spec.INFO, 2, b"\x00", version=3)  # another version
+                + reply(0x99, 3, b"")  # unknown type
+                + reply(spec.JOINT_STATE, 4, b"\x00" * 5)  # bad payload
+                + reply(spec.HELLO, 5, spec.p_hello(1, 6))  # a host type coming back
+                + good)
+    assert c.poll() == 5
+    s = c.stats
+    assert (s.crc_errors, s.cobs_errors, s.length_errors, s.oversize, s.corrupted) == (1, 1, 1, 1, 4)
+    assert (s.version_mismatch, s.unknown_type, s.bad_payload, s.states) == (1, 2, 1, 1)
+    assert s.dropped == 4 + 1 + 2 + 1
+    assert s.frames_rx == 5 and s.bytes_rx > 0 and c.latest_state is not None
+    snap = c.stats
+    snap.states = 99
+    assert c.stats.states == 1  # a copy
+
+
+def test_info_outside_a_hello_is_kept_for_the_next_hello_only():
+    c, port = script_client()
+    port.rx += reply(spec.INFO, 0, spec.p_info(info_fields(session_id=9)))
+    c.poll()
+    assert len(c._infos) == 1
+    port.on_write = answer_hello(session_id=10)
+    assert c.hello().session_id == 10  # the stale INFO was cleared by the HELLO
+
+
+# ----------------------------------------------------------------------------- the fd path (a socket pair)
+
+
+class FdPort(ScriptPort):
+    def __init__(self, sock: socket.socket) -> None:
+        super().__init__()
+        self.sock = sock
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+
+def test_fd_path_reads_and_writes_through_the_fd():
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    try:
+        port = FdPort(a)
+        c = McuClient("fd", timeout=SHORT, serial_port=port)
+        assert c._fd == a.fileno()
+        assert b.recv(16) == b"\x00" and port.tx == b""  # written straight to the fd
+        b.sendall(reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields(t_us=5))))
+        assert c.read_state().t_us == 5
+        assert c.poll(0.0) == 0
+        b.sendall(reply(spec.JOINT_STATE, 1, spec.p_joint_state(js_fields(t_us=6))))
+        assert c.poll(SHORT) == 1 and c.latest_state.t_us == 6
+        b.close()
+        with pytest.raises(McuLinkError) as e:
+            c.poll(SHORT)
+        assert str(e.value) == "'fd': the other side closed the link"
+    finally:
+        a.close()
+
+
+def test_fd_path_hands_what_the_kernel_does_not_take_to_pyserial():
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        port = FdPort.__new__(FdPort)
+        ScriptPort.__init__(port)
+        port.fileno = lambda: w  # type: ignore[method-assign]
+        c = McuClient("pipe", timeout=SHORT, serial_port=port)
+        big = b"\x01" * (1 << 20)  # more than a pipe holds
+        c._write(big)
+        assert len(port.tx) > 0 and len(port.tx) < len(big)  # the rest went to pyserial's write
+        assert c.stats.bytes_tx == 1 + len(big)
+        # a full pipe: the kernel takes nothing, pyserial gets it all
+        c._write(b"\x02\x03")
+        assert bytes(port.tx[-2:]) == b"\x02\x03"
+    finally:
+        os.close(r)
+        os.close(w)
+
+
+def test_fd_read_errors_are_link_errors():
+    # a pty master whose slave side is closed: select says readable, read fails (EIO)
+    master, slave = os.openpty()
+    tty.setraw(slave)  # no echo of the client's first delimiter
+    try:
+        port = ScriptPort()
+        port.fileno = lambda: master  # type: ignore[attr-defined]
+        c = McuClient("pty", timeout=SHORT, serial_port=port)
+        os.close(slave)
+        with pytest.raises(McuLinkError) as e:
+            c.poll(SHORT)
+        assert str(e.value).startswith("read from 'pty' failed: ")
+    finally:
+        os.close(master)
+
+
+def test_a_read_that_fails_in_pyserial_is_a_link_error():
+    class Bad(ScriptPort):
+        def read(self, n):  # type: ignore[no-untyped-def]
+            raise OSError("gone")
+
+    c = McuClient("bad", timeout=SHORT, serial_port=Bad())
+    with pytest.raises(McuLinkError) as e:
+        c.poll()
+    assert str(e.value) == "read from 'bad' failed: gone"
+
+
+def test_polling_without_an_fd_waits_a_little_for_bytes():
+    calls = []
+
+    class Late(ScriptPort):
+        def read(self, n):  # type: ignore[no-untyped-def]
+            calls.append(n)
+            if len(calls) == 3:  # poll(1.0)'s second look, after the short sleep, finds a frame
+                return reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields()))
+            return b""
+
+    c = McuClient("late", timeout=SHORT, serial_port=Late())
+    assert c.poll(0.0) == 0 and len(calls) == 1  # no wait: one look
+    assert c.poll(1.0) == 1 and len(calls) == 3 and calls[-1] == 65536
