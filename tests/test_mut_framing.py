@@ -233,12 +233,12 @@ def test_each_kind_of_bad_block_is_counted_in_its_own_counter():
     d = FrameDecoder()
     out = d.feed(b"\x05ab\x00"  # COBS: the group runs past the end
                  + spec.wire(bad_crc) + spec.wire(bad_crc)
-                 + spec.wire(short)
-                 + spec.wire(good))
-    assert [f.payload for f in out] == [b"abc"]
+                 + spec.wire(short) + spec.wire(short)
+                 + spec.wire(good) + spec.wire(good))
+    assert [f.payload for f in out] == [b"abc", b"abc"]
     s = d.stats
-    assert (s.cobs_errors, s.crc_errors, s.length_errors, s.oversize, s.frames_ok) == (1, 2, 1, 0, 1)
-    assert s.corrupted == 4 and s.as_dict()["corrupted"] == 4
+    assert (s.cobs_errors, s.crc_errors, s.length_errors, s.oversize, s.frames_ok) == (1, 2, 2, 0, 2)
+    assert s.corrupted == 5 and s.as_dict()["corrupted"] == 5
 
 
 def _block_of(n: int) -> bytes:
