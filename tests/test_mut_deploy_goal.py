@@ -1,0 +1,222 @@
+"""Goals-only deploy (``deploy --on-mcu``) at its edges (issue 16), with the scripted client and
+fake clock of test_mut_deploy.py: every check before ENABLE (each option at 0, an MCU without
+the POLICY_ON_MCU flag, a latched fault), a refused goal that disables, and every outcome of the
+watch loop, with whether it disables the arm."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from policy_stubs import RATE_HZ, write_policy
+from test_mut_deploy import NEVER_M, FakeTime, LoopClient, info, nack, names, state
+
+import dhlearn.deploy_goal as DG
+from dhlearn.deploy import DeployError
+from dhlearn.deploy_goal import deploy_on_mcu
+from dhlearn.policy.runtime import PolicyRuntime
+from dhlearn.protocol.client import McuLinkError, McuTimeoutError
+from dhlearn.protocol.messages import ErrorCode, Implementation, InfoFlags, McuState, StatusFlags
+
+GOAL = [0.1, 0.2, 0.3]  # the stub graph's FK is the origin: 0.37 m away, never within 5 mm
+AT_TOOL = [0.0, 0.0, 0.0]  # where the stub's tool point is: within at once
+DT = 1.0 / RATE_HZ  # 50 ms: goals-only mode runs at the policy's own rate
+GOAL_STATUS = StatusFlags.SESSION | StatusFlags.GOAL_MODE
+
+
+@pytest.fixture(scope="module")
+def runtime(tmp_path_factory) -> PolicyRuntime:
+    return PolicyRuntime(write_policy(tmp_path_factory.mktemp("mut_deploy_goal")))
+
+
+@pytest.fixture
+def clock(monkeypatch) -> FakeTime:
+    c = FakeTime()
+    c.t = 0.0
+    monkeypatch.setattr(DG, "time", c)
+    return c
+
+
+def ginfo(**kw):  # type: ignore[no-untyped-def]
+    base = dict(flags=int(InfoFlags.POLICY_ON_MCU), implementation=Implementation.PYTHON_SIM)
+    base.update(kw)
+    return info(**base)
+
+
+class GoalClient(LoopClient):
+    def __init__(self, inf=None, states=None, **kw):  # type: ignore[no-untyped-def]  # noqa: D107
+        super().__init__(inf or ginfo(), states or [state(status=GOAL_STATUS)], **kw)
+        self.goals: list = []
+
+    def heartbeat(self):  # type: ignore[no-untyped-def]
+        self.calls.append("heartbeat")
+        self._maybe_fail("heartbeat")
+        return 0
+
+    def set_goal(self, goal, timeout=None):  # type: ignore[no-untyped-def]
+        self.calls.append("set_goal")
+        self._maybe_fail("set_goal")
+        self.goals.append(np.array(goal))
+
+
+# ----------------------------------------------------------------------------- before ENABLE
+
+
+def test_an_mcu_without_an_on_board_policy_is_refused_before_enable(runtime):
+    c = GoalClient(ginfo(flags=int(InfoFlags.SIGNING_REQUIRED)))
+    with pytest.raises(DeployError) as e:
+        deploy_on_mcu(runtime, c, GOAL)
+    assert str(e.value) == ("the MCU on 'loop://mcu' (PYTHON_SIM) carries no policy (INFO flag POLICY_ON_MCU unset): "
+                            "build the firmware with make POLICY=dir, or run dhlearn mcu-sim --policy policy.onnx; "
+                            "nothing was enabled")
+    assert names(c) == ["handshake"]
+
+
+@pytest.mark.parametrize("option", ["tol_m", "timeout_s", "link_timeout_s"])
+def test_positive_options_at_zero_and_the_smallest_positive(runtime, option, clock):
+    c = GoalClient()
+    with pytest.raises(DeployError, match=r"^tol_m, timeout_s and link_timeout_s must be > 0 and hold_periods >= 1$"):
+        deploy_on_mcu(runtime, c, GOAL, **{option: 0.0})
+    assert c.calls == []
+    r = deploy_on_mcu(runtime, GoalClient(), GOAL, **{option: 5e-324})
+    assert r.outcome in ("success", "timeout")
+
+
+def test_hold_periods_at_zero_and_one(runtime, clock):
+    with pytest.raises(DeployError, match="hold_periods >= 1"):
+        deploy_on_mcu(runtime, GoalClient(), GOAL, hold_periods=0)
+    assert deploy_on_mcu(runtime, GoalClient(), AT_TOOL, hold_periods=1).outcome == "success"
+
+
+@pytest.mark.parametrize("goal", [[0.1, 0.2], [0.1, math.nan, 0.3], [0.0, 0.0, 1.0 + 1e-9]])
+def test_the_goal_is_checked_before_the_mcu_is_asked(runtime, goal):
+    c = GoalClient()
+    with pytest.raises(DeployError, match=r"^(the goal must be 3 finite numbers|goal \[)"):
+        deploy_on_mcu(runtime, c, goal)
+    assert c.calls == []
+
+
+@pytest.mark.parametrize("s, text", [(McuState.FAULT, "watchdog tripped"), (McuState.ESTOP, "e-stop")])
+def test_a_latched_fault_is_refused_before_enable(runtime, s, text):
+    c = GoalClient(states=[state(state=s)])
+    with pytest.raises(DeployError, match=rf"{text}.*check the arm, then clear it \(dhlearn mcu clear --port loop://mcu\)"):
+        deploy_on_mcu(runtime, c, GOAL)
+    assert names(c) == ["handshake", "get_state"]
+
+
+def test_no_state_before_enable_is_a_deploy_error(runtime):
+    c = GoalClient(fail={"get_state": McuTimeoutError("silent")})
+    with pytest.raises(DeployError, match=r"^no JOINT_STATE from 'loop://mcu': silent$"):
+        deploy_on_mcu(runtime, c, GOAL, link_timeout_s=0.2)
+    assert c.calls[0] == ("handshake", runtime.meta, 0.5)
+
+
+@pytest.mark.parametrize("where", ["enable", "set_goal"])
+def test_a_refused_enable_or_goal_disables_and_is_a_deploy_error(runtime, where):
+    c = GoalClient(fail={where: nack(ErrorCode.NO_POLICY)})
+    with pytest.raises(DeployError, match=r"^the MCU refused the goal: "):
+        deploy_on_mcu(runtime, c, GOAL)
+    assert names(c)[-1] == "disable"
+    c = GoalClient(fail={where: nack(ErrorCode.NO_POLICY), "disable": McuTimeoutError("gone")})
+    with pytest.raises(DeployError, match=r"^the MCU refused the goal: "):
+        deploy_on_mcu(runtime, c, GOAL)
+
+
+def test_the_goal_sent_is_the_checked_float64_goal(runtime, clock):
+    c = GoalClient()
+    deploy_on_mcu(runtime, c, [[0.1], [0.2], [0.3]])
+    (g,) = c.goals
+    assert g.dtype == np.float64 and g.tolist() == [0.1, 0.2, 0.3]
+
+
+# ----------------------------------------------------------------------------- the watch loop
+
+
+def test_success_heartbeats_every_period_and_disables(runtime, clock):
+    c = GoalClient()
+    r = deploy_on_mcu(runtime, c, AT_TOOL, hold_periods=3)
+    assert r.outcome == "success" and r.steps == 0 and r.targets.shape == (0, 3)
+    assert r.message == "tool within 5 mm of the goal (policy on the MCU) for 3 periods; arm disabled (holding)"
+    assert names(c) == ["handshake", "get_state", "enable", "set_goal"] + ["heartbeat", "get_state"] * 3 + ["disable"]
+    assert r.t.tolist() == [0.0, DT, 2 * DT] and clock.slept == [DT, DT]
+    assert r.mcu == {"fw_version": "0.3.0", "implementation": "PYTHON_SIM", "limits_hash": r.mcu["limits_hash"],
+                     "servo_rate_hz": 1000, "state_rate_hz": 0, "watchdog_ms": 200, "mode": "on_mcu"}
+    assert r.q.shape == (3, 3) and r.tool.shape == (3, 3) and r.cycle_s.shape == (3,) and r.wall_s >= 0
+
+
+def test_timeout_and_benchmark_runs(runtime, clock):
+    c = GoalClient()
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M, timeout_s=4 * DT)
+    assert r.outcome == "timeout" and names(c)[-1] == "disable"
+    assert r.t[-1] >= 4 * DT > r.t[-2] and len(r.t) in (5, 6)
+    assert r.message == f"goal not reached within {4 * DT:g} s; arm disabled (holding)"
+    r = deploy_on_mcu(runtime, GoalClient(), GOAL, stop_on_success=False, timeout_s=2 * DT)
+    assert r.outcome == "success" and r.message == f"ran {2 * DT:g} s as asked; arm disabled (holding)"
+
+
+@pytest.mark.parametrize("s", [McuState.FAULT, McuState.DISABLED])
+def test_leaving_enabled_ends_without_disable(runtime, clock, s):
+    c = GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS), state(state=s)])
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "fault" and r.message == DG._left_enabled_text(SimpleNamespace(state=s), 200, "loop://mcu")
+    assert "disable" not in names(c) and len(r.t) == 1
+
+
+def test_leaving_goal_mode_ends_with_disable(runtime, clock):
+    c = GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS), state(status=StatusFlags.SESSION)])
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "fault" and names(c)[-1] == "disable" and len(r.t) == 2
+    assert r.message == "the MCU left goals-only mode (its policy output was refused?); it holds the arm"
+
+
+@pytest.mark.parametrize("code, outcome, disabled", [(ErrorCode.ESTOPPED, "fault", False),
+                                                     (ErrorCode.BAD_SESSION, "refused", True)])
+def test_a_nack_in_the_loop(runtime, clock, code, outcome, disabled):
+    e = nack(code)
+    c = GoalClient(fail={"heartbeat": [None, e]})
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert (r.outcome, r.message) == (outcome, DG._nack_outcome(e, "loop://mcu")[1])
+    assert (names(c)[-1] == "disable") is disabled
+
+
+@pytest.mark.parametrize("err", [McuTimeoutError("late"), McuLinkError("unplugged")])
+def test_link_lost(runtime, clock, err):
+    c = GoalClient(fail={"get_state": [None, None, None, err]})
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "link_lost" and "disable" not in names(c) and len(r.t) == 2
+    assert r.message == (f"link lost: {err}. The MCU's watchdog (200 ms without a command) holds the arm and "
+                         "latches a fault; restore the link, check the arm, then dhlearn mcu clear --port loop://mcu")
+
+
+def test_ctrl_c_disables(runtime, clock):
+    c = GoalClient(fail={"heartbeat": [None, KeyboardInterrupt()]})
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "interrupted" and names(c)[-1] == "disable"
+
+
+def test_echo_every_half_second(runtime, clock):
+    lines: list[str] = []
+    deploy_on_mcu(runtime, GoalClient(), GOAL, tol_m=NEVER_M, timeout_s=1.2, echo=lines.append)
+    ts = [float(ln.split()[1]) for ln in lines]
+    assert len(ts) == 2 and 0.5 <= ts[0] <= 0.5 + DT and 0.5 <= ts[1] - ts[0] <= 0.5 + DT
+    assert lines[0].endswith("mm (policy on the MCU)") and "tool error   374.17 mm" in lines[0]
+
+
+# 0.05 s is not exact in binary: the bound itself (late == 2 periods) is tried at 1024 Hz in test_mut_deploy
+@pytest.mark.parametrize("late, overruns", [(1.5 * DT, 0), (2.5 * DT, 1)])
+def test_a_late_period_restarts_the_schedule(runtime, clock, late, overruns):
+    c = GoalClient()
+    k = {"n": 0}
+    real = c.get_state
+
+    def slow(timeout=None):  # type: ignore[no-untyped-def]
+        k["n"] += 1
+        if k["n"] == 3:  # the second period's state comes late
+            clock.advance(late)
+        return real(timeout)
+
+    c.get_state = slow  # type: ignore[method-assign]
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M, timeout_s=6 * DT)
+    assert r.overruns == overruns
