@@ -18,6 +18,7 @@ import math
 import os
 import socket
 import struct
+import time
 import tty
 
 import numpy as np
@@ -221,10 +222,10 @@ def test_close_ends_the_session_once_and_then_the_client_refuses_io():
     n = len(port.frames)
     c.close()
     assert len(port.frames) == n
-    with pytest.raises(McuLinkError, match="client is closed"):
-        c._write(b"\x00")
-    with pytest.raises(McuLinkError, match="client is closed"):
-        c.poll()
+    for call in (lambda: c._write(b"\x00"), c.poll):
+        with pytest.raises(McuLinkError) as e:
+            call()
+        assert str(e.value) == "client is closed"
 
 
 def test_close_without_a_session_or_with_disable_on_close_off_sends_nothing():
@@ -346,6 +347,12 @@ def test_hello_without_a_handshake_keeps_the_session_it_opened():
     info = c.hello(HASH, 6)
     assert info.session_id == 77 and c.session_id == 77 and c.n_joints is None
     assert sent(port) == (spec.HELLO, 0, spec.p_hello(HASH, 6))
+    c.heartbeat()  # the session's counters start at 1
+    assert sent(port)[2] == spec.p_session(77, 1)
+    c.heartbeat()
+    c.hello(HASH, 6)  # a new HELLO: counters from 1 again
+    c.heartbeat()
+    assert sent(port)[2] == spec.p_session(77, 1)
     port.on_write = answer_hello(session_id=78, hello_ok=0)
     c.hello()
     assert c.session_id == 0 and sent(port)[2] == spec.p_hello(0, 0)
@@ -359,9 +366,10 @@ def test_hello_answered_with_a_nack():
         def on_write(port, data):  # type: ignore[no-untyped-def]
             for f in FrameDecoder().feed(data):
                 if f.msg_type == spec.HELLO:
-                    # a NACK of another type and of another seq first: not the answer
-                    port.rx += reply(spec.NACK, 0, struct.pack("<HBBBB", f.seq, spec.ENABLE, code, detail, 0))
-                    port.rx += reply(spec.NACK, 1, struct.pack("<HBBBB", f.seq + 1, spec.HELLO, code, detail, 0))
+                    # a NACK of another type and one of another seq first: not the answer (BAD_LENGTH)
+                    bad = int(ErrorCode.BAD_LENGTH)
+                    port.rx += reply(spec.NACK, 0, struct.pack("<HBBBB", f.seq, spec.ENABLE, bad, 0, 0))
+                    port.rx += reply(spec.NACK, 1, struct.pack("<HBBBB", f.seq + 1, spec.HELLO, bad, 0, 0))
                     port.rx += reply(spec.NACK, 2, struct.pack("<HBBBB", f.seq, spec.HELLO, code, detail, 0))
         return on_write
 
@@ -372,8 +380,8 @@ def test_hello_answered_with_a_nack():
     c, port = script_client(nack(int(ErrorCode.UNSIGNED), 0))
     with pytest.raises(McuNackError) as e2:
         c.hello()
-    assert e2.value.nack.code == ErrorCode.UNSIGNED and "HELLO" in str(e2.value)
-    assert type(e2.value) is McuNackError
+    assert e2.value.nack.code == ErrorCode.UNSIGNED and str(e2.value) == "MCU refused HELLO: UNSIGNED (detail 0)"
+    assert type(e2.value) is McuNackError and len(c._replies) == 2  # the decoys stay
 
 
 def test_hello_answered_in_another_protocol_version():
@@ -495,7 +503,8 @@ def test_wait_ack_raises_on_nack():
     c.handshake(CFG)  # not enabled: targets are refused NOT_ENABLED
     with pytest.raises(McuNackError) as e:
         c.set_joint_targets(CFG.home, wait_ack=True)
-    assert e.value.nack.code == ErrorCode.NOT_ENABLED and "SET_JOINT_TARGETS" in str(e.value)
+    assert e.value.nack.code == ErrorCode.NOT_ENABLED
+    assert str(e.value) == "MCU refused SET_JOINT_TARGETS: NOT_ENABLED (detail 0)"
 
 
 def test_target_and_echo_books_are_bounded():
@@ -585,7 +594,6 @@ def test_replies_are_matched_by_seq_and_a_nack_raises_with_the_command_name():
         c.enable()
     assert e.value.nack == Nack(seq=1, msg_type=spec.ENABLE, code=int(ErrorCode.FAULT_LATCHED), detail=0)
     assert "ENABLE" in str(e.value) and c.stats.nacks == 1 and list(c.nacks) == [e.value.nack]
-    assert not c._enabled_here
     assert len(c._replies) == 1 and c._replies[0].seq == 8  # the other ACK stays for its own waiter
 
 
@@ -759,3 +767,241 @@ def test_polling_without_an_fd_waits_a_little_for_bytes():
     c = McuClient("late", timeout=SHORT, serial_port=Late())
     assert c.poll(0.0) == 0 and len(calls) == 1  # no wait: one look
     assert c.poll(1.0) == 1 and len(calls) == 3 and calls[-1] == 65536
+
+
+# ----------------------------------------------------------------------------- errors and timeouts, each call
+
+
+def test_nack_error_carries_code_detail_and_names_them():
+    e = McuNackError(Nack(seq=3, msg_type=0x10, code=int(ErrorCode.OUT_OF_RANGE), detail=2), "SET_JOINT_TARGETS")
+    assert e.code is ErrorCode.OUT_OF_RANGE and e.detail == 2 and e.nack.seq == 3
+    assert str(e) == "MCU refused SET_JOINT_TARGETS: OUT_OF_RANGE (detail 2)"
+    u = McuNackError(Nack(seq=3, msg_type=0x10, code=200, detail=0), "ENABLE")
+    assert u.code == 200 and not isinstance(u.code, ErrorCode) and str(u) == "MCU refused ENABLE: error 200 (detail 0)"
+
+
+CALLS = {
+    "enable": lambda c, t: c.enable(timeout=t),
+    "disable": lambda c, t: c.disable(timeout=t),
+    "end_session": lambda c, t: c.end_session(timeout=t),
+    "estop": lambda c, t: c.estop(timeout=t),
+    "clear": lambda c, t: c.clear(timeout=t),
+    "set_gripper": lambda c, t: c.set_gripper(0.01, timeout=t),
+    "set_goal": lambda c, t: c.set_goal([0.1, 0.0, 0.3], timeout=t),
+    "targets_ack": lambda c, t: c.set_joint_targets(CFG.home, wait_ack=True, timeout=t),
+    "exchange": lambda c, t: c.exchange(CFG.home, timeout=t),
+    "wait_state": lambda c, t: c.wait_state(c.set_joint_targets(CFG.home), timeout=t),
+    "read_state": lambda c, t: c.read_state(timeout=t),
+    "get_state": lambda c, t: c.get_state(timeout=t),
+    "hello": lambda c, t: c.hello(timeout=t),
+    "handshake": lambda c, t: c.handshake(CFG, timeout=t),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CALLS))
+def test_every_call_waits_its_own_timeout(name):
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    port.on_write = None  # silent from now on
+    c.timeout = 0.2
+    with pytest.raises(McuTimeoutError) as e:
+        CALLS[name](c, 0.011)
+    assert "within 0.011 s" in str(e.value)
+    # and without one, the client's default
+    c2, port2 = script_client(answer_hello())
+    c2.handshake(CFG)
+    port2.on_write = None
+    with pytest.raises(McuTimeoutError) as e:
+        CALLS[name](c2, None)
+    assert f"within {SHORT:.3f} s" in str(e.value)
+
+
+def test_wait_state_raises_only_for_the_nack_of_its_own_frame():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    counter = c.set_joint_targets(CFG.home)
+    seq = c._target_seqs[counter]
+    # a NACK of that seq but another type, and one of this type but another seq: neither is the answer
+    port.rx += reply(spec.NACK, 0, struct.pack("<HBBBB", seq, spec.HEARTBEAT, int(ErrorCode.STALE_COUNTER), 0, 0))
+    port.rx += reply(spec.NACK, 1, struct.pack("<HBBBB", seq + 1, spec.SET_JOINT_TARGETS, 4, 0, 0))
+    with pytest.raises(McuTimeoutError):
+        c.wait_state(counter, timeout=0.01)
+    assert len(c._replies) == 2
+    port.rx += reply(spec.NACK, 2, struct.pack("<HBBBB", seq, spec.SET_JOINT_TARGETS, 4, 1, 0))
+    with pytest.raises(McuNackError) as e:
+        c.wait_state(counter, timeout=0.01)
+    assert str(e.value) == "MCU refused SET_JOINT_TARGETS: OUT_OF_RANGE (detail 1)"
+    assert len(c._replies) == 2  # only the answer was taken
+
+
+def test_a_state_returned_by_wait_state_is_not_returned_again_by_read_state():
+    c, port, fw = sim()
+    c.handshake(CFG)
+    c.enable()
+    st = c.exchange(CFG.home)
+    assert c.latest_state == st
+    with pytest.raises(McuTimeoutError):
+        c.read_state(timeout=0.01)
+
+
+def test_the_nack_of_hello_is_taken_from_the_replies():
+    def on_write(port, data):  # type: ignore[no-untyped-def]
+        for f in FrameDecoder().feed(data):
+            if f.msg_type == spec.HELLO:
+                port.rx += reply(spec.NACK, 0, struct.pack("<HBBBB", f.seq, spec.HELLO, int(ErrorCode.UNSIGNED), 0, 0))
+
+    c, port = script_client(on_write)
+    with pytest.raises(McuNackError):
+        c.hello()
+    assert len(c._replies) == 0 and len(c.nacks) == 1
+
+
+def test_targets_are_read_as_float64_whatever_they_are_given_as():
+    c, port, fw = sim()
+    c.handshake(CFG)
+    c.enable()
+    text = [str(v) for v in CFG.home]
+    c.set_joint_targets(text)  # numbers as text (a CSV row): converted, not refused
+    assert sent(port)[2] == spec.p_targets(c.session_id, c._counter, list(CFG.home), 0)
+    from decimal import Decimal
+
+    c.set_joint_targets([Decimal(str(v)) for v in CFG.home])
+    assert sent(port)[2] == spec.p_targets(c.session_id, c._counter, list(CFG.home), 0)
+
+
+def test_limits_mismatch_names_the_config_and_its_source():
+    c, port = script_client(answer_hello(limits_hash=HASH ^ 2))
+    with pytest.raises(LimitsMismatchError) as e:
+        c.handshake(CFG)
+    assert str(e.value) == (f"MCU limits hash 0x{HASH ^ 2:08x} != 0x{HASH:08x} of config 'paper6r' ({CFG.source}): "
+                            "the firmware was built for other joint limits or velocities")
+    c, port = script_client(answer_hello(n_joints=5))
+    with pytest.raises(LimitsMismatchError) as e:
+        c.handshake(CFG)
+    assert str(e.value) == f"MCU has 5 joints, config 'paper6r' ({CFG.source}) has 6"
+
+
+def test_session_commands_before_any_handshake_name_the_missing_handshake():
+    c, port = script_client()
+    for call in (c.heartbeat, c.disable, c.clear, c.end_session):
+        with pytest.raises(NotHandshakenError) as e:
+            call()
+        assert str(e.value) == "call handshake(config) first: no motion before a checked handshake"
+    assert port.frames == []
+
+
+def test_a_signing_client_signs_every_frame_and_the_firmware_accepts_them():
+    clock = Clock()
+    fw = Firmware(CFG, FirmwareSettings(state_rate_hz=0, watchdog_periods=1000), key=KEY)
+    port = SimPort(fw, clock)
+    c = McuClient("signed", timeout=SHORT, serial_port=port, key=KEY)
+    assert c.signing
+    c.handshake(CFG)
+    c.enable()
+    st = c.exchange(np.asarray(CFG.home) + 0.01)
+    assert st.last_target_counter == c._counter and fw.counters.rx_rejected == 0
+    c.estop()
+    assert fw.state == 3
+    ts = []
+    for f in port.frames:
+        assert f.signed and f.seq == len(ts)
+        assert spec.body(f.msg_type, f.seq, f.payload, key=KEY, timestamp=f.timestamp)[:-4] == \
+            f.signed_data + f.mac  # the MAC is HMAC-SHA256(key, header | payload | timestamp)[:8]
+        ts.append(f.timestamp)
+    assert ts == sorted(set(ts)) and len(ts) == 4
+    # an unsigned client is refused by that firmware
+    c2 = McuClient("unsigned", timeout=SHORT, serial_port=SimPort(fw, clock))
+    with pytest.raises(McuNackError) as e:
+        c2.hello(HASH, 6)
+    assert e.value.code == ErrorCode.UNSIGNED and not c2.signing
+
+
+class FakeTime:
+    """The client's clock: only sleeping advances it."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+class Counting(ScriptPort):
+    """Gives a frame at the n-th read; fails the test (as a link error) after too many reads."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.reads, self.at = 0, at
+
+    def read(self, n):  # type: ignore[no-untyped-def]
+        self.reads += 1
+        if self.reads > 10_000:
+            raise OSError("read 10000 times: the wait never ended")
+        if self.reads == self.at:
+            return reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields(t_us=77)))
+        return b""
+
+
+def test_a_zero_timeout_looks_once_and_gives_up(monkeypatch):
+    import dhlearn.protocol.client as C
+
+    monkeypatch.setattr(C, "time", FakeTime())
+    port = Counting(at=0)
+    c = McuClient("x", timeout=SHORT, serial_port=port)
+    with pytest.raises(McuTimeoutError) as e:
+        c.read_state(timeout=0.0)
+    assert "within 0.000 s" in str(e.value) and port.reads == 1
+
+
+def test_the_wait_polls_until_the_answer_comes_within_the_timeout(monkeypatch):
+    import dhlearn.protocol.client as C
+
+    clock = FakeTime()
+    monkeypatch.setattr(C, "time", clock)
+    port = Counting(at=5)
+    c = McuClient("x", timeout=SHORT, serial_port=port)
+    t0 = clock.t
+    assert c.read_state(timeout=0.5).t_us == 77
+    assert port.reads == 5 and clock.t - t0 == pytest.approx(2 * 0.0005)  # two short sleeps on the way
+    # the same answer after the deadline is a timeout
+    port2 = Counting(at=10_001)
+    c2 = McuClient("y", timeout=SHORT, serial_port=port2)
+    t0 = clock.t
+    with pytest.raises(McuTimeoutError):
+        c2.read_state(timeout=0.002)
+    assert clock.t - t0 == pytest.approx(0.002, abs=0.0005 + 1e-12)
+
+
+def test_poll_and_the_first_look_do_not_wait_on_a_silent_fd():
+    a, b = socket.socketpair()
+    try:
+        c = McuClient("fd", timeout=SHORT, serial_port=FdPort(a))
+        t0 = time.perf_counter()
+        assert c.poll() == 0
+        with pytest.raises(McuTimeoutError):
+            c.read_state(timeout=0.01)
+        # generous for a loaded machine; a wait of a second (a default of 1 s) would exceed it
+        assert time.perf_counter() - t0 < 0.5
+    finally:
+        a.close()
+        b.close()
+
+
+def test_every_counter_counts_each_event():
+    c, port = script_client()
+    js = lambda seq: reply(spec.JOINT_STATE, seq, spec.p_joint_state(js_fields()))  # noqa: E731
+    nk = lambda seq: reply(spec.NACK, seq, struct.pack("<HBBBB", 1, spec.HEARTBEAT, int(ErrorCode.NOT_ENABLED), 0, 0))  # noqa: E731
+    port.rx += (js(0) + js(3) + js(7)  # two gaps: 2 + 3 frames lost
+                + js(7) + js(7)  # two duplicates: out of order
+                + reply(spec.INFO, 8, b"", version=1) + reply(spec.INFO, 9, b"", version=3)  # two foreign versions
+                + reply(0x99, 10, b"") + reply(0x98, 11, b"")  # two unknown types
+                + reply(spec.JOINT_STATE, 12, b"") + reply(spec.ACK, 13, b"\x00") + reply(spec.NACK, 14, b"")  # three bad
+                + nk(15) + nk(16))
+    assert c.poll() == 14
+    s = c.stats
+    assert (s.seq_gaps, s.frames_lost, s.out_of_order) == (2, 5, 2)
+    assert (s.version_mismatch, s.unknown_type, s.bad_payload, s.nacks, s.states) == (2, 2, 3, 2, 5)
+    assert s.dropped == 2 + 2 + 3 and len(c.nacks) == 2 and c._state_count == 5

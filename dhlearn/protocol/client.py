@@ -218,7 +218,6 @@ class McuClient:
         # counter -> the first JOINT_STATE echoing it: the MCU's reply on accepting the target
         # (a later stream frame echoes it too, with a later t_us)
         self._first_echo: dict[int, JointState] = {}
-        self._enabled_here = False
         self._closed = False
         # a lone delimiter ends whatever partial frame the MCU may have buffered
         self._write(b"\x00")
@@ -273,7 +272,6 @@ class McuClient:
     def forget_session(self) -> None:
         """Drop the session (e.g. a JOINT_STATE showed none open); a new handshake opens one."""
         self._session = 0
-        self._enabled_here = False
 
     def _tag(self) -> dict[str, int]:
         """session_id and the next counter for a session command."""
@@ -312,7 +310,7 @@ class McuClient:
         :class:`ProtocolVersionError` if the MCU speaks another protocol version."""
         self._foreign_version = None
         self._infos.clear()
-        self._session, self._counter, self._enabled_here = 0, 0, False  # HELLO ends any session
+        self._session, self._counter = 0, 0  # HELLO ends any session
         seq = self._send(Hello(limits_hash=limits_hash & 0xFFFFFFFF, n_joints=n_joints))
 
         def got() -> Info | None:
@@ -392,26 +390,20 @@ class McuClient:
     def enable(self, timeout: float | None = None) -> Ack:
         """ENABLE (the MCU starts holding its current position as the target)."""
         self._require_handshake()
-        ack = self._command(Enable(**self._tag()), timeout)
-        self._enabled_here = True
-        return ack
+        return self._command(Enable(**self._tag()), timeout)
 
     def disable(self, timeout: float | None = None) -> Ack:
-        ack = self._command(Disable(**self._tag()), timeout)
-        self._enabled_here = False
-        return ack
+        return self._command(Disable(**self._tag()), timeout)
 
     def end_session(self, timeout: float | None = None) -> Ack:
         """END_SESSION: the MCU holds and disables the arm; the next host may HELLO."""
         ack = self._command(EndSession(**self._tag()), timeout)
-        self._session, self._enabled_here = 0, False
+        self._session = 0
         return ack
 
     def estop(self, timeout: float | None = None) -> Ack:
         """Latching emergency stop; allowed at any time, even before a handshake."""
-        ack = self._command(Estop(), timeout)
-        self._enabled_here = False
-        return ack
+        return self._command(Estop(), timeout)
 
     def clear(self, timeout: float | None = None) -> Ack:
         """Clear latched faults (watchdog, e-stop); the MCU goes to DISABLED. Needs a session
