@@ -20,6 +20,7 @@ import socket
 import struct
 import time
 import tty
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -69,6 +70,7 @@ class ScriptPort:
         self.flushed = 0
 
     def write(self, data: bytes) -> int:
+        self.writes = getattr(self, "writes", 0) + 1
         self.tx += data
         self.frames += self._dec.feed(data)
         if self.on_write is not None:
@@ -693,12 +695,13 @@ def test_fd_path_reads_and_writes_through_the_fd():
         port = FdPort(a)
         c = McuClient("fd", timeout=SHORT, serial_port=port)
         assert c._fd == a.fileno()
-        assert b.recv(16) == b"\x00" and port.tx == b""  # written straight to the fd
+        assert b.recv(16) == b"\x00" and port.tx == b"" and getattr(port, "writes", 0) == 0  # straight to the fd
         b.sendall(reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields(t_us=5))))
         assert c.read_state().t_us == 5
         assert c.poll(0.0) == 0
         b.sendall(reply(spec.JOINT_STATE, 1, spec.p_joint_state(js_fields(t_us=6))))
         assert c.poll(SHORT) == 1 and c.latest_state.t_us == 6
+        assert c.stats.bytes_rx == 2 * len(reply(spec.JOINT_STATE, 1, spec.p_joint_state(js_fields(t_us=6))))
         b.close()
         with pytest.raises(McuLinkError) as e:
             c.poll(SHORT)
@@ -1005,3 +1008,57 @@ def test_every_counter_counts_each_event():
     assert (s.seq_gaps, s.frames_lost, s.out_of_order) == (2, 5, 2)
     assert (s.version_mismatch, s.unknown_type, s.bad_payload, s.nacks, s.states) == (2, 2, 3, 2, 5)
     assert s.dropped == 2 + 2 + 3 and len(c.nacks) == 2 and c._state_count == 5
+
+
+def test_opening_a_url_passes_the_documented_defaults(monkeypatch):
+    import serial
+
+    seen = {}
+
+    def fake(url, **kw):  # type: ignore[no-untyped-def]
+        seen.update(kw, url=url)
+        return ScriptPort()
+
+    monkeypatch.setattr(serial, "serial_for_url", fake)
+    c = McuClient("/dev/ttyTEST")
+    assert c.timeout == 0.5 and seen == dict(url="/dev/ttyTEST", baudrate=1_000_000, timeout=0, write_timeout=1.0)
+    McuClient("/dev/ttyTEST", timeout=2.5, baudrate=115200)
+    assert seen == dict(url="/dev/ttyTEST", baudrate=115200, timeout=0, write_timeout=2.5)
+
+
+def test_the_books_of_replies_infos_and_nacks_keep_the_newest():
+    c, port = script_client()
+    ack = lambda k: reply(spec.ACK, k & 0xFFFF, struct.pack("<HBBI", k, spec.ENABLE, 1, k))  # noqa: E731
+    port.rx += b"".join(ack(k) for k in range(300))
+    c.poll()
+    assert len(c._replies) == 256 and c._replies[0].seq == 300 - 256 and c._replies[-1].seq == 299
+    port.rx += b"".join(reply(spec.INFO, k, spec.p_info(info_fields(session_id=k + 1))) for k in range(300, 310))
+    c.poll()
+    assert len(c._infos) == 8 and [i.session_id for i in c._infos] == list(range(303, 311))
+    port.rx += b"".join(reply(spec.NACK, k, struct.pack("<HBBBB", k, spec.ENABLE, 5, k & 0xFF, 0))
+                        for k in range(310, 430))
+    c.poll()
+    assert len(c.nacks) == 100 and c.nacks[0].seq == 330 and c.nacks[-1].seq == 429 and c.stats.nacks == 120
+
+
+def test_a_spurious_wakeup_reads_nothing_and_corrupts_nothing(monkeypatch):
+    import dhlearn.protocol.client as C
+
+    a, b = socket.socketpair()
+    try:
+        c = McuClient("fd", timeout=SHORT, serial_port=FdPort(a))
+        frame = reply(spec.JOINT_STATE, 0, spec.p_joint_state(js_fields(t_us=9)))
+        b.sendall(frame)
+
+        def would_block(fd, n):  # type: ignore[no-untyped-def]
+            raise BlockingIOError()
+
+        # select says readable, the read would block (another reader, a spurious wake-up)
+        monkeypatch.setattr(C, "os", SimpleNamespace(read=would_block, write=os.write))
+        assert c.poll(SHORT) == 0 and c.stats.bytes_rx == 0
+        monkeypatch.setattr(C, "os", os)
+        assert c.poll(SHORT) == 1 and c.latest_state.t_us == 9 and c.stats.corrupted == 0
+        assert c.stats.bytes_rx == len(frame)
+    finally:
+        a.close()
+        b.close()
