@@ -59,6 +59,7 @@ class LoopClient(McuClient):
         self.accept_t_us = accept_t_us
         self.calls: list = []
         self.targets: list = []
+        self.timeouts: list = []  # (call, timeout) of every call that waits
         self._n_targets = 0
 
     def _maybe_fail(self, name: str) -> None:
@@ -79,15 +80,18 @@ class LoopClient(McuClient):
 
     def get_state(self, timeout=None):  # type: ignore[no-untyped-def]
         self.calls.append("get_state")
+        self.timeouts.append(("get_state", timeout))
         self._maybe_fail("get_state")
         return self.states.pop(0) if len(self.states) > 1 else self.states[0]
 
     def enable(self, timeout=None):  # type: ignore[no-untyped-def]
         self.calls.append("enable")
+        self.timeouts.append(("enable", timeout))
         self._maybe_fail("enable")
 
     def disable(self, timeout=None):  # type: ignore[no-untyped-def]
         self.calls.append("disable")
+        self.timeouts.append(("disable", timeout))
         self._maybe_fail("disable")
 
     def set_joint_targets(self, q, *, wait_ack=False, timeout=None):  # type: ignore[no-untyped-def]
@@ -99,6 +103,7 @@ class LoopClient(McuClient):
 
     def wait_state(self, counter, timeout=None):  # type: ignore[no-untyped-def]
         self.calls.append("wait_state")
+        self.timeouts.append(("wait_state", timeout))
         self._maybe_fail("wait_state")
         return SimpleNamespace(t_us=self.accept_t_us)
 
@@ -216,6 +221,8 @@ def test_end_of_period_at_each_bound():
     assert D._end_of_period(1, 0.0, **one, where=" (on the MCU)") == (
         "success", "tool within 5 mm of the goal (on the MCU); arm disabled (holding)")
     assert D._end_of_period(0, 0.0, **one) is None
+    assert D._end_of_period(2, 0.0, **dict(kw, hold_periods=2))[1] == (
+        "tool within 5 mm of the goal for 2 periods; arm disabled (holding)")
     # a benchmark run: success is not a reason to stop, the time is, and it is a success
     bench = dict(kw, stop_on_success=False)
     assert D._end_of_period(99, 1.0, **bench) is None
@@ -439,3 +446,16 @@ def test_settle_wait_sleeps_what_is_missing(runtime, clock):
                    accept_t_us=0)
     deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=2)
     assert clock.slept == [pytest.approx(1.0 / FAST_HZ), pytest.approx((NEED_US - 500) * 1e-6)]
+
+
+def test_every_wait_of_the_run_uses_the_link_timeout(runtime, clock):
+    c = LoopClient()
+    deploy(runtime, c, GOAL, rate_hz=EXACT_HZ, tol_m=NEVER_M, timeout_s=3 * DT, link_timeout_s=0.123)
+    kinds = {k for k, _ in c.timeouts}
+    assert kinds == {"get_state", "enable", "wait_state", "disable"}
+    assert all(t == 0.123 for _, t in c.timeouts), c.timeouts
+    # the re-handshake path too
+    c = LoopClient(fail={"enable": [nack(ErrorCode.NO_SESSION)]})
+    deploy(runtime, c, GOAL, rate_hz=EXACT_HZ, link_timeout_s=0.75)
+    assert [t for k, t in c.timeouts if k == "enable"] == [0.75, 0.75]
+    assert [x[2] for x in c.calls if isinstance(x, tuple)] == [0.75, 0.75]

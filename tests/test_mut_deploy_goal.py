@@ -57,6 +57,7 @@ class GoalClient(LoopClient):
 
     def set_goal(self, goal, timeout=None):  # type: ignore[no-untyped-def]
         self.calls.append("set_goal")
+        self.timeouts.append(("set_goal", timeout))
         self._maybe_fail("set_goal")
         self.goals.append(np.array(goal))
 
@@ -220,3 +221,14 @@ def test_a_late_period_restarts_the_schedule(runtime, clock, late, overruns):
     c.get_state = slow  # type: ignore[method-assign]
     r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M, timeout_s=6 * DT)
     assert r.overruns == overruns
+
+
+def test_every_wait_uses_the_link_timeout(runtime, clock):
+    c = GoalClient()
+    deploy_on_mcu(runtime, c, AT_TOOL, link_timeout_s=0.123)
+    assert {k for k, _ in c.timeouts} == {"get_state", "enable", "set_goal", "disable"}
+    assert all(t == 0.123 for _, t in c.timeouts), c.timeouts
+    c = GoalClient(fail={"set_goal": nack(ErrorCode.NO_POLICY)})
+    with pytest.raises(DeployError):
+        deploy_on_mcu(runtime, c, AT_TOOL, link_timeout_s=0.123)
+    assert c.timeouts[-1] == ("disable", 0.123)
