@@ -459,3 +459,15 @@ def test_every_wait_of_the_run_uses_the_link_timeout(runtime, clock):
     deploy(runtime, c, GOAL, rate_hz=EXACT_HZ, link_timeout_s=0.75)
     assert [t for k, t in c.timeouts if k == "enable"] == [0.75, 0.75]
     assert [x[2] for x in c.calls if isinstance(x, tuple)] == [0.75, 0.75]
+
+
+@pytest.mark.parametrize("rate, servo, need", [(1.0, 1000, 1_001_000), (1.0, 3, 1_333_334), (2.0, 0, 1_500_000),
+                                               (EXACT_HZ, 1000, 977 + 1000)])
+@pytest.mark.parametrize("short", [1, 0])
+def test_settle_bound_is_one_period_plus_one_servo_tick(runtime, clock, rate, servo, need, short):
+    moving = StatusFlags.SESSION | StatusFlags.MOVING
+    c = LoopClient(info(servo_rate_hz=servo, watchdog_ms=5000),
+                   states=[state(), state(t_us=5), state(status=moving, t_us=need - short), state(t_us=need)],
+                   accept_t_us=0)
+    r = deploy(runtime, c, GOAL, rate_hz=rate, hold_periods=2)
+    assert r.settle_waits == short
