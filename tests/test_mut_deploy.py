@@ -471,3 +471,10 @@ def test_settle_bound_is_one_period_plus_one_servo_tick(runtime, clock, rate, se
                    accept_t_us=0)
     r = deploy(runtime, c, GOAL, rate_hz=rate, hold_periods=2)
     assert r.settle_waits == short
+
+
+def test_a_moving_arm_before_any_target_is_not_waited_for(runtime, clock):
+    moving = StatusFlags.SESSION | StatusFlags.MOVING
+    c = LoopClient(states=[state(), state(status=moving, t_us=5), state(t_us=6)], accept_t_us=0)
+    r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=2)
+    assert r.outcome == "success" and r.settle_waits == 0
