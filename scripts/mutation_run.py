@@ -245,7 +245,7 @@ def killers(stage: Path, present: list[str], old_tests: list[str], names: list[s
 
 
 def run_module(module: str, tests: list[str], functions: list[str], jobs: int, previous: dict | None,
-               notes: list[dict]) -> dict:
+               notes: list[dict], name_killers: bool = True) -> dict:
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     if not (ROOT / module).exists():
         return dict(module=module, date=date, status="not run", reason=f"{module} is not in the tree (not landed)")
@@ -307,8 +307,12 @@ def run_module(module: str, tests: list[str], functions: list[str], jobs: int, p
         else:
             to_name.append((b, name))
         killed_now.append(b)
-    for (b, _), test in zip(to_name, killers(stage, present, old_tests, [n for _, n in to_name], jobs)):
-        b["killed_by"] = test
+    if name_killers:
+        for (b, _), test in zip(to_name, killers(stage, present, old_tests, [n for _, n in to_name], jobs)):
+            b["killed_by"] = test
+    else:  # one pytest run per mutant: minutes for a module with many; the run itself says it died
+        for b, _ in to_name:
+            b["killed_by"] = "(killed in this run; the killing test not looked up: --no-killer-names)"
 
     # a mutant no test reaches is a mutant not caught: it stays in the denominator
     score = 100.0 * (counts["killed"] + counts["timeout"]) / counts["tried"] if counts["tried"] else 0.0
@@ -422,6 +426,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--not-run", metavar="REASON",
                     help="run nothing: record the modules named as not run, for REASON (e.g. not landed yet)")
     ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
+    ap.add_argument("--no-killer-names", action="store_true",
+                    help="do not look up which test kills each first-run survivor (one pytest run per mutant)")
     args = ap.parse_args(argv)
 
     targets = read_targets()
@@ -453,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     for module in chosen:
         prev = None if args.reset_baseline else old.get(module)
-        r = run_module(module, *targets[module], args.jobs, prev, notes)
+        r = run_module(module, *targets[module], args.jobs, prev, notes, name_killers=not args.no_killer_names)
         if targets[module][1]:
             r["functions"] = targets[module][1]
         if r["status"] == "run":
