@@ -478,3 +478,12 @@ def test_a_moving_arm_before_any_target_is_not_waited_for(runtime, clock):
     c = LoopClient(states=[state(), state(status=moving, t_us=5), state(t_us=6)], accept_t_us=0)
     r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=2)
     assert r.outcome == "success" and r.settle_waits == 0
+
+
+def test_each_settle_wait_is_counted_and_uses_the_link_timeout(runtime, clock):
+    moving = StatusFlags.SESSION | StatusFlags.MOVING
+    c = LoopClient(states=[state(), state(t_us=5), state(status=moving, t_us=10), state(t_us=NEED_US),
+                           state(status=moving, t_us=20), state(t_us=NEED_US)], accept_t_us=0)
+    r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=3, link_timeout_s=0.123)
+    assert r.outcome == "success" and r.settle_waits == 2
+    assert [t for k, t in c.timeouts if k == "get_state"] == [0.123] * 6
