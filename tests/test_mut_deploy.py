@@ -487,3 +487,15 @@ def test_each_settle_wait_is_counted_and_uses_the_link_timeout(runtime, clock):
     r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=3, link_timeout_s=0.123)
     assert r.outcome == "success" and r.settle_waits == 2
     assert [t for k, t in c.timeouts if k == "get_state"] == [0.123] * 6
+
+
+def test_the_success_radius_is_exclusive(runtime, clock):
+    """|goal - tool| < tol_m: a tool exactly tol_m away is not within, one ulp more of radius is."""
+    g = np.asarray(GOAL)
+    q = np.array([0.1, 0.2, 0.3])
+    d = float(np.linalg.norm(g - runtime.step(q, q, g).tool_position))  # the identity graph's float32 rounding
+    assert d > 0
+    r = deploy(runtime, LoopClient(), GOAL, rate_hz=EXACT_HZ, tol_m=d, timeout_s=2 * DT)
+    assert r.outcome == "timeout"
+    r = deploy(runtime, LoopClient(), GOAL, rate_hz=EXACT_HZ, tol_m=math.nextafter(d, math.inf), timeout_s=2 * DT)
+    assert r.outcome == "success" and r.steps == 0

@@ -232,3 +232,11 @@ def test_every_wait_uses_the_link_timeout(runtime, clock):
     with pytest.raises(DeployError):
         deploy_on_mcu(runtime, c, AT_TOOL, link_timeout_s=0.123)
     assert c.timeouts[-1] == ("disable", 0.123)
+
+
+def test_the_success_radius_is_exclusive(runtime, clock):
+    d = float(np.linalg.norm(np.asarray(GOAL) - runtime.tool_position(np.array([0.1, 0.2, 0.3]))))
+    assert d == pytest.approx(0.374165738677, rel=1e-9)  # the stub's tool point is the origin
+    assert deploy_on_mcu(runtime, GoalClient(), GOAL, tol_m=d, timeout_s=2 * DT).outcome == "timeout"
+    r = deploy_on_mcu(runtime, GoalClient(), GOAL, tol_m=math.nextafter(d, math.inf), timeout_s=2 * DT)
+    assert r.outcome == "success"
