@@ -499,3 +499,42 @@ def test_the_success_radius_is_exclusive(runtime, clock):
     assert r.outcome == "timeout"
     r = deploy(runtime, LoopClient(), GOAL, rate_hz=EXACT_HZ, tol_m=math.nextafter(d, math.inf), timeout_s=2 * DT)
     assert r.outcome == "success" and r.steps == 0
+
+
+def test_echo_reports_the_tool_error_in_mm(runtime, clock, monkeypatch):
+    from dhlearn.policy.runtime import PolicyStep
+
+    real = runtime.step
+
+    def off(q, q_target, goal, **kw):  # type: ignore[no-untyped-def]
+        out = real(q, q_target, goal, **kw)
+        return PolicyStep(out.q_target_next, np.asarray(goal) + np.array([0.0125, 0.0, 0.0]), out.action)
+
+    monkeypatch.setattr(runtime, "step", off)
+    lines: list[str] = []
+    r = deploy(runtime, LoopClient(), GOAL, rate_hz=64.0, timeout_s=0.6, echo=lines.append)
+    assert r.outcome == "timeout" and len(lines) == 1
+    assert lines[0] == f"t  0.50 s  step {33:4d}  tool error {12.5:8.2f} mm"
+    assert r.error_m == pytest.approx(0.0125)
+
+
+def test_cycle_and_latency_are_measured_on_the_host_clock(runtime, clock):
+    moving = StatusFlags.SESSION | StatusFlags.MOVING
+    c = LoopClient(states=[state(), state(t_us=5), state(status=moving, t_us=500), state(t_us=7)], accept_t_us=0)
+    r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, hold_periods=3)
+    # the fake clock moves only in sleeps: the first period none, the second the settle wait
+    assert r.latency_s.tolist() == [0.0, 0.0]
+    assert r.cycle_s.tolist() == [0.0, pytest.approx((NEED_US - 500) * 1e-6)]
+
+
+def test_every_late_period_is_an_overrun(runtime, clock):
+    c = LoopClient()
+    real = c.wait_state
+
+    def slow(counter, timeout=None):  # type: ignore[no-untyped-def]
+        if counter in (2, 5):
+            clock.advance(3 * DT)
+        return real(counter, timeout)
+
+    c.wait_state = slow  # type: ignore[method-assign]
+    assert deploy(runtime, c, GOAL, rate_hz=EXACT_HZ, tol_m=NEVER_M, timeout_s=12 * DT).overruns == 2

@@ -144,7 +144,8 @@ def test_success_heartbeats_every_period_and_disables(runtime, clock):
     assert r.t.tolist() == [0.0, DT, 2 * DT] and clock.slept == [DT, DT]
     assert r.mcu == {"fw_version": "0.3.0", "implementation": "PYTHON_SIM", "limits_hash": r.mcu["limits_hash"],
                      "servo_rate_hz": 1000, "state_rate_hz": 0, "watchdog_ms": 200, "mode": "on_mcu"}
-    assert r.q.shape == (3, 3) and r.tool.shape == (3, 3) and r.cycle_s.shape == (3,) and r.wall_s >= 0
+    assert r.q.shape == (3, 3) and r.tool.shape == (3, 3) and r.wall_s >= 0
+    assert r.cycle_s.tolist() == [0.0, 0.0, 0.0]  # the fake clock moves only in the sleeps between periods
 
 
 def test_timeout_and_benchmark_runs(runtime, clock):
