@@ -271,21 +271,7 @@ def run_module(module: str, tests: list[str], functions: list[str], jobs: int, p
     codes: dict[str, int | None] = json.loads(meta.read_text())["exit_code_by_key"]
     if functions:  # only the selected functions were run
         codes = {k: v for k, v in codes.items() if mutant_function(k, module) in functions}
-    counts = dict(tried=len(codes), killed=0, survived=0, timeout=0, no_tests=0, other=0)
-    survivors = []
-    alive = [n for n, c in codes.items() if c not in KILLED and c not in TIMEOUT]
-    diff_of = diffs(stage, module, alive)
-    for name, code in sorted(codes.items(), key=lambda kv: int(kv[0].rsplit("_", 1)[1]) if kv[0][-1].isdigit() else 0):
-        kind = ("killed" if code in KILLED else "survived" if code in SURVIVED else "timeout" if code in TIMEOUT
-                else "no_tests" if code in NO_TESTS else "other")
-        counts[kind] += 1
-        if kind in ("killed", "timeout"):
-            continue
-        fn = mutant_function(name, module)
-        line, orig, new = parse_diff(diff_of[name], module, stage, fn)
-        entry = dict(name=name, kind=kind, code=code, function=fn, line=line, original=orig, mutated=new)
-        annotate(entry, module, notes)
-        survivors.append(entry)
+    counts, survivors, diff_of = verdicts(stage, module, codes, notes)
 
     # the baseline: the survivors of this module's first recorded run, kept across runs
     baseline = (previous or {}).get("baseline_survivors")
@@ -319,6 +305,49 @@ def run_module(module: str, tests: list[str], functions: list[str], jobs: int, p
     return dict(module=module, date=date, status="run", tests=present, wall_s=round(wall, 1), **counts,
                 score=round(score, 1), survivors=survivors, baseline_survivors=baseline, baseline_tests=old_tests,
                 baseline_killed=killed_now)
+
+
+def verdicts(stage: Path, module: str, codes: dict[str, int | None], notes: list[dict]) -> tuple[dict, list, dict]:
+    """-> (counts by verdict, the mutants not killed with their diffs and notes, diff by mutant name)."""
+    counts = dict(tried=len(codes), killed=0, survived=0, timeout=0, no_tests=0, other=0)
+    survivors = []
+    alive = [n for n, c in codes.items() if c not in KILLED and c not in TIMEOUT]
+    diff_of = diffs(stage, module, alive)
+    for name, code in sorted(codes.items(), key=lambda kv: int(kv[0].rsplit("_", 1)[1]) if kv[0][-1].isdigit() else 0):
+        kind = ("killed" if code in KILLED else "survived" if code in SURVIVED else "timeout" if code in TIMEOUT
+                else "no_tests" if code in NO_TESTS else "other")
+        counts[kind] += 1
+        if kind in ("killed", "timeout"):
+            continue
+        fn = mutant_function(name, module)
+        line, orig, new = parse_diff(diff_of[name], module, stage, fn)
+        entry = dict(name=name, kind=kind, code=code, function=fn, line=line, original=orig, mutated=new)
+        annotate(entry, module, notes)
+        survivors.append(entry)
+    return counts, survivors, diff_of
+
+
+def record_partial(module: str, functions: list[str], notes: list[dict], previous: dict | None) -> dict:
+    """An interrupted run (its stage kept under .mutation/): the verdicts of the mutants done so
+    far, recorded as 'not run' (its score would not be the module's) with those not killed listed."""
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stage = STAGE / module.removesuffix(".py").replace("/", ".")
+    meta = stage / "mutants" / (module + ".meta")
+    if not meta.exists():
+        sys.exit(f"mutation: {module}: no interrupted run in {stage.relative_to(ROOT)} to record")
+    codes = json.loads(meta.read_text())["exit_code_by_key"]
+    if functions:
+        codes = {k: v for k, v in codes.items() if mutant_function(k, module) in functions}
+    total = len(codes)
+    done = {k: v for k, v in codes.items() if v is not None}
+    counts, survivors, _ = verdicts(stage, module, done, notes)
+    caught = counts["killed"] + counts["timeout"]
+    reason = (f"interrupted for time after {len(done)} of {total} mutants: {counts['killed']} killed, "
+              f"{counts['timeout']} timed out, {len(done) - caught} not killed "
+              f"({100.0 * caught / max(len(done), 1):.1f} % of those tried); the mutants not killed are listed below")
+    keep = {k: v for k, v in (previous or {}).items() if k in ("baseline_survivors", "baseline_tests")}
+    return dict(module=module, date=date, status="not run", reason=reason, survivors=survivors,
+                partial=dict(done=len(done), total=total, **counts), **keep)
 
 
 def find_mutant(stage: Path, module: str, codes: dict, b: dict, cache: dict[str, str]) -> str | None:
@@ -426,6 +455,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--not-run", metavar="REASON",
                     help="run nothing: record the modules named as not run, for REASON (e.g. not landed yet)")
     ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
+    ap.add_argument("--record-partial", action="store_true",
+                    help="run nothing: record the named modules' interrupted runs (stages kept under .mutation/)")
     ap.add_argument("--no-killer-names", action="store_true",
                     help="do not look up which test kills each first-run survivor (one pytest run per mutant)")
     args = ap.parse_args(argv)
@@ -445,6 +476,12 @@ def main(argv: list[str] | None = None) -> int:
                 annotate(entry, module, notes)
         write_report(old, stored["last_run"])
         print(f"mutation: rewrote {RESULTS_MD.relative_to(ROOT)}")
+        return 0
+    if args.record_partial:
+        for module in chosen:
+            old[module] = record_partial(module, targets[module][1], notes, old.get(module))
+            print(f"mutation: {module}: {old[module]['reason']}")
+        write_report(old, stored["last_run"])
         return 0
     if args.not_run:
         date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
