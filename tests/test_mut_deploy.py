@@ -538,3 +538,13 @@ def test_every_late_period_is_an_overrun(runtime, clock):
 
     c.wait_state = slow  # type: ignore[method-assign]
     assert deploy(runtime, c, GOAL, rate_hz=EXACT_HZ, tol_m=NEVER_M, timeout_s=12 * DT).overruns == 2
+
+
+def test_result_arrays_have_their_dtypes_also_when_empty(runtime, clock):
+    r = deploy(runtime, LoopClient(), GOAL, rate_hz=FAST_HZ)  # success at the first sample: no target sent
+    assert r.accept_t_us.dtype == np.int64 and r.accept_t_us.shape == (0,)
+    assert r.targets.shape == (0, N) and r.latency_s.shape == (0,) and r.mcu_t_us.dtype == np.int64
+    c = LoopClient(states=[state(), state(state=McuState.DISABLED)])  # no sample at all
+    r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ)
+    assert r.mcu_t_us.dtype == np.int64 and r.mcu_t_us.shape == (0,) and r.q.shape == (0, N) and r.tool.shape == (0, 3)
+    assert r.t.shape == (0,) and math.isnan(r.error_m) and r.final_q is None
