@@ -548,3 +548,31 @@ def test_result_arrays_have_their_dtypes_also_when_empty(runtime, clock):
     r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ)
     assert r.mcu_t_us.dtype == np.int64 and r.mcu_t_us.shape == (0,) and r.q.shape == (0, N) and r.tool.shape == (0, 3)
     assert r.t.shape == (0,) and math.isnan(r.error_m) and r.final_q is None
+
+
+def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
+    opened = []
+
+    class Own(LoopClient):
+        def __init__(self, url, *, timeout, key=None):  # type: ignore[no-untyped-def]  # noqa: D107
+            super().__init__()
+            self.port_url = url
+            opened.append(dict(url=url, timeout=timeout, key=key, client=self))
+
+        def close(self):  # type: ignore[no-untyped-def]
+            self.calls.append("close")
+
+    monkeypatch.setattr(D, "McuClient", Own)
+    from pathlib import Path
+
+    r = deploy(runtime, Path("/dev/ttyFAKE0"), GOAL, rate_hz=FAST_HZ, link_timeout_s=0.25, key=b"k" * 32)
+    (o,) = opened
+    assert (o["url"], o["timeout"], o["key"]) == ("/dev/ttyFAKE0", 0.25, b"k" * 32)
+    assert r.outcome == "success" and names(o["client"])[-1] == "close"
+
+
+def test_a_port_that_cannot_be_opened_is_a_deploy_error_naming_it(runtime):
+    with pytest.raises(DeployError) as e:
+        deploy(runtime, "/nonexistent/ttyFAKE", GOAL)
+    assert str(e.value).startswith("cannot open '/nonexistent/ttyFAKE': ")
+    assert isinstance(e.value.__cause__, McuLinkError)
