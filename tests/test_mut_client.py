@@ -1062,3 +1062,12 @@ def test_a_spurious_wakeup_reads_nothing_and_corrupts_nothing(monkeypatch):
     finally:
         a.close()
         b.close()
+
+
+def test_wait_state_timeout_names_the_counter():
+    c, port = script_client(answer_hello())
+    c.handshake(CFG)
+    counter = c.set_joint_targets(CFG.home)
+    with pytest.raises(McuTimeoutError) as e:
+        c.wait_state(counter, timeout=0.01)
+    assert str(e.value) == f"no JOINT_STATE echoing target counter {counter} from 'script' within 0.010 s"
