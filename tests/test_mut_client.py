@@ -1071,3 +1071,11 @@ def test_wait_state_timeout_names_the_counter():
     with pytest.raises(McuTimeoutError) as e:
         c.wait_state(counter, timeout=0.01)
     assert str(e.value) == f"no JOINT_STATE echoing target counter {counter} from 'script' within 0.010 s"
+
+
+def test_each_timeout_is_counted():
+    c, port = script_client()
+    for k in range(3):
+        with pytest.raises(McuTimeoutError):
+            c.read_state(timeout=0.001)
+    assert c.stats.timeouts == 3
