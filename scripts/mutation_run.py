@@ -346,8 +346,11 @@ def record_partial(module: str, functions: list[str], notes: list[dict], previou
               f"{counts['timeout']} timed out, {len(done) - caught} not killed "
               f"({100.0 * caught / max(len(done), 1):.1f} % of those tried); the mutants not killed are listed below")
     keep = {k: v for k, v in (previous or {}).items() if k in ("baseline_survivors", "baseline_tests")}
-    return dict(module=module, date=date, status="not run", reason=reason, survivors=survivors,
-                partial=dict(done=len(done), total=total, **counts), **keep)
+    rec = dict(module=module, date=date, status="not run", reason=reason, survivors=survivors,
+               partial=dict(done=len(done), total=total, **counts), **keep)
+    if functions:
+        rec["functions"] = functions
+    return rec
 
 
 def find_mutant(stage: Path, module: str, codes: dict, b: dict, cache: dict[str, str]) -> str | None:
@@ -513,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.keep and r["status"] == "run":
             shutil.rmtree(STAGE / module.removesuffix(".py").replace("/", "."), ignore_errors=True)
         run_info["wall_s"] = time.monotonic() - t0
+        run_info["modules"] = chosen[: chosen.index(module) + 1]  # the header names what has run so far
         write_report(old, run_info)
     print(f"mutation: wrote {RESULTS_MD.relative_to(ROOT)} ({time.monotonic() - t0:.0f} s)")
     return 0
