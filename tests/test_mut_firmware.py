@@ -800,3 +800,40 @@ def test_get_state_answers_at_any_time_without_a_session():
     r = Rig()
     st = r.state()
     assert st["state"] == DISABLED and st["status"] == 0 and r.fw.counters.tx_frames == 1
+
+
+def test_a_batch_shaped_float32_policy_output_is_flattened_into_a_float64_target():
+    # the exported ONNX step answers (1, n) float32: taken as (n,), stored as float64
+    r = Rig(policy=lambda q, qt, g: (qt + 0.01).astype(np.float32).reshape(1, -1))
+    r.enable()
+    only(r.cmd(spec.SET_GOAL, 0.1, 0.0, 0.3), spec.ACK)
+    assert r.fw.goal_mode and r.fw.target.dtype == np.float64 and r.fw.target.shape == (N,)
+    assert np.allclose(r.fw.target, HOME + 0.01, atol=1e-6) and r.fw.counters.policy_refused == 0
+
+
+def test_an_estop_adds_to_a_latched_watchdog_fault_and_each_is_counted():
+    r = Rig()
+    r.enable(at=0.0)
+    r.raw(b"", 1.0)  # the watchdog trips
+    assert r.fw.faults == 0x01
+    r.send(spec.ESTOP)
+    assert r.fw.faults == 0x03 and r.fw.state == ESTOP
+    r.send(spec.ESTOP)
+    assert r.fw.counters.estops == 2 and r.fw.faults == 0x03
+
+
+def _cfg_with_gripper(max_opening: float) -> RobotConfig:
+    d = CFG.to_dict()
+    d["gripper"]["max_opening"] = max_opening
+    return RobotConfig.from_dict(d, source="test.yaml")
+
+
+def test_gripper_bounds_are_inclusive_with_zero_tolerance():
+    r = Rig(cfg=_cfg_with_gripper(0.0625), gripper_tolerance=0.0)  # 0.0625 is exact in float32
+    r.enable()
+    for v in (0.0, 0.0625):
+        only(r.cmd(spec.SET_GRIPPER, v), spec.ACK)
+        assert r.fw.gripper_target == v
+    assert r.fw.counters.gripper_applied == 2
+    for v in (next_f32(0.0, -math.inf), next_f32(0.0625, math.inf)):
+        assert nack_of(r.cmd(spec.SET_GRIPPER, v)) == (E.OUT_OF_RANGE, 0)
