@@ -837,3 +837,44 @@ def test_gripper_bounds_are_inclusive_with_zero_tolerance():
     assert r.fw.counters.gripper_applied == 2
     for v in (next_f32(0.0, -math.inf), next_f32(0.0625, math.inf)):
         assert nack_of(r.cmd(spec.SET_GRIPPER, v)) == (E.OUT_OF_RANGE, 0)
+
+
+def test_goal_exactly_at_the_reach_bound_is_accepted():
+    d = CFG.to_dict()
+    for j in d["joints"]:
+        j["a"], j["d"] = 0.0, 0.0
+    d["joints"][0]["d"], d["joints"][2]["a"] = 0.25, 0.25  # reach 0.5: exact in float32 and float64
+    d["tool"]["xyz"] = [0.0, 0.0, 0.0]
+    cfg = RobotConfig.from_dict(d, source="test.yaml")
+    assert reach_bound(cfg) == 0.5
+    for g, ok in [((0.0, 0.0, 0.5), True), ((0.3, 0.4, 0.0), False), ((0.0, 0.0, next_f32(0.5, 1.0)), False)]:
+        r = Rig(cfg=cfg, policy=lambda q, qt, goal: qt)
+        r.enable()
+        out = r.cmd(spec.SET_GOAL, *g)
+        if ok:
+            only(out, spec.ACK)
+        else:
+            # (0.3, 0.4, 0) in float32 lies a hair outside 0.5: refused like one float32 step beyond
+            assert nack_of(out) == (E.OUT_OF_RANGE, 0), g
+
+
+def test_each_refused_policy_output_is_counted_and_the_lower_limit_clamps():
+    outs = iter([None, "nan", "low", "nan"])
+
+    def p(q, qt, g):  # type: ignore[no-untyped-def]
+        k = next(outs)
+        if k == "nan":
+            return qt * math.nan
+        if k == "low":
+            return qt - 100.0
+        return qt
+
+    r = Rig(policy=p)
+    r.enable(at=0.0)
+    r.cmd(spec.SET_GOAL, 0.1, 0.0, 0.3, at=0.0)  # first step: accepted (None -> qt)
+    r.cmd(spec.HEARTBEAT, at=DT)  # nan: refused, mode left
+    assert r.fw.counters.policy_refused == 1 and not r.fw.goal_mode
+    r.cmd(spec.SET_GOAL, 0.1, 0.0, 0.3, at=DT)  # a new goal: first step "low": clamped to the lower limits
+    assert np.array_equal(r.fw.target, LO)
+    r.cmd(spec.HEARTBEAT, at=2 * DT)  # nan again
+    assert r.fw.counters.policy_refused == 2
