@@ -878,3 +878,49 @@ def test_each_refused_policy_output_is_counted_and_the_lower_limit_clamps():
     assert np.array_equal(r.fw.target, LO)
     r.cmd(spec.HEARTBEAT, at=2 * DT)  # nan again
     assert r.fw.counters.policy_refused == 2
+
+
+def test_applied_counts_every_command_that_fed_the_watchdog():
+    r = Rig()
+    r.enable()  # HELLO (opens the session, feeds) + ENABLE
+    r.cmd(spec.HEARTBEAT)
+    r.cmd(spec.SET_JOINT_TARGETS, list(HOME))
+    r.send(spec.GET_STATE)  # does not feed
+    assert r.fw.counters.applied == 4
+
+
+def test_goal_mode_reads_false_after_any_hold_or_new_targets():
+    for end in ("targets", "disable"):
+        r = Rig(policy=_policy()[0])
+        r.enable()
+        r.cmd(spec.SET_GOAL, 0.1, 0.0, 0.3)
+        assert r.fw.goal_mode is True
+        r.cmd(spec.SET_JOINT_TARGETS, list(HOME)) if end == "targets" else r.cmd(spec.DISABLE)
+        assert r.fw.goal_mode is False, end
+
+
+def test_a_new_session_starts_with_no_target_counter_echoed():
+    r = Rig()
+    r.enable()
+    r.cmd(spec.SET_JOINT_TARGETS, list(HOME), counter=41)
+    assert r.state()["last_target_counter"] == 41
+    r.hello()
+    assert r.state()["last_target_counter"] == 0
+
+
+def test_limits_exact_in_float32_are_inclusive_at_zero_tolerance():
+    d = CFG.to_dict()
+    d["joints"][0]["lower"], d["joints"][0]["upper"] = -2.0, 2.0
+    cfg = RobotConfig.from_dict(d, source="test.yaml")
+    r = Rig(cfg=cfg, range_tolerance=0.0)
+    r.hello(limits_hash=cfg.limits_hash())
+    only(r.cmd(spec.ENABLE), spec.ACK)
+    for v in (-2.0, 2.0):
+        q = list(HOME)
+        q[0] = v
+        st = only(r.cmd(spec.SET_JOINT_TARGETS, q), spec.JOINT_STATE)
+        assert r.fw.target[0] == v and not st["status"] & S_CLAMPED
+    for v in (next_f32(-2.0, -math.inf), next_f32(2.0, math.inf)):
+        q = list(HOME)
+        q[0] = v
+        assert nack_of(r.cmd(spec.SET_JOINT_TARGETS, q)) == (E.OUT_OF_RANGE, 0)
