@@ -924,3 +924,14 @@ def test_limits_exact_in_float32_are_inclusive_at_zero_tolerance():
         q = list(HOME)
         q[0] = v
         assert nack_of(r.cmd(spec.SET_JOINT_TARGETS, q)) == (E.OUT_OF_RANGE, 0)
+
+
+def test_each_watchdog_trip_is_counted():
+    r = Rig()
+    for k in range(2):
+        r.enable(at=r.t)
+        r.raw(b"", r.t + 1.0)
+        assert r.fw.state == FAULT
+        r.hello()
+        only(r.cmd(spec.CLEAR), spec.ACK)
+    assert r.fw.counters.watchdog_trips == 2
