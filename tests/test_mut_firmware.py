@@ -935,3 +935,23 @@ def test_each_watchdog_trip_is_counted():
         r.hello()
         only(r.cmd(spec.CLEAR), spec.ACK)
     assert r.fw.counters.watchdog_trips == 2
+
+
+def test_two_servo_ticks_move_two_ticks():
+    r = Rig()
+    r.enable(at=0.0)
+    target = HOME + 1.0
+    r.cmd(spec.SET_JOINT_TARGETS, list(target), at=0.0)
+    r.raw(b"", 0.002)
+    expect, _ = track_targets(HOME, np.array([f32(x) for x in target]), VMAX, 0.002)
+    assert np.allclose(r.fw.q, expect, atol=1e-12)
+
+
+def test_state_stream_keeps_its_grid_and_skips_exactly_one_period_late():
+    period = 1.0 / 64  # exact in binary
+    r = Rig(state_rate_hz=64)
+    (f,) = r.raw(b"", period + 0.003)  # a little late: the next one stays on the grid
+    assert r.fw.next_deadline() == 2 * period
+    (f,) = r.raw(b"", 3 * period)  # exactly one period late: the next is one period from now, no burst
+    assert r.fw.next_deadline() == 4 * period
+    assert r.raw(b"", 3 * period) == []
