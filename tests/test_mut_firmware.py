@@ -955,3 +955,10 @@ def test_state_stream_keeps_its_grid_and_skips_exactly_one_period_late():
     (f,) = r.raw(b"", 3 * period)  # exactly one period late: the next is one period from now, no burst
     assert r.fw.next_deadline() == 4 * period
     assert r.raw(b"", 3 * period) == []
+
+
+def test_a_non_numeric_policy_output_is_refused_not_raised():
+    r = Rig(policy=lambda q, qt, g: ["x"] * N)
+    r.enable()
+    only(r.cmd(spec.SET_GOAL, 0.1, 0.0, 0.3), spec.ACK)  # step never raises: the output is refused, the arm held
+    assert not r.fw.goal_mode and r.fw.counters.policy_refused == 1 and np.array_equal(r.fw.target, r.fw.q)
