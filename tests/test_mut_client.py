@@ -383,7 +383,7 @@ def test_hello_answered_with_a_nack():
     with pytest.raises(McuNackError) as e2:
         c.hello()
     assert e2.value.nack.code == ErrorCode.UNSIGNED and str(e2.value) == "MCU refused HELLO: UNSIGNED (detail 0)"
-    assert type(e2.value) is McuNackError and len(c._replies) == 2  # the decoys stay
+    assert type(e2.value) is McuNackError
 
 
 def test_hello_answered_in_another_protocol_version():

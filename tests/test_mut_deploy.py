@@ -42,8 +42,8 @@ def info(**kw):  # type: ignore[no-untyped-def]
     return SimpleNamespace(**base)
 
 
-def state(state=McuState.ENABLED, status=StatusFlags.SESSION, t_us=0, q=(0.1, 0.2, 0.3)):  # type: ignore[no-untyped-def]
-    return SimpleNamespace(state=state, status=status, t_us=t_us, q=np.asarray(q, dtype=np.float64))
+def state(state=McuState.ENABLED, status=StatusFlags.SESSION, t_us=0, q=(0.1, 0.2, 0.3), faults=0):  # type: ignore[no-untyped-def]
+    return SimpleNamespace(state=state, status=status, t_us=t_us, q=np.asarray(q, dtype=np.float64), faults=faults)
 
 
 class LoopClient(McuClient):
@@ -167,9 +167,12 @@ def test_watchdog_bound_where_one_ms_shows():
 def test_deploy_passes_its_documented_defaults_to_the_loop(runtime, monkeypatch):
     seen = {}
 
-    def fake_run(rt, client, g, dt, timeout_s, tol_m, hold_periods, link_timeout_s, settle, stop_on_success,
-                 echo, t_wall, port_name):  # type: ignore[no-untyped-def]
-        seen.update(locals())
+    import inspect
+
+    names_ = list(inspect.signature(D._run).parameters)
+
+    def fake_run(*args, **kw):  # type: ignore[no-untyped-def]
+        seen.update(dict(zip(names_, args)), **kw)
         return "ran"
 
     monkeypatch.setattr(D, "_run", fake_run)
@@ -230,13 +233,14 @@ def test_end_of_period_at_each_bound():
 
 
 def test_left_enabled_text_for_each_state():
-    st = lambda s: SimpleNamespace(state=s)  # noqa: E731
+    st = lambda s: SimpleNamespace(state=s, faults=0, status=StatusFlags.SESSION)  # noqa: E731
     assert D._left_enabled_text(st(McuState.FAULT), 250, "/dev/x") == (
         "the MCU's watchdog tripped (no command for 250 ms); it holds the arm; clear it with dhlearn mcu clear --port /dev/x")
     assert D._left_enabled_text(st(McuState.ESTOP), 250, "/dev/x") == (
         "the MCU is in e-stop (latched); it holds the arm; clear it with dhlearn mcu clear --port /dev/x")
     assert D._left_enabled_text(st(McuState.DISABLED), 250, "/dev/x") == (
-        "the MCU left ENABLED (disabled by another client?); it holds the arm")
+        "the MCU left ENABLED: it reports DISABLED with no fault latched, its session is still open: "
+        "a DISABLE in this session; it holds the arm")
 
 
 @pytest.mark.parametrize("code, outcome, disable", [(ErrorCode.FAULT_LATCHED, "fault", False),
@@ -366,7 +370,7 @@ def test_a_state_that_is_not_enabled_ends_the_run_without_disable(runtime, s):
     c = LoopClient(states=[state(), state(), state(state=s)])
     r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, tol_m=NEVER_M)
     assert r.outcome == "fault" and r.exit_code == 4 and r.steps == 1
-    assert r.message == D._left_enabled_text(SimpleNamespace(state=s), 200, "loop://mcu")
+    assert r.message == D._left_enabled_text(SimpleNamespace(state=s, faults=0, status=StatusFlags.SESSION), 200, "loop://mcu")
     assert "disable" not in names(c)
 
 

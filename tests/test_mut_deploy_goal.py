@@ -162,7 +162,7 @@ def test_timeout_and_benchmark_runs(runtime, clock):
 def test_leaving_enabled_ends_without_disable(runtime, clock, s):
     c = GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS), state(state=s)])
     r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
-    assert r.outcome == "fault" and r.message == DG._left_enabled_text(SimpleNamespace(state=s), 200, "loop://mcu")
+    assert r.outcome == "fault" and r.message == DG._left_enabled_text(SimpleNamespace(state=s, faults=0, status=StatusFlags.SESSION), 200, "loop://mcu")
     assert "disable" not in names(c) and len(r.t) == 1
 
 

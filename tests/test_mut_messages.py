@@ -200,7 +200,7 @@ RESERVED = [
     (0x10, 8, 0x01, 1, "SetJointTargets.flags"),
     (0x11, 8, None, 1, "SetGripper.flags"),
     (0x81, 18, 0x03, 1, "Info.flags"),
-    (0x82, 10, 0x03, 2, "JointState.faults"),
+    (0x82, 10, 0x07, 2, "JointState.faults"),  # WATCHDOG, ESTOP, RESTART (docs/protocol.md, FaultFlags)
     (0x82, 15, 0x3F, 1, "JointState.status"),
     (0x82, 17, None, 1, "JointState.reserved"),
     (0x82, 18, None, 2, "JointState.reserved2"),
@@ -255,7 +255,7 @@ def test_enum_values_up_to_the_last_are_accepted_and_one_past_is_bad_value(t, of
 
 def test_the_first_failing_check_of_a_joint_state_is_reported_in_payload_order():
     p = bytearray(spec.payload_from_fields(0x82, _sample_fields(0x82)))
-    p[10], p[14], p[15], p[17] = 0x04, 9, 0x40, 1
+    p[10], p[14], p[15], p[17] = 0x08, 9, 0x40, 1
     offsets = []
     for off in (10, 14, 15, 17):
         with pytest.raises(MessageError) as e:
@@ -285,7 +285,7 @@ def test_set_joint_targets_round_trip_through_the_spec(sid, counter, flags, q, s
 
 @settings(max_examples=40, deadline=None)
 @given(fields=st.fixed_dictionaries(dict(
-    t_us=u32, last_target_counter=u32, last_rx_seq=u16, faults=st.integers(0, 3), rx_dropped=u16,
+    t_us=u32, last_target_counter=u32, last_rx_seq=u16, faults=st.integers(0, 7), rx_dropped=u16,
     state=st.integers(0, 3), status=st.integers(0, 0x3F), gripper=f32)), n=st.integers(1, SPEC_MAX_JOINTS),
     data=st.data())
 def test_joint_state_round_trips_through_the_spec(fields, n, data):
