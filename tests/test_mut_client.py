@@ -596,7 +596,7 @@ def test_replies_are_matched_by_seq_and_a_nack_raises_with_the_command_name():
         c.enable()
     assert e.value.nack == Nack(seq=1, msg_type=spec.ENABLE, code=int(ErrorCode.FAULT_LATCHED), detail=0)
     assert "ENABLE" in str(e.value) and c.stats.nacks == 1 and list(c.nacks) == [e.value.nack]
-    assert len(c._replies) == 1 and c._replies[0].seq == 8  # the other ACK stays for its own waiter
+    assert len(c._replies) == 0 and c.stats.stale_replies == 1  # the ACK of a frame never sent: dropped
 
 
 @pytest.mark.parametrize("code, lost", [(ErrorCode.NO_SESSION, True), (ErrorCode.BAD_SESSION, True),
@@ -604,7 +604,8 @@ def test_replies_are_matched_by_seq_and_a_nack_raises_with_the_command_name():
 def test_nacks_that_say_the_session_is_gone_forget_it(code, lost):
     c, port = script_client(answer_hello())
     c.handshake(CFG)
-    port.rx += reply(spec.NACK, 5, struct.pack("<HBBBB", 99, spec.HEARTBEAT, int(code), 0, 0))
+    hb = c.heartbeat()
+    port.rx += reply(spec.NACK, 5, struct.pack("<HBBBB", hb, spec.HEARTBEAT, int(code), 0, 0))
     assert c.poll() == 1
     assert (c.session_id == 0) == lost and c.stats.nacks == 1
 
@@ -829,12 +830,12 @@ def test_wait_state_raises_only_for_the_nack_of_its_own_frame():
     port.rx += reply(spec.NACK, 1, struct.pack("<HBBBB", seq + 1, spec.SET_JOINT_TARGETS, 4, 0, 0))
     with pytest.raises(McuTimeoutError):
         c.wait_state(counter, timeout=0.01)
-    assert len(c._replies) == 2
+    assert len(c._replies) == 0 and c.stats.stale_replies == 2  # neither names a frame this client sent
     port.rx += reply(spec.NACK, 2, struct.pack("<HBBBB", seq, spec.SET_JOINT_TARGETS, 4, 1, 0))
     with pytest.raises(McuNackError) as e:
         c.wait_state(counter, timeout=0.01)
     assert str(e.value) == "MCU refused SET_JOINT_TARGETS: OUT_OF_RANGE (detail 1)"
-    assert len(c._replies) == 2  # only the answer was taken
+    assert len(c._replies) == 0
 
 
 def test_a_state_returned_by_wait_state_is_not_returned_again_by_read_state():
@@ -995,8 +996,12 @@ def test_poll_and_the_first_look_do_not_wait_on_a_silent_fd():
 
 def test_every_counter_counts_each_event():
     c, port = script_client()
+    from dhlearn.protocol.messages import GetState
+
+    mine = [c._send(GetState()) for _ in range(2)]  # frames of ours the two NACKs below answer
     js = lambda seq: reply(spec.JOINT_STATE, seq, spec.p_joint_state(js_fields()))  # noqa: E731
-    nk = lambda seq: reply(spec.NACK, seq, struct.pack("<HBBBB", 1, spec.HEARTBEAT, int(ErrorCode.NOT_ENABLED), 0, 0))  # noqa: E731
+    nk = lambda seq: reply(spec.NACK, seq, struct.pack("<HBBBB", mine[seq - 15], spec.GET_STATE,  # noqa: E731
+                                                       int(ErrorCode.NOT_ENABLED), 0, 0))
     port.rx += (js(0) + js(3) + js(7)  # two gaps: 2 + 3 frames lost
                 + js(7) + js(7)  # two duplicates: out of order
                 + reply(spec.INFO, 8, b"", version=1) + reply(spec.INFO, 9, b"", version=3)  # two foreign versions
@@ -1028,14 +1033,17 @@ def test_opening_a_url_passes_the_documented_defaults(monkeypatch):
 
 def test_the_books_of_replies_infos_and_nacks_keep_the_newest():
     c, port = script_client()
-    ack = lambda k: reply(spec.ACK, k & 0xFFFF, struct.pack("<HBBI", k, spec.ENABLE, 1, k))  # noqa: E731
+    from dhlearn.protocol.messages import GetState
+
+    assert [c._send(GetState()) for _ in range(430)] == list(range(430))  # the frames the answers name
+    ack = lambda k: reply(spec.ACK, k & 0xFFFF, struct.pack("<HBBI", k, spec.GET_STATE, 1, k))  # noqa: E731
     port.rx += b"".join(ack(k) for k in range(300))
     c.poll()
     assert len(c._replies) == 256 and c._replies[0].seq == 300 - 256 and c._replies[-1].seq == 299
     port.rx += b"".join(reply(spec.INFO, k, spec.p_info(info_fields(session_id=k + 1))) for k in range(300, 310))
     c.poll()
     assert len(c._infos) == 8 and [i.session_id for i in c._infos] == list(range(303, 311))
-    port.rx += b"".join(reply(spec.NACK, k, struct.pack("<HBBBB", k, spec.ENABLE, 5, k & 0xFF, 0))
+    port.rx += b"".join(reply(spec.NACK, k, struct.pack("<HBBBB", k, spec.GET_STATE, 5, k & 0xFF, 0))
                         for k in range(310, 430))
     c.poll()
     assert len(c.nacks) == 100 and c.nacks[0].seq == 330 and c.nacks[-1].seq == 429 and c.stats.nacks == 120
