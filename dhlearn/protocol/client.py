@@ -228,7 +228,6 @@ class McuClient:
         # counter -> the first JOINT_STATE echoing it: the MCU's reply on accepting the target
         # (a later stream frame echoes it too, with a later t_us)
         self._first_echo: dict[int, JointState] = {}
-        self._enabled_here = False
         self._closed = False
         # a lone delimiter ends whatever partial frame the MCU may have buffered
         self._write(b"\x00")
@@ -283,7 +282,6 @@ class McuClient:
     def forget_session(self) -> None:
         """Drop the session (e.g. a JOINT_STATE showed none open); a new handshake opens one."""
         self._session = 0
-        self._enabled_here = False
 
     def _tag(self) -> dict[str, int]:
         """session_id and the next counter for a session command."""
@@ -322,7 +320,7 @@ class McuClient:
         :class:`ProtocolVersionError` if the MCU speaks another protocol version."""
         self._foreign_version = None
         self._infos.clear()
-        self._session, self._counter, self._enabled_here = 0, 0, False  # HELLO ends any session
+        self._session, self._counter = 0, 0  # HELLO ends any session
         seq = self._send(Hello(limits_hash=limits_hash & 0xFFFFFFFF, n_joints=n_joints))
 
         def got() -> Info | None:
@@ -357,8 +355,23 @@ class McuClient:
         """
         self.info, self.config, self._n = None, None, None
         want_hash = int(config.limits_hash())
-        what = f"config {getattr(config, 'name', '?')!r} ({getattr(config, 'source', '?')})"
         info = self.hello(want_hash, config.n_joints, timeout)
+        try:
+            self._check_info(info, config, want_hash)
+        except HandshakeError:
+            # hello() adopted whatever session the INFO named: a session this host refuses to
+            # use is forgotten, so that no command (not even DISABLE or HEARTBEAT) goes out in it
+            self._session, self._counter = 0, 0
+            raise
+        self.info, self.config, self._n = info, config, config.n_joints
+        self._session, self._counter = info.session_id, 0
+        self._target_seqs.clear()  # counters restart in the new session
+        self._first_echo.clear()
+        return info
+
+    @staticmethod
+    def _check_info(info: Info, config, want_hash: int) -> None:  # type: ignore[no-untyped-def]
+        what = f"config {getattr(config, 'name', '?')!r} ({getattr(config, 'source', '?')})"
         if info.protocol_version != PROTOCOL_VERSION:
             raise ProtocolVersionError(
                 f"MCU reports protocol version {info.protocol_version}, this host speaks {PROTOCOL_VERSION}"
@@ -374,42 +387,33 @@ class McuClient:
             )
         if not info.hello_ok or not info.session_id:
             raise HandshakeError("MCU refused the HELLO (hello_ok = 0, no session)")
-        self.info, self.config, self._n = info, config, config.n_joints
-        self._session, self._counter = info.session_id, 0
-        self._target_seqs.clear()  # counters restart in the new session
-        self._first_echo.clear()
-        return info
 
     def _require_handshake(self) -> int:
-        if self._n is None or not self._session:
+        if self._n is None:
+            # an explicit raise, not _tag(): a session opened by a bare hello() is no handshake
+            raise NotHandshakenError("call handshake(config) first: no motion before a checked handshake")
+        if not self._session:
             self._tag()  # raises NotHandshakenError with the reason
-        assert self._n is not None
         return self._n
 
     # ------------------------------------------------------------------ commands
     def enable(self, timeout: float | None = None) -> Ack:
         """ENABLE (the MCU starts holding its current position as the target)."""
         self._require_handshake()
-        ack = self._command(Enable(**self._tag()), timeout)
-        self._enabled_here = True
-        return ack
+        return self._command(Enable(**self._tag()), timeout)
 
     def disable(self, timeout: float | None = None) -> Ack:
-        ack = self._command(Disable(**self._tag()), timeout)
-        self._enabled_here = False
-        return ack
+        return self._command(Disable(**self._tag()), timeout)
 
     def end_session(self, timeout: float | None = None) -> Ack:
         """END_SESSION: the MCU holds and disables the arm; the next host may HELLO."""
         ack = self._command(EndSession(**self._tag()), timeout)
-        self._session, self._enabled_here = 0, False
+        self._session = 0
         return ack
 
     def estop(self, timeout: float | None = None) -> Ack:
         """Latching emergency stop; allowed at any time, even before a handshake."""
-        ack = self._command(Estop(), timeout)
-        self._enabled_here = False
-        return ack
+        return self._command(Estop(), timeout)
 
     def clear(self, timeout: float | None = None) -> Ack:
         """Clear latched faults (watchdog, e-stop); the MCU goes to DISABLED. Needs a session
