@@ -10,7 +10,9 @@ policies the training wall time and env steps recorded in their run's eval.json.
     nice -n 5 .venv/bin/python benchmarks/bench_learning.py [--goals 1000] [--out benchmarks/results/learning.md]
 
 Runs read: runs/reach_apg, runs/reach_apg_lmik (paper6r), runs/reach_apg_ur5, runs/reach_apg_lmik_ur5, runs/reach_ppo (paper6r; trained from
-home starts with the closed-form feature, as shipped). A missing run is reported as missing.
+home starts with the closed-form feature, as shipped), runs/reach_ppo_random (paper6r; PPO on the APG
+lm_ik recipe's task, trained by benchmarks/bench_apg_vs_ppo.py, not re-trained here). A missing run is
+reported as missing.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CONDITIONS = {"ideal actuator": ActuatorModel(),
               "1 period delay + 0.1 deg noise": ActuatorModel(delay_steps=1, noise_std=math.radians(0.1))}
 APG_RUNS = {"paper6r": ["reach_apg", "reach_apg_lmik"], "ur5": ["reach_apg_ur5", "reach_apg_lmik_ur5"]}
-PPO_RUNS = {"paper6r": ["reach_ppo"]}
+PPO_RUNS = {"paper6r": ["reach_ppo", "reach_ppo_random"]}
 
 
 def _dls_controller(task: Any, name: str = "dls") -> Callable[[np.ndarray], np.ndarray]:
@@ -124,7 +126,10 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
         "- learned policies: runs/reach_apg (paper6r), runs/reach_apg_ur5 (both `algo: apg`, random starts, trained "
         "under delay/lag/noise randomization), runs/reach_apg_lmik, runs/reach_apg_lmik_ur5 (the same with the "
         "`lm_ik` observation feature: the goal's batched LM IK answer solved at reset, any DH arm; init: follow it), "
-        "runs/reach_ppo (the shipped PPO recipe: home starts, closed-form feature + warm start)",
+        "runs/reach_ppo (the shipped PPO recipe: home starts, closed-form feature + warm start), "
+        "runs/reach_ppo_random (PPO on reach_apg_lmik's task: random starts, the lm_ik feature, trained under one "
+        "period of delay + 0.1 deg noise, no warm start; trained by benchmarks/bench_apg_vs_ppo.py, whose "
+        "results file apg_vs_ppo.md has its curve next to APG's)",
         "- fixed LM-IK-feature controller: action = the observation's lm_ik_step slice, i.e. move the joint targets "
         "straight to the goal's LM IK answer (solved once at reset from 6 warm starts, the in-limit answer nearest in "
         "travel time); no learning, no closed form",
@@ -132,8 +137,8 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
         "integrate the measured error (DLS) oscillate under it; the closed-form controller sets targets from the "
         "commanded ones and the IK answer and is immune to it (the issue's 1.5 % for that controller came from "
         "another latency model)",
-        "- PPO was trained on a different task (home starts, closed-form feature): it is not a same-task comparison "
-        "of training time",
+        "- reach_ppo was trained on a different task (home starts, closed-form feature): its row is not a same-task "
+        "comparison of training time; reach_ppo_random's is (same task as reach_apg_lmik; see apg_vs_ppo.md)",
         "",
     ]
     for arm, conds in res.items():

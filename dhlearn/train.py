@@ -34,6 +34,7 @@ import numpy as np
 
 from dhlearn.config import ConfigError, load_robot_config, read_yaml
 from dhlearn.evaluate import EVAL_SEED, evaluate_model
+from dhlearn.learn.config import ActuatorOptions  # light: dataclasses and dhlearn.actuator's options, no torch
 from dhlearn.machine import cpu_model
 from dhlearn.pretrain import PretrainConfig, pretrain_policy
 from dhlearn.resources import shipped_dir
@@ -99,9 +100,16 @@ class EnvConfig:
     hard_goal_fraction: float = spec(0.0, ge=0, lt=1,
                                      doc="curriculum: share of resets replaying failed goals (training only)")
     ik_feature: bool | None = spec(None, doc="closed-form IK slices in the observation; None: where the arm has them")
+    lm_ik: bool = spec(False, doc="the goal's LM IK answer (solved at reset, any DH arm) as observation slices; no export")
+    actuator: ActuatorOptions = spec(default_factory=ActuatorOptions,
+                                     doc="the motor model (delay_steps, lag_tau s, accel_limit rad/s^2, noise_std_deg)")
 
     @staticmethod
     def _validate(v: dict[str, Any], ctx: Any) -> None:
+        try:
+            v.get("actuator", ActuatorOptions()).model()
+        except ValueError as e:
+            ctx.fail("actuator", str(e))
         for k, w in v.get("reward", {}).items():
             if k not in _REWARD_KEYS:
                 ctx.fail(f"reward.{k}", f"unknown field (allowed: {', '.join(_REWARD_KEYS)})")
@@ -117,6 +125,7 @@ class EnvConfig:
             "robot": self.robot, "start": self.start, "action_scale": self.action_scale,
             "success_threshold": self.success_threshold, "terminate_on_success": self.terminate_on_success,
             "reward": RewardWeights(**self.reward), "ik_feature": self.ik_feature,
+            "actuator": self.actuator.model(), "lm_ik": self.lm_ik,
         }
 
 
@@ -240,7 +249,9 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
+def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path, clock: Any = None) -> Any:
+    """The SB3 model; ``clock()``: training seconds so far (default: wall time since this call),
+    which the linear schedule reads against ``max_wall_s``."""
     # lazy: torch, SB3 (heavy): a recipe validates without it
     import torch
     from stable_baselines3 import PPO, SAC
@@ -250,6 +261,7 @@ def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
     if cfg.lr_schedule == "linear":
         lr0 = cfg.learning_rate
         t0 = time.perf_counter()
+        elapsed = clock if clock is not None else (lambda: time.perf_counter() - t0)
         wall = cfg.max_wall_s
 
         def lr(progress_remaining: float) -> float:  # noqa: F811 - SB3 schedule: 1 -> 0
@@ -257,7 +269,7 @@ def _make_model(cfg: TrainConfig, venv: Any, tb_dir: Path) -> Any:
             # machine then still ends training with a decayed rate rather than cut off mid-way)
             left = progress_remaining
             if wall is not None:
-                left = min(left, 1.0 - (time.perf_counter() - t0) / wall)
+                left = min(left, 1.0 - elapsed() / wall)
             return lr0 * max(left, 0.0)
 
     common = dict(learning_rate=lr, seed=cfg.seed, device="cpu", verbose=0, tensorboard_log=str(tb_dir))
@@ -348,23 +360,31 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     task_kwargs = cfg.env.task_kwargs()
     venv = ReachVecEnv(cfg.env.num_envs, **task_kwargs, seed=cfg.seed, hard_goal_fraction=cfg.env.hard_goal_fraction)
     venv.action_space.seed(cfg.seed)
-    model = _make_model(cfg, VecMonitor(venv), run / "tb")
-
     points: list[dict[str, Any]] = []
-    t_start = time.perf_counter()
     eval_time = [0.0]
+    t_start = time.perf_counter()  # SB3 reads the schedule while it builds the model
+
+    def train_s() -> float:
+        """Training wall time so far: the learning-curve evaluations are not training (nor counted
+        against max_wall_s or the learning-rate schedule)."""
+        return time.perf_counter() - t_start - eval_time[0]
+
+    model = _make_model(cfg, VecMonitor(venv), run / "tb", clock=train_s)
+    t_start = time.perf_counter()  # the training clock starts with the model built, as before
 
     def curve_point(model: Any, timesteps: int, log: bool = True) -> None:
+        wall_s = train_s()
         t0 = time.perf_counter()
         ev = evaluate_model(model, task_kwargs, n_goals=cfg.eval.curve_goals, seed=CURVE_SEED)
         eval_time[0] += time.perf_counter() - t0
         buf = model.ep_success_buffer or []  # None before learn() starts
         points.append({
             "timesteps": int(timesteps),
-            "wall_s": time.perf_counter() - t_start,
+            "wall_s": wall_s,
             "train_success_rate": float(np.mean(buf)) if len(buf) else 0.0,
             "eval_success_rate": ev["success_rate"],
             "eval_success_final": ev["success_final_rate"],
+            "eval_within_1mm": ev["within_1mm_final_rate"],
             "eval_within_1cm": ev["within_1cm_final_rate"],
             "eval_median_final_distance_m": ev["final_distance_m"]["median"],
         })
@@ -375,15 +395,16 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     class Curve(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.last = time.perf_counter()
+            self.last = 0.0
             self.stopped_by_wall = False
 
         def _on_step(self) -> bool:
-            now = time.perf_counter()
-            if now - self.last >= cfg.eval.curve_every_s:
-                self.last = now
+            # every curve_every_s of training time (an evaluation slower than the interval does not
+            # make the next one due at once)
+            if train_s() - self.last >= cfg.eval.curve_every_s:
+                self.last = train_s()
                 curve_point(self.model, self.num_timesteps)
-            if cfg.max_wall_s is not None and now - t_start >= cfg.max_wall_s:
+            if cfg.max_wall_s is not None and train_s() >= cfg.max_wall_s:
                 self.stopped_by_wall = True
                 return False
             return True
@@ -401,7 +422,7 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
         teach_env.close()
         curve_point(model, 0, log=False)
     model.learn(cfg.total_timesteps, callback=cb, progress_bar=progress, tb_log_name="train")
-    train_wall = time.perf_counter() - t_start
+    train_wall = train_s()
     curve_point(model, model.num_timesteps, log=False)
     model.save(run / "model.zip")
 
@@ -409,7 +430,8 @@ def train(cfg: TrainConfig, out_dir: str | Path = "runs", progress: bool = True,
     report.update(
         run=cfg.name, algo=cfg.algo, seed=cfg.seed, timesteps=int(model.num_timesteps),
         train_wall_s=train_wall, curve_eval_wall_s=eval_time[0], stopped_by_max_wall=cb.stopped_by_wall,
-        torch_threads=cfg.torch_threads, machine=_machine(), date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        torch_threads=cfg.torch_threads, load_average=list(os.getloadavg()), machine=_machine(),
+        date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         pretrain=pretrain_report,
     )
     (run / "eval.json").write_text(json.dumps(report, indent=2) + "\n")

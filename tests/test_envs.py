@@ -5,6 +5,7 @@ Budget: about 15 s on 2 shared cores (the HER smoke run is the longest part).
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import torch
 import dhlearn
 import envs
 from dhlearn import load_robot
-from dhlearn.actuator import track_targets
+from dhlearn.actuator import ActuatorModel, track_targets
 from dhlearn.config import reach_bound
 from dhlearn.reach.observation import IK_FINE, ActionToTargets, ReachObservation, obs_dim
 from dhlearn.reach.task import MAX_EPISODE_STEPS, SUCCESS_THRESHOLD, ReachTask
@@ -344,8 +345,8 @@ def test_ik_feature_only_where_the_arm_has_it():
     assert env.observation_space.shape == (37,) and env.reset(seed=0)[0].shape == (37,)
 
 
-def _run_single(seed: int, actions_fn, steps: int):
-    env = gym.make(envs.REACH_ID)
+def _run_single(seed: int, actions_fn, steps: int, **task_options):
+    env = gym.make(envs.REACH_ID, **task_options)
     obs, _ = env.reset(seed=seed)
     rec = []
     for t in range(steps):
@@ -360,8 +361,11 @@ def _run_single(seed: int, actions_fn, steps: int):
     return rec
 
 
-def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
+@pytest.mark.parametrize("actuator", [None, ActuatorModel(delay_steps=1, lag_tau=0.02)], ids=["ideal", "delay_lag"])
+def test_vec_env_equals_single_envs_for_same_seeds_and_actions(actuator):
+    """Also with a stateful (noiseless) actuator: its per-env state resets with the episode."""
     N, steps, seed = 4, 130, 7
+    opts = {} if actuator is None else {"actuator": actuator}
     rng = np.random.default_rng(5)
     random_actions = rng.uniform(-1, 1, (steps, N, 6)).astype(np.float32)
     greedy = [False, True, False, True]  # greedy envs succeed (terminate); random ones truncate
@@ -370,8 +374,9 @@ def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
     def policy(i):
         return lambda t, obs: obs[dls].copy() if greedy[i] else random_actions[t, i]
 
-    singles = [_run_single(seed + i, policy(i), steps) for i in range(N)]
-    venv = ReachVecEnv(N, seed=seed)
+    singles = [_run_single(seed + i, policy(i), steps, **opts) for i in range(N)]
+    venv = ReachVecEnv(N, seed=seed, **opts)
+    assert (venv.act_state is None) == (actuator is None)
     obs = venv.reset()
     n_term = n_trunc = 0
     for t in range(steps):
@@ -392,6 +397,28 @@ def test_vec_env_equals_single_envs_for_same_seeds_and_actions():
                 n_trunc += s_trunc
                 n_term += not s_trunc
     assert n_term >= 2 and n_trunc >= 2  # both kinds of episode end were exercised
+
+
+def test_vec_env_sensor_noise_is_seeded_and_reaches_the_observation_only():
+    """Noise on: the observed joints move off the true ones by about noise_std, reproducibly per seed."""
+    sigma = math.radians(0.1)
+    act = ActuatorModel(delay_steps=1, noise_std=sigma)
+    a = np.full((64, 6), 0.3, np.float32)
+    runs = []
+    for seed in (3, 3, 4):
+        venv = ReachVecEnv(64, seed=seed, actuator=act, ik_feature=False)
+        venv.reset()
+        obs = [venv.step(a)[0] for _ in range(3)]
+        runs.append((np.stack(obs), venv.q.clone(), venv.act_state.q.clone()))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert not np.allclose(runs[0][0], runs[2][0])
+    q, q_act = runs[0][1], runs[0][2]
+    assert torch.equal(q, q_act)  # the env's q is the actuator's true joint state
+    clean = ReachVecEnv(64, seed=3, actuator=ActuatorModel(delay_steps=1), ik_feature=False)
+    clean.reset()
+    for _ in range(3):
+        clean.step(a)
+    torch.testing.assert_close(clean.q, q, atol=F32_TOL, rtol=0)  # noise does not move the true joints
 
 
 def test_vec_env_is_an_sb3_vec_env_and_reseeds():

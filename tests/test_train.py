@@ -192,6 +192,68 @@ def test_sac_smoke_training(tmp_path):
     assert (run / "model.zip").is_file() and json.loads((run / "eval.json").read_text())["algo"] == "sac"
 
 
+def test_curve_evaluations_are_not_counted_as_training_time(tmp_path, monkeypatch):
+    """Each learning-curve evaluation is timed and taken off the training clock (curve points,
+    max_wall_s, the learning-rate schedule): with evaluations made slow on purpose, the run still
+    trains for max_wall_s, and training + evaluation time add up to the call's wall time."""
+    import time
+
+    import dhlearn.train as train_mod
+
+    slow_s = 0.25
+    real = train_mod.evaluate_model
+
+    def slow_eval(*a, **k):
+        time.sleep(slow_s)
+        return real(*a, **k)
+
+    monkeypatch.setattr(train_mod, "evaluate_model", slow_eval)
+    wall = 1.0
+    data = _smoke_data(total_timesteps=10_000_000, max_wall_s=wall, pretrain={"teacher": "none"},
+                       eval={"goals": 8, "curve_goals": 8, "curve_every_s": 0.2})
+    t0 = time.perf_counter()
+    run = train(parse_train_config(data, str(SMOKE)), tmp_path, progress=False, config_text="x")
+    call_s = time.perf_counter() - t0
+    rep = json.loads((run / "eval.json").read_text())
+    curve = json.loads((run / "curve.json").read_text())
+    assert rep["stopped_by_max_wall"] and wall <= rep["train_wall_s"] < wall + 1.0
+    assert rep["curve_eval_wall_s"] >= slow_s * len(curve)  # every curve point's evaluation was timed
+    assert len(curve) >= 5  # evaluations every 0.2 s of training: at 0, 0.2, ..., 1 s, and the final one
+    assert call_s >= rep["train_wall_s"] + rep["curve_eval_wall_s"]  # counted once, not twice
+    walls = [p["wall_s"] for p in curve]
+    assert walls[0] < 0.05 and walls == sorted(walls) and walls[-1] == pytest.approx(rep["train_wall_s"], abs=0.05)
+    assert all(b - a >= 0.2 - 0.05 for a, b in zip(walls[:-2], walls[1:-1]))  # spaced in training time
+    assert all(0.0 <= p["eval_within_1mm"] <= p["eval_success_final"] for p in curve)
+
+
+def test_ppo_recipe_takes_the_lm_ik_feature_and_a_stateful_actuator(tmp_path):
+    """A PPO recipe on the APG task (lm_ik slices, delay + noise actuator): it validates, trains,
+    reloads with the same task and is refused by export (no q_ik input)."""
+    from dhlearn.policy.export import export_policy, load_run
+
+    cfg = load_train_config(ROOT / "configs" / "train" / "reach_ppo_random.yaml")
+    assert cfg.env.lm_ik and cfg.env.actuator.delay_steps == 1 and not cfg.pretrain.enabled
+    kw = cfg.env.task_kwargs()
+    assert kw["lm_ik"] and kw["actuator"].describe() == "delay 1 period, noise 0.1 deg"
+    for bad, field in [({"actuator": {"delay_steps": -1}}, "env.actuator"),
+                       ({"actuator": {"noise_std_deg": -0.1}}, "env.actuator"),
+                       ({"actuator": {"jerk": 1}}, "env.actuator.jerk"), ({"lm_ik": 1}, "env.lm_ik")]:
+        with pytest.raises(ConfigError) as err:
+            parse_train_config(_smoke_data(env=dict({"num_envs": 4}, **bad)), "r.yaml")
+        assert err.value.field == field
+    text = yaml.safe_dump(_smoke_data(
+        total_timesteps=256, pretrain={"teacher": "none"}, eval={"goals": 8, "curve_goals": 8, "curve_every_s": 100.0},
+        env={"num_envs": 8, "start": "random", "ik_feature": False, "lm_ik": True,
+             "actuator": {"delay_steps": 1, "noise_std_deg": 0.1}}))
+    run = train(parse_train_config(yaml.safe_load(text), "lm.yaml"), tmp_path, progress=False, config_text=text)
+    rep = json.loads((run / "eval.json").read_text())
+    assert rep["actuator"] == "delay 1 period, noise 0.1 deg" and rep["task"]["lm_ik"] is True
+    loaded = load_run(run)
+    assert loaded["task"].lm_ik and loaded["model"].observation_space.shape == (loaded["task"].obs_dim,)
+    with pytest.raises(ValueError, match="lm_ik"):
+        export_policy(run, tmp_path / "onnx")
+
+
 def test_shipped_policy_reproduces_its_evaluation_report():
     """The shipped default policy: small, and its eval.json is what evaluating it gives."""
     from stable_baselines3 import PPO

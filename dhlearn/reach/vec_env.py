@@ -6,6 +6,13 @@ seeded ``seed + i`` like SB3's ``DummyVecEnv``; the uniform draws are taken in b
 (NumPy's generators yield the same numbers in one block as in many small calls), so env i's
 trajectory equals that of a ``ReachEnv`` reset with ``seed + i`` and given the same actions.
 
+A stateful actuator (``actuator=ActuatorModel(...)``: delay, lag, acceleration limit, sensor
+noise) keeps its :class:`dhlearn.actuator.ActuatorState` per env in ``act_state`` (each env's row
+reset at rest with its episode); its sensor noise comes from one generator of its own
+(``default_rng([seed, 0x5E45])``), so the env streams, and with a noiseless actuator the equality
+with single envs, are kept (a single env draws its noise from its own stream: with noise on,
+the two agree in distribution, not draw for draw).
+
 SB3 conventions: done envs are reset automatically, their last observation is in
 ``infos[i]["terminal_observation"]``, ``infos[i]["TimeLimit.truncated"]`` is True when the
 episode ended by the 100-step limit rather than by success, and ``infos[i]["is_success"]`` is
@@ -42,7 +49,8 @@ class ReachVecEnv(VecEnv):
     Args:
         num_envs: N.
         robot, task_options: the arm and the keyword arguments of :class:`dhlearn.reach.task.ReachTask`
-            (success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature).
+            (success_threshold, start, action_scale, terminate_on_success, reward, dtype, ik_feature,
+            actuator, obs_slices, lm_ik).
         max_episode_steps: truncation limit (100, as the registered single env).
         seed: seeds env i with ``seed + i`` at the first reset (or call :meth:`seed`).
         render_mode: None or ``"rgb_array"`` (renders env 0).
@@ -53,7 +61,7 @@ class ReachVecEnv(VecEnv):
         hard_goal_buffer: capacity of that ring buffer.
 
     The state is public as tensors: ``q``, ``q_target`` (N, n) rad, ``goal`` (N, 3) m,
-    ``elapsed`` (N,) steps.
+    ``elapsed`` (N,) steps, and with a stateful actuator ``act_state`` (its ``q`` is ``q``).
     """
 
     def __init__(
@@ -94,6 +102,9 @@ class ReachVecEnv(VecEnv):
         # the lm_ik feature's answer per env, solved when its goal is set (None without lm_ik)
         self.q_ik = torch.zeros((num_envs, n + 1), dtype=dtype) if self.task.lm_ik else None
         self.elapsed = torch.zeros(num_envs, dtype=torch.int64)
+        # a stateful actuator's state, all envs (None for the ideal one: track_targets is stateless)
+        self.act_state = self.task.actuator_state(self.q, self.q_target)
+        self._noise_rng = np.random.default_rng(None if seed is None else [seed, 0x5E45])
         self._obs = torch.zeros((num_envs, self.task.obs_dim), dtype=dtype)
         self._actions: np.ndarray | None = None
         self._rngs: list[np.random.Generator] = []
@@ -149,6 +160,9 @@ class ReachVecEnv(VecEnv):
         t = torch.from_numpy(idx)
         self.q[t], self.q_target[t], self.goal[t] = q, qt, g
         self.elapsed[t] = 0
+        if self.act_state is not None:  # at rest at the start, the delay queue full of its targets
+            fresh = self.task.actuator.init_state(q, qt)
+            self.act_state = type(self.act_state)(*(_put_rows(old, t, new) for old, new in zip(self.act_state, fresh)))
         q_ik = self.task.solve_ik(g, q)
         if q_ik is not None:
             self.q_ik[t] = q_ik
@@ -172,8 +186,11 @@ class ReachVecEnv(VecEnv):
             raise RuntimeError("call reset() before step()")
         a = check_actions(self._actions, self.num_envs, self.task.n)
         self._actions = None
-        res = self.task.step(self.q, self.q_target, self.goal, a, q_ik=self.q_ik)
-        self.q, self.q_target, self._obs = res.q, res.q_target, res.obs
+        noise = None
+        if self.task.actuator.noise_std > 0:
+            noise = torch.from_numpy(self._noise_rng.standard_normal((self.num_envs, self.task.n))).to(self.task.dtype)
+        res = self.task.step(self.q, self.q_target, self.goal, a, q_ik=self.q_ik, act_state=self.act_state, noise=noise)
+        self.q, self.q_target, self._obs, self.act_state = res.q, res.q_target, res.obs, res.act_state
         self.elapsed += 1
         success = res.success
         terminated = success if self.task.terminate_on_success else torch.zeros_like(success)
@@ -231,3 +248,10 @@ class ReachVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+def _put_rows(old: torch.Tensor, idx: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """``old`` with rows idx replaced by ``new`` (out of place: the step's result tensors are not mutated)."""
+    out = old.clone()
+    out[idx] = new
+    return out
