@@ -3,7 +3,8 @@
 In one process, one after the other, at the priority it was started with: PPO (SB3, the shipped
 recipe's settings, ``configs/train/reach_ppo_random.yaml``: no warm start, whose teacher is the
 closed form) and APG (``configs/train/reach_apg_lmik.yaml``, and the same recipe with a randomly
-initialised actor, ``apg.init: random``), on the paper's arm, on the same task:
+initialised actor, ``apg.init: random``, budget ``--random-init-wall``: the recipe's init is a fixed
+controller already), on the paper's arm, on the same task:
 
 - uniform random in-limit starts, goals over the whole reachable workspace;
 - the same observation layout (no closed-form feature; the ``lm_ik`` slices: the goal's batched
@@ -33,6 +34,7 @@ import datetime
 import json
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -79,15 +81,17 @@ def ppo_config(variant: str, wall_s: float, curve_every_s: float, curve_goals: i
 
 
 def apg_configs(variant: str, wall_s: float | None, curve_every_s: float, curve_goals: int, final_goals: int,
-                random_init: bool = True) -> list[Any]:
+                random_init: bool = True, random_init_wall_s: float | None = None) -> list[Any]:
     """The APG recipe of the variant (its own budget unless ``wall_s``), and with ``random_init`` the same
-    recipe from a randomly initialised actor (lmik only: the recipe's init *is* the fixed IK-following controller)."""
+    recipe from a randomly initialised actor (its budget ``random_init_wall_s``, default as the first): the
+    recipe's init *is* a fixed controller (lm_ik: follow the IK slice; dls: the DLS step)."""
     ev = {"curve_every_s": curve_every_s, "curve_goals": curve_goals, "goals": final_goals}
     path = APG_RECIPES[variant]
     apg = {} if wall_s is None else {"max_wall_s": wall_s}
     out = [_load(path, eval=ev, apg=apg)]
-    if random_init and variant == "lmik":
-        out.append(_load(path, name=f"{out[0].name}_random_init", eval=ev, apg=dict(apg, init="random")))
+    if random_init:
+        wall_r = {} if random_init_wall_s is None else {"max_wall_s": random_init_wall_s}
+        out.append(_load(path, name=f"{out[0].name}_random_init", eval=ev, apg=dict(apg, init="random", **wall_r)))
     return out
 
 
@@ -125,8 +129,9 @@ def compare(ppo: dict[str, Any], apg: dict[str, Any]) -> dict[str, Any]:
     for lvl, key in LEVELS.items():
         final = ppo["curve"][-1][key]
         t_apg = first_reach(apg["curve"], key, final)
+        at = next((p for p in apg["curve"] if p[key] >= final), None)
         out[lvl] = {"ppo_final": final, "ppo_first_reach_s": first_reach(ppo["curve"], key, final),
-                    "apg_first_reach_s": t_apg,
+                    "apg_first_reach_s": t_apg, "apg_first_reach_timesteps": None if at is None else at["timesteps"],
                     "ratio": None if t_apg is None else t_apg / ppo["train_wall_s"]}
     return out
 
@@ -161,7 +166,7 @@ def plot(results: list[dict[str, Any]], path: Path, title: str) -> None:
     ax.set_ylabel("held-out success (final distance)")
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center right")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
@@ -195,8 +200,8 @@ def report(res: dict[str, Any]) -> str:
         f"- command: `{res['command']}` (normal priority: nice {res['nice']})",
         "- task (paper6r): uniform random in-limit starts, goals over the whole reachable workspace, 100 control "
         "periods, no closed-form feature; actuator: one period of transport delay + 0.1 deg joint noise (APG trains "
-        "under its recipe's per-arm randomization of delay 0-1, lag 0-20 ms, noise 0-0.15 deg; PPO on exactly the "
-        "evaluation actuator, as ReachVecEnv has no per-arm randomization)",
+        "under its recipe's per-arm randomization, `randomize:` (delay 0-1, lag 0-20 ms, noise 0-0.15 deg; reach_apg "
+        "also the DH table); PPO on exactly the evaluation actuator, as ReachVecEnv has no per-arm randomization)",
         f"- curves: every {res['curve_every_s']:g} s of training, each policy on the same {res['curve_goals']} held-out "
         "goals (CURVE_SEED) from random starts, deterministic; success = final distance < 5 mm / < 1 mm",
         "- wall time = training time only: each trainer times its curve evaluations (perf_counter around each) and "
@@ -221,8 +226,11 @@ def report(res: dict[str, Any]) -> str:
                          f"{_pct(f['success_5mm'])} / {_pct(f['success_1mm'])} / {f['median_mm']:.3g} mm | "
                          f"{_load_str(r['load_before'])} | {_load_str(r['load_after'])} |")
         ppo = v["runs"][0]
+        best = max(ppo["curve"], key=lambda p: p[LEVELS["5mm"]])
         lines += ["", f"PPO's training wall time: **{ppo['train_wall_s']:.1f} s** "
-                  f"({ppo['timesteps'] / 1e6:.2f} M env steps).", "",
+                  f"({ppo['timesteps'] / 1e6:.2f} M env steps); its best curve point {_pct(best[LEVELS['5mm']])} "
+                  f"< 5 mm at {best['wall_s']:.0f} s, its final median distance "
+                  f"{ppo['curve'][-1]['eval_median_final_distance_m'] * 1e3:.3g} mm.", "",
                   "| APG run | level | PPO's final success | PPO first reached it at | APG first reached it at | "
                   f"APG time / PPO's wall time | <= {TARGET_RATIO:g}? |",
                   "|---|---|---|---|---|---|---|"]
@@ -238,7 +246,7 @@ def report(res: dict[str, Any]) -> str:
             if bad:
                 lines.append(f"**{r['label']}: the ratio is not <= {TARGET_RATIO:g}** at "
                              f"{', '.join('final < ' + b[:-2] + ' mm' for b in bad)}: the figure is not met by this run.")
-            at0 = [lvl for lvl, c in r["vs_ppo"].items() if c["apg_first_reach_s"] == 0.0]
+            at0 = [lvl for lvl, c in r["vs_ppo"].items() if c.get("apg_first_reach_timesteps") == 0]
             if at0:
                 lines.append(f"{r['label']}: its curve is at PPO's final success at 0 s (before any update) at "
                              f"{', '.join('final < ' + b[:-2] + ' mm' for b in at0)}: its initial actor is the fixed "
@@ -247,15 +255,31 @@ def report(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _render(res: dict[str, Any], out: Path, write: bool = True) -> None:
+    """Compare (from the curves), plot and print; with ``write``, ``out`` (.md) and its .json."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for var, v in res["variants"].items():
+        for r in v["runs"][1:]:
+            r["vs_ppo"] = compare(v["runs"][0], r)
+        png = out.with_suffix(".png") if len(res["variants"]) == 1 else out.with_name(f"{out.stem}_{var}.png")
+        v["png"] = png.name
+        plot(v["runs"], png, f"{v['title']}\nheld-out success vs training wall time (paper6r, delay 1 + 0.1 deg noise)")
+    text = report(res)
+    print(text)
+    if write:
+        out.write_text(text + "\n")
+        out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+
+
 def bench(variants: list[str], ppo_wall: float, apg_wall: float | None, curve_every_s: float, curve_goals: int,
-          final_goals: int, work: Path, random_init: bool = True) -> dict[str, Any]:
+          final_goals: int, work: Path, random_init: bool = True, random_init_wall: float | None = None) -> dict[str, Any]:
     """Train and compare; returns the JSON-ready results (``report`` renders them)."""
     titles = {"lmik": "With the lm_ik feature (reach_apg_lmik recipe)",
               "nofeature": "Without the lm_ik feature (reach_apg recipe; the harder variant)"}
     out: dict[str, Any] = {"variants": {}}
     for var in variants:
         cfgs = [ppo_config(var, ppo_wall, curve_every_s, curve_goals, final_goals)]
-        cfgs += apg_configs(var, apg_wall, curve_every_s, curve_goals, final_goals, random_init)
+        cfgs += apg_configs(var, apg_wall, curve_every_s, curve_goals, final_goals, random_init, random_init_wall)
         runs = []
         for cfg in cfgs:
             r = run_training(cfg, work / var)
@@ -263,8 +287,6 @@ def bench(variants: list[str], ppo_wall: float, apg_wall: float | None, curve_ev
             r["label"] = f"{cfg.algo.upper()} ({cfg.name}{init})"
             r["final_eval"] = _final_eval(r, final_goals)
             runs.append(r)
-        for r in runs[1:]:
-            r["vs_ppo"] = compare(runs[0], r)
         out["variants"][var] = {"title": titles[var], "runs": runs}
     return out
 
@@ -277,16 +299,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--curve-every", type=float, default=20.0, help="s of training between curve points (default 20)")
     ap.add_argument("--curve-goals", type=int, default=1000, help="held-out goals per curve point (default 1000)")
     ap.add_argument("--final-goals", type=int, default=1000, help="EVAL_SEED goals of the final evaluation (default 1000)")
-    ap.add_argument("--no-random-init", action="store_true", help="skip the APG run from a random actor (lmik)")
+    ap.add_argument("--no-random-init", action="store_true", help="skip the APG run from a random actor")
+    ap.add_argument("--random-init-wall", type=float, default=None,
+                    help="training wall budget of the APG run from a random actor, s (default: as --apg-wall)")
     ap.add_argument("--out", type=Path, default=None, help="results .md (a .json and a .png beside it)")
     ap.add_argument("--work", type=Path, default=None, help="where the runs are written (default: a temporary folder)")
     ap.add_argument("--save-ppo", type=Path, default=None, help="copy the PPO run directories (less tb/) into this folder")
+    ap.add_argument("--from-json", type=Path, default=None,
+                    help="re-render --out (.md, .png) from a results .json of an earlier run; trains nothing")
     args = ap.parse_args(argv)
+    if args.from_json is not None:
+        if args.out is None:
+            ap.error("--from-json needs --out")
+        try:
+            res = json.loads(args.from_json.read_text())
+            _render(res, args.out)
+        except (OSError, ValueError, KeyError) as e:
+            print(f"bench_apg_vs_ppo: {args.from_json}: not a results file of this benchmark ({e})", file=sys.stderr)
+            return 1
+        return 0
     for name in ("ppo_wall", "curve_every"):
         if not getattr(args, name) > 0:
             ap.error(f"--{name.replace('_', '-')} must be > 0")
-    if args.apg_wall is not None and not args.apg_wall > 0:
-        ap.error("--apg-wall must be > 0")
+    for name in ("apg_wall", "random_init_wall"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            ap.error(f"--{name.replace('_', '-')} must be > 0")
     if args.curve_goals < 1 or args.final_goals < 1:
         ap.error("--curve-goals and --final-goals must be >= 1")
     variants = ["lmik", "nofeature"] if args.variant == "both" else [args.variant]
@@ -298,12 +335,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         res = bench(variants, args.ppo_wall, args.apg_wall, args.curve_every, args.curve_goals, args.final_goals,
-                    work, random_init=not args.no_random_init)
+                    work, random_init=not args.no_random_init, random_init_wall=args.random_init_wall)
         res.update(date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                    wall_s=time.perf_counter() - t0, torch_threads=1, nice=os.nice(0),
                    curve_every_s=args.curve_every, curve_goals=args.curve_goals,
-                   command="python benchmarks/bench_apg_vs_ppo.py " + " ".join(argv if argv is not None else
-                                                                           __import__("sys").argv[1:]))
+                   command="python benchmarks/bench_apg_vs_ppo.py " + " ".join(argv if argv is not None else sys.argv[1:]))
         if args.save_ppo is not None:
             for v in res["variants"].values():
                 src = Path(v["runs"][0]["run"])
@@ -311,17 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                 if dst.exists():
                     shutil.rmtree(dst)
                 shutil.copytree(src, dst, ignore=shutil.ignore_patterns("tb"))
-        for var, v in res["variants"].items():
-            png = (args.out.with_name(f"{args.out.stem}_{var}.png") if args.out is not None
-                   else work / f"apg_vs_ppo_{var}.png")
-            v["png"] = png.name
-            plot(v["runs"], png, f"{v['title']}: held-out success vs training wall time (paper6r, delay 1 + 0.1 deg noise)")
-        text = report(res)
-        print(text)
-        if args.out is not None:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(text + "\n")
-            args.out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+        _render(res, args.out if args.out is not None else work / "apg_vs_ppo.md", write=args.out is not None)
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -10,8 +10,9 @@ policies the training wall time and env steps recorded in their run's eval.json.
     nice -n 5 .venv/bin/python benchmarks/bench_learning.py [--goals 1000] [--out benchmarks/results/learning.md]
 
 Runs read: runs/reach_apg, runs/reach_apg_lmik (paper6r), runs/reach_apg_ur5, runs/reach_apg_lmik_ur5, runs/reach_ppo (paper6r; trained from
-home starts with the closed-form feature, as shipped), runs/reach_ppo_random (paper6r; PPO on the APG
-lm_ik recipe's task, trained by benchmarks/bench_apg_vs_ppo.py, not re-trained here). A missing run is
+home starts with the closed-form feature, as shipped), runs/reach_ppo_random and
+runs/reach_ppo_random_nofeature (paper6r; PPO on the APG lm_ik recipe's task, and on the same task without
+the lm_ik slices, trained by benchmarks/bench_apg_vs_ppo.py, not re-trained here). A missing run is
 reported as missing.
 """
 
@@ -37,7 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CONDITIONS = {"ideal actuator": ActuatorModel(),
               "1 period delay + 0.1 deg noise": ActuatorModel(delay_steps=1, noise_std=math.radians(0.1))}
 APG_RUNS = {"paper6r": ["reach_apg", "reach_apg_lmik"], "ur5": ["reach_apg_ur5", "reach_apg_lmik_ur5"]}
-PPO_RUNS = {"paper6r": ["reach_ppo", "reach_ppo_random"]}
+PPO_RUNS = {"paper6r": ["reach_ppo", "reach_ppo_random", "reach_ppo_random_nofeature"]}
 
 
 def _dls_controller(task: Any, name: str = "dls") -> Callable[[np.ndarray], np.ndarray]:
@@ -129,7 +130,8 @@ def report(res: dict[str, Any], goals: int, wall: float) -> str:
         "runs/reach_ppo (the shipped PPO recipe: home starts, closed-form feature + warm start), "
         "runs/reach_ppo_random (PPO on reach_apg_lmik's task: random starts, the lm_ik feature, trained under one "
         "period of delay + 0.1 deg noise, no warm start; trained by benchmarks/bench_apg_vs_ppo.py, whose "
-        "results file apg_vs_ppo.md has its curve next to APG's)",
+        "results file apg_vs_ppo.md has its curve next to APG's), runs/reach_ppo_random_nofeature (the same without "
+        "the lm_ik slices: reach_apg's task, apg_vs_ppo_nofeature.md)",
         "- fixed LM-IK-feature controller: action = the observation's lm_ik_step slice, i.e. move the joint targets "
         "straight to the goal's LM IK answer (solved once at reset from 6 warm starts, the in-limit answer nearest in "
         "travel time); no learning, no closed form",

@@ -19,7 +19,8 @@ _spec.loader.exec_module(bench)
 
 
 def _curve(points):
-    return [{"wall_s": t, "eval_success_final": s5, "eval_within_1mm": s1} for t, s5, s1 in points]
+    return [{"wall_s": t, "timesteps": 1000 * t, "eval_success_final": s5, "eval_within_1mm": s1, "eval_median_final_distance_m": 0.01}
+            for t, s5, s1 in points]
 
 
 def test_first_reach_and_the_ratio_against_ppos_final_success():
@@ -27,7 +28,8 @@ def test_first_reach_and_the_ratio_against_ppos_final_success():
     apg = {"curve": _curve([(0, 0.2, 0.1), (20, 0.86, 0.3), (40, 0.95, 0.44), (80, 0.99, 0.46)])}
     c = bench.compare(ppo, apg)
     # PPO's final is its LAST point (0.85), not its best (0.9): PPO first reached it at 300 s
-    assert c["5mm"] == {"ppo_final": 0.85, "ppo_first_reach_s": 300, "apg_first_reach_s": 20, "ratio": 20 / 600}
+    assert c["5mm"] == {"ppo_final": 0.85, "ppo_first_reach_s": 300, "apg_first_reach_s": 20,
+                        "apg_first_reach_timesteps": 20_000, "ratio": 20 / 600}
     assert c["1mm"]["apg_first_reach_s"] == 80 and c["1mm"]["ratio"] == pytest.approx(80 / 600)
     never = bench.compare(ppo, {"curve": _curve([(0, 0.0, 0.0), (90, 0.8, 0.44)])})
     assert never["5mm"]["apg_first_reach_s"] is None and never["5mm"]["ratio"] is None
@@ -64,7 +66,7 @@ def test_tiny_run_end_to_end(tmp_path):
         assert 1.0 <= r["train_wall_s"] < r["process_wall_s"] and r["curve_eval_wall_s"] > 0
         assert r["curve"][0]["wall_s"] < 0.5 and len(r["load_before"]) == 3
     assert set(apg["vs_ppo"]) == {"5mm", "1mm"}
-    assert (out.parent / "apg_vs_ppo_lmik.png").stat().st_size > 0 and "## With the lm_ik feature" in out.read_text()
+    assert out.with_suffix(".png").stat().st_size > 0 and "## With the lm_ik feature" in out.read_text()
     loaded = load_run(tmp_path / "runs" / "reach_ppo_random")
     assert loaded["task"].lm_ik and loaded["task"].start == "random" and not loaded["task"].ik_feature
     assert loaded["task"].actuator.delay_steps == 1 and not (tmp_path / "runs" / "reach_ppo_random" / "tb").exists()
