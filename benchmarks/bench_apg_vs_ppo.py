@@ -129,9 +129,13 @@ def compare(ppo: dict[str, Any], apg: dict[str, Any]) -> dict[str, Any]:
     for lvl, key in LEVELS.items():
         final = ppo["curve"][-1][key]
         t_apg = first_reach(apg["curve"], key, final)
-        at = next((p for p in apg["curve"] if p[key] >= final), None)
+        i = next((k for k, p in enumerate(apg["curve"]) if p[key] >= final), None)
+        at = None if i is None else apg["curve"][i]
+        before = None if not i else apg["curve"][i - 1]["wall_s"]  # the crossing lies in (before, at]
         out[lvl] = {"ppo_final": final, "ppo_first_reach_s": first_reach(ppo["curve"], key, final),
                     "apg_first_reach_s": t_apg, "apg_first_reach_timesteps": None if at is None else at["timesteps"],
+                    "apg_last_below_s": before,
+                    "ratio_lower_bound": None if before is None else before / ppo["train_wall_s"],
                     "ratio": None if t_apg is None else t_apg / ppo["train_wall_s"]}
     return out
 
@@ -231,16 +235,20 @@ def report(res: dict[str, Any]) -> str:
                   f"({ppo['timesteps'] / 1e6:.2f} M env steps); its best curve point {_pct(best[LEVELS['5mm']])} "
                   f"< 5 mm at {best['wall_s']:.0f} s, its final median distance "
                   f"{ppo['curve'][-1]['eval_median_final_distance_m'] * 1e3:.3g} mm.", "",
-                  "| APG run | level | PPO's final success | PPO first reached it at | APG first reached it at | "
-                  f"APG time / PPO's wall time | <= {TARGET_RATIO:g}? |",
+                  "| APG run | level | PPO's final success | PPO first reached it at | APG first reached it at "
+                  "(previous curve point) | APG time / PPO's wall time (from the previous point) | "
+                  f"<= {TARGET_RATIO:g}? |",
                   "|---|---|---|---|---|---|---|"]
         for r in v["runs"][1:]:
             for lvl, c in r["vs_ppo"].items():
                 ok = c["ratio"] is not None and c["ratio"] <= TARGET_RATIO
+                prev = "" if c.get("apg_last_below_s") is None else f" ({c['apg_last_below_s']:.1f} s)"
+                lo = "" if c.get("ratio_lower_bound") is None else f" ({c['ratio_lower_bound']:.4f})"
                 lines.append(f"| {r['label']} | final < {lvl[:-2]} mm | {_pct(c['ppo_final'])} | {_s(c['ppo_first_reach_s'])} | "
-                             f"{_s(c['apg_first_reach_s'])} | {'-' if c['ratio'] is None else format(c['ratio'], '.4f')} | "
-                             f"{'yes' if ok else '**no**'} |")
-        lines.append("")
+                             f"{_s(c['apg_first_reach_s'])}{prev} | "
+                             f"{'-' if c['ratio'] is None else format(c['ratio'], '.4f')}{lo} | {'yes' if ok else '**no**'} |")
+        lines += ["", "The curves are sampled every curve interval: APG crossed PPO's final success after its previous "
+                  "curve point (below it) and at or before the one listed; the ratio is judged at the listed point.", ""]
         for r in v["runs"][1:]:
             bad = [lvl for lvl, c in r["vs_ppo"].items() if c["ratio"] is None or c["ratio"] > TARGET_RATIO]
             if bad:

@@ -29,10 +29,12 @@ def test_first_reach_and_the_ratio_against_ppos_final_success():
     c = bench.compare(ppo, apg)
     # PPO's final is its LAST point (0.85), not its best (0.9): PPO first reached it at 300 s
     assert c["5mm"] == {"ppo_final": 0.85, "ppo_first_reach_s": 300, "apg_first_reach_s": 20,
-                        "apg_first_reach_timesteps": 20_000, "ratio": 20 / 600}
+                        "apg_first_reach_timesteps": 20_000, "apg_last_below_s": 0, "ratio_lower_bound": 0.0,
+                        "ratio": 20 / 600}
     assert c["1mm"]["apg_first_reach_s"] == 80 and c["1mm"]["ratio"] == pytest.approx(80 / 600)
     never = bench.compare(ppo, {"curve": _curve([(0, 0.0, 0.0), (90, 0.8, 0.44)])})
     assert never["5mm"]["apg_first_reach_s"] is None and never["5mm"]["ratio"] is None
+    assert bench.compare(ppo, apg)["1mm"]["apg_last_below_s"] == 40  # the crossing lies in (40, 80] s
 
 
 def test_report_says_plainly_when_the_ratio_misses():
