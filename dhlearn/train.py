@@ -100,7 +100,7 @@ class EnvConfig:
     hard_goal_fraction: float = spec(0.0, ge=0, lt=1,
                                      doc="curriculum: share of resets replaying failed goals (training only)")
     ik_feature: bool | None = spec(None, doc="closed-form IK slices in the observation; None: where the arm has them")
-    lm_ik: bool = spec(False, doc="the goal's LM IK answer (solved at reset, any DH arm) as observation slices; no export")
+    lm_ik: bool = spec(False, doc="the goal's LM IK answer (solved at reset, any DH arm) as observation slices; exported with a q_ik input")
     actuator: ActuatorOptions = spec(default_factory=ActuatorOptions,
                                      doc="the motor model (delay_steps, lag_tau s, accel_limit rad/s^2, noise_std_deg)")
 

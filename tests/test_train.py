@@ -228,8 +228,8 @@ def test_curve_evaluations_are_not_counted_as_training_time(tmp_path, monkeypatc
 
 def test_ppo_recipe_takes_the_lm_ik_feature_and_a_stateful_actuator(tmp_path):
     """A PPO recipe on the APG task (lm_ik slices, delay + noise actuator): it validates, trains,
-    reloads with the same task and is refused by export (no q_ik input)."""
-    from dhlearn.policy.export import export_policy, load_run
+    and reloads with the same task (whose exported graph then takes the q_ik input)."""
+    from dhlearn.policy.export import GOAL_IK_INPUT, graph_inputs, load_run
 
     cfg = load_train_config(ROOT / "configs" / "train" / "reach_ppo_random.yaml")
     assert cfg.env.lm_ik and cfg.env.actuator.delay_steps == 1 and not cfg.pretrain.enabled
@@ -250,8 +250,7 @@ def test_ppo_recipe_takes_the_lm_ik_feature_and_a_stateful_actuator(tmp_path):
     assert rep["actuator"] == "delay 1 period, noise 0.1 deg" and rep["task"]["lm_ik"] is True
     loaded = load_run(run)
     assert loaded["task"].lm_ik and loaded["model"].observation_space.shape == (loaded["task"].obs_dim,)
-    with pytest.raises(ValueError, match="lm_ik"):
-        export_policy(run, tmp_path / "onnx")
+    assert graph_inputs(loaded["task"])[-1] == GOAL_IK_INPUT
 
 
 def test_shipped_policy_reproduces_its_evaluation_report():

@@ -5,7 +5,7 @@
 # actuator (one period of transport delay + 0.1 deg joint noise, trained on exactly that model:
 # ReachVecEnv has no per-arm randomization). The PPO settings are the shipped recipe's
 # (reach_ppo.yaml) less its behaviour-cloning warm start, whose teacher is the closed form.
-# Not exportable (env.lm_ik). `dhlearn train configs/train/reach_ppo_random.yaml` writes runs/reach_ppo_random/.
+# Exported with a q_ik input (env.lm_ik; host-mode deploy). `dhlearn train configs/train/reach_ppo_random.yaml` writes runs/reach_ppo_random/.
 name: reach_ppo_random
 algo: ppo
 seed: 0
