@@ -24,7 +24,8 @@ goals of ``dhlearn.evaluate.EVAL_SEED`` (those of ``benchmarks/results/learning.
 ``--variant nofeature`` runs the same comparison without the lm_ik slices: PPO on the recipe with
 ``env.lm_ik: false`` and APG with ``configs/train/reach_apg.yaml`` (init: the DLS controller).
 
-    python benchmarks/bench_apg_vs_ppo.py --variant lmik --out benchmarks/results/apg_vs_ppo.md --save-ppo runs
+    python benchmarks/bench_apg_vs_ppo.py --variant lmik --random-init-wall 600 --out benchmarks/results/apg_vs_ppo.md --save-ppo runs
+    python benchmarks/bench_apg_vs_ppo.py --variant nofeature --out benchmarks/results/apg_vs_ppo_nofeature.md --save-ppo runs
 """
 
 from __future__ import annotations
