@@ -746,6 +746,10 @@ def _goals_at_the_reach_bound(rng: np.random.Generator) -> list[tuple[float, flo
 
     def around(g: np.ndarray, axis: int) -> list[tuple[float, float, float]]:
         sign = f32(1.0) if g[axis] >= 0 else f32(-1.0)
+        # start at the bound in closed form, so the ulp walks below take a few steps, not millions
+        rest = sum(float(v) ** 2 for i, v in enumerate(g) if i != axis)
+        g = g.copy()
+        g[axis] = f32(sign * math.sqrt(max(reach * reach - rest, 0.0)))
         while norm(g) > reach:
             g[axis] = np.nextafter(g[axis], f32(0.0))
         while True:
