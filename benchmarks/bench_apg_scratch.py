@@ -10,9 +10,11 @@ goals as PPO's curve.
 PPO is NOT re-run here: its curve, training wall time and final evaluation are read from the
 results of ``bench_apg_vs_ppo.py`` (``--ppo-json``, default ``benchmarks/results/apg_vs_ppo.json``,
 the ``lmik`` variant): a 600 s PPO run in an earlier process on the same machine, at another
-time and load. The results file says so; both loads are reported.
+time and load. The results file says so; both loads are reported. With ``--run-ppo`` PPO is
+trained first in this process instead (bench_apg_vs_ppo.py's PPO settings), then APG.
 
-    python benchmarks/bench_apg_scratch.py --out benchmarks/results/apg_scratch.md
+    python benchmarks/bench_apg_scratch.py --curve-every 1 --out benchmarks/results/apg_scratch.md
+    python benchmarks/bench_apg_scratch.py --run-ppo --curve-every 1 --out benchmarks/results/apg_scratch.md
 """
 
 from __future__ import annotations
@@ -100,14 +102,17 @@ def report(r: dict[str, Any], ppo: dict[str, Any], ppo_res: dict[str, Any], meta
         "(APG trains under the recipe's per-arm randomization around it, PPO on exactly it)",
         f"- curve: every {meta['curve_every_s']:g} s of training on the same {meta['curve_goals']} CURVE_SEED goals as "
         "PPO's curve; wall time = training only (curve evaluations timed and subtracted, as in bench_apg_vs_ppo.py)",
-        f"- **PPO was not re-run in this process**: its curve, wall time and final evaluation are read from "
-        f"`{meta['ppo_json']}` (bench_apg_vs_ppo.py, run {ppo_res.get('date')}, PPO load before/after "
-        f"{la(ppo['load_before'])} / {la(ppo['load_after'])}): same machine and task, another process, time and load",
+        (f"- PPO re-run in this process, first, with bench_apg_vs_ppo.py's settings (reach_ppo_random.yaml, "
+         f"{ppo['train_wall_s']:.0f} s budget, curve every {meta['ppo_curve_every_s']:g} s on the same goals), then APG"
+         if meta.get("ppo_rerun") else
+         f"- **PPO was not re-run in this process**: its curve, wall time and final evaluation are read from "
+         f"`{meta['ppo_json']}` (bench_apg_vs_ppo.py, run {ppo_res.get('date')}, PPO load before/after "
+         f"{la(ppo['load_before'])} / {la(ppo['load_after'])}): same machine and task, another process, time and load"),
         "",
         "| run | training wall (s) | env steps | final < 5 mm (curve goals) | final < 1 mm (curve goals) | "
         "EVAL_SEED 1,000 goals: < 5 mm / < 1 mm / median | load before | load after |",
         "|---|---|---|---|---|---|---|---|",
-        f"| PPO (reach_ppo_random; saved) | {ppo['train_wall_s']:.1f} | {ppo['timesteps'] / 1e6:.2f} M | "
+        f"| PPO (reach_ppo_random{'' if meta.get('ppo_rerun') else '; saved'}) | {ppo['train_wall_s']:.1f} | {ppo['timesteps'] / 1e6:.2f} M | "
         f"{pct(ppo['curve'][-1]['eval_success_final'])} | {pct(ppo['curve'][-1]['eval_within_1mm'])} | "
         f"{pct(pf['success_5mm'])} / {pct(pf['success_1mm'])} / {pf['median_mm']:.3g} mm | {la(ppo['load_before'])} | "
         f"{la(ppo['load_after'])} |",
@@ -151,13 +156,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wall", type=float, default=None, help="APG training wall budget, s (default: the recipe's)")
     ap.add_argument("--curve-every", type=float, default=None, help="s between curve points (default: the recipe's)")
     ap.add_argument("--final-goals", type=int, default=1000, help="EVAL_SEED goals of the final evaluation")
+    ap.add_argument("--run-ppo", action="store_true",
+                    help="train PPO in this process first (bench_apg_vs_ppo.py's PPO; --ppo-json then only names "
+                         "the curve goals) instead of reading its saved run")
+    ap.add_argument("--ppo-wall", type=float, default=600.0, help="with --run-ppo: PPO's training budget, s")
+    ap.add_argument("--ppo-curve-every", type=float, default=20.0, help="with --run-ppo: s between PPO's curve points")
     ap.add_argument("--out", type=Path, default=None, help="results .md (a .json and a .png beside it)")
     ap.add_argument("--work", type=Path, default=None, help="where the run is written (default: a temporary folder)")
     args = ap.parse_args(argv)
     if args.wall is not None and not args.wall > 0:
         ap.error("--wall must be > 0")
-    if args.curve_every is not None and not args.curve_every > 0:
-        ap.error("--curve-every must be > 0")
+    for name in ("curve_every", "ppo_wall", "ppo_curve_every"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            ap.error(f"--{name.replace('_', '-')} must be > 0")
     try:
         ppo, ppo_res = load_ppo(args.ppo_json)
     except (OSError, ValueError) as e:
@@ -196,6 +207,11 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp.name)
     t0 = time.perf_counter()
     try:
+        if args.run_ppo:
+            pcfg = b.ppo_config("lmik", args.ppo_wall, args.ppo_curve_every, curve_goals, args.final_goals)
+            ppo = b.run_training(pcfg, work)
+            ppo["final_eval"] = b._final_eval(ppo, args.final_goals)
+            ppo_res = {"curve_goals": curve_goals, "date": "this process"}
         r = b.run_training(cfg, work)
         r["label"] = f"APG ({cfg.name}, init: random)"
         r["final_eval"] = b._final_eval(r, args.final_goals)
@@ -203,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out if args.out is not None else work / "apg_scratch.md"
         out.parent.mkdir(parents=True, exist_ok=True)
         png = out.with_suffix(".png")
-        ppo_plot = dict(ppo, label="PPO (reach_ppo_random; saved curve)")
+        ppo_plot = dict(ppo, label="PPO (reach_ppo_random)" if args.run_ppo else "PPO (reach_ppo_random; saved curve)")
         b.plot([ppo_plot, r], png, "APG from a random actor vs PPO's saved curve\nheld-out success vs training wall "
                "time (paper6r, random starts, lm_ik, delay 1 + 0.1 deg noise)")
         a = cfg.apg
@@ -213,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                 "apg_summary": f"{cfg.env.num_envs} arms, window {a.window}, Adam lr {a.learning_rate:g} {a.lr_schedule}, "
                                f"grad clip {a.grad_clip:g}, budget {a.max_wall_s:g} s",
                 "curve_every_s": cfg.eval.curve_every_s, "curve_goals": curve_goals,
+                "ppo_rerun": args.run_ppo, "ppo_curve_every_s": args.ppo_curve_every,
                 "ppo_json": os.path.relpath(args.ppo_json.resolve(), ROOT), "png": png.name}
         text = report(r, ppo, ppo_res, meta, b.TARGET_RATIO)
         print(text)

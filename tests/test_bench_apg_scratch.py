@@ -71,3 +71,17 @@ def test_tiny_run_end_to_end(tmp_path, final5, final1, wall, met):
         assert apg["vs_ppo"]["5mm"]["ratio"] < 1e-3 and "The figure is met by this run" in text
     else:
         assert apg["vs_ppo"]["5mm"]["ratio"] is None and "The figure is not met by this run" in text
+
+
+def test_run_ppo_trains_ppo_in_the_same_process(tmp_path):
+    """--run-ppo: PPO (bench_apg_vs_ppo.py's settings) trains first in this process and is the reference."""
+    src = tmp_path / "ppo.json"
+    src.write_text(json.dumps(_ppo_record(1.01, 1.01)))  # unreachable: it must NOT be the reference
+    out = tmp_path / "apg_scratch.md"
+    assert bench.main(["--ppo-json", str(src), "--run-ppo", "--ppo-wall", "1", "--ppo-curve-every", "0.5",
+                       "--wall", "1", "--curve-every", "0.5", "--final-goals", "8", "--out", str(out),
+                       "--work", str(tmp_path / "w")]) == 0
+    res = json.loads(out.with_suffix(".json").read_text())
+    assert res["ppo"]["algo"] == "ppo" and 1.0 <= res["ppo"]["train_wall_s"] < 5.0
+    assert res["apg"]["vs_ppo"]["5mm"]["ppo_final"] == res["ppo"]["curve"][-1]["eval_success_final"] <= 1.0
+    assert "PPO re-run in this process" in out.read_text()

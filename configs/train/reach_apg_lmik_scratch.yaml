@@ -6,7 +6,7 @@
 # 1e-2 diverged). Short runs on this 2-core machine (load 6-15, 60 s each, 200 curve goals, < 5 mm):
 #   window 10, 256 arms, lr 3e-3:  3.5 % at 52 s      window 5, 64 arms: 28.5 % at 20 s
 #   window 3, 64 arms:            27 % at 10 s        window 3, 32 arms: 56.5 % at 10 s, 81.5 % at 60 s
-# Measured against PPO's curve: benchmarks/bench_apg_scratch.py -> benchmarks/results/apg_scratch.md.
+# Measured against PPO (same process, and its saved curve): benchmarks/bench_apg_scratch.py -> benchmarks/results/apg_scratch.md.
 name: reach_apg_lmik_scratch
 algo: apg
 seed: 0
