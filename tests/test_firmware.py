@@ -140,6 +140,17 @@ def test_host_unit_tests_under_sanitizers(host_build):
     assert int(r.stdout.split()[-4]) > 1000  # it ran its checks
 
 
+def test_host_boot_after_a_restart_latches_restart_until_clear(host_build):
+    """app/boot.c through the host board stub (firmware/host/dhl_boot_test.c): RCC_CSR values
+    from RM0090; a watchdog or software reset boots FAULT with RESTART latched (ENABLE, targets,
+    gripper, goal refused FAULT_LATCHED; a session and its watchdog end leave it; CLEAR clears),
+    a power-on, brown-out or QEMU (0) boot is DISABLED with no fault."""
+    r = subprocess.run([str(host_build / "dhl_boot_test")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and ", 0 failures" in r.stdout, r.stdout + r.stderr
+    assert int(r.stdout.split()[-4]) > 200  # it ran its checks
+    assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr
+
+
 def test_shared_vectors_through_the_c_decoder_and_generated_pack(host_build):
     key = VECTORS["test_key_hex"]
     d = Driver(host_build / "dhl_driver")
@@ -242,6 +253,7 @@ def test_host_core_session_motion_and_watchdog(host_build):
 
 
 def test_fuzz_a_million_frames_applies_nothing_outside_the_session(host_build):
+    """firmware/host/dhl_fuzz.c under ASan + UBSan: the figures below are from its summary line."""
     r = subprocess.run([str(host_build / "dhl_fuzz"), str(FUZZ_FRAMES), "2026"], capture_output=True, text=True,
                        timeout=240)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -253,6 +265,18 @@ def test_fuzz_a_million_frames_applies_nothing_outside_the_session(host_build):
     assert reached > FUZZ_FRAMES // 2  # structure-aware: most frames pass the CRC and reach the session checks
     assert legit > 10_000  # the legitimate session kept working between the attacks
     assert "runtime error" not in r.stderr and "AddressSanitizer" not in r.stderr
+    # goals-only mode (SET_GOAL): every attacker SET_GOAL that reached the state machine was NACKed,
+    # the host's own refused goals (NaN / inf per axis, a step past the reach bound, stale counter,
+    # wrong session, replay, no session, DISABLED) got their codes, the stub policy ran and its NaN
+    # outputs were held; a broken goal invariant is counted in `violations` above
+    g = re.search(r"goals: (\d+) attacker SET_GOAL reached, (\d+) NACKed; (\d+) attacker frames in goals-only mode; "
+                  r"legitimate host (\d+) goals applied, (\d+) refused as expected; (\d+) policy steps, (\d+) NaN outputs held",
+                  r.stdout)
+    assert g, r.stdout
+    goal_reached, goal_nacked, in_mode, goals, refused, steps, nan_held = map(int, g.groups())
+    assert goal_nacked == goal_reached > FUZZ_FRAMES // 50
+    assert in_mode > FUZZ_FRAMES // 20  # attacks landed while the policy was driving
+    assert goals > 5_000 and refused > 5_000 and steps > goals and nan_held > 50
 
 
 # ----------------------------------------------------------------------------- QEMU
@@ -701,6 +725,102 @@ def test_c_core_answers_like_the_python_simulator(host_build):
     finally:
         d.close()
     assert all(kinds.get(k, 0) > 10 for k in (spec.INFO, spec.JOINT_STATE, spec.ACK, spec.NACK)), kinds
+
+
+GOAL_ULPS = 3  # float32 steps tried on each side of SET_GOAL's reach bound
+
+
+def _goals_at_the_reach_bound(rng: np.random.Generator) -> list[tuple[float, float, float]]:
+    """float32 goals around the reach bound (judged in float64, as docs/protocol.md 6.5 and the
+    simulator do): on each axis, both signs, with the other axes at 0 or half the reach, and in
+    random directions; GOAL_ULPS float32 steps either side of the last goal inside; plus
+    non-finite ones."""
+    from dhlearn.config import reach_bound
+
+    reach = reach_bound(CFG)
+    f32 = np.float32
+
+    def norm(g) -> float:  # type: ignore[no-untyped-def]
+        x, y, z = (float(v) for v in g)
+        return math.sqrt(x * x + y * y + z * z)
+
+    def around(g: np.ndarray, axis: int) -> list[tuple[float, float, float]]:
+        sign = f32(1.0) if g[axis] >= 0 else f32(-1.0)
+        while norm(g) > reach:
+            g[axis] = np.nextafter(g[axis], f32(0.0))
+        while True:
+            h = g.copy()
+            h[axis] = np.nextafter(h[axis], sign * f32(np.inf))
+            if norm(h) > reach:
+                break
+            g = h
+        out = []
+        for k in range(-GOAL_ULPS, GOAL_ULPS + 1):
+            h = g.copy()
+            for _ in range(abs(k)):
+                h[axis] = np.nextafter(h[axis], sign * f32(np.inf) if k > 0 else f32(0.0))
+            out.append(tuple(float(v) for v in h))
+        return out
+
+    goals: list[tuple[float, float, float]] = []
+    for other in (0.0, 0.5):
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                g = np.full(3, f32(other * reach), dtype=np.float32)
+                g[axis] = f32(sign * reach)
+                goals += around(g, axis)
+    for _ in range(40):
+        d = rng.normal(size=3)
+        goals += around((d / np.linalg.norm(d) * reach).astype(np.float32), int(rng.integers(0, 3)))
+    goals += [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0), (0.0, 0.0, -math.inf), (1e30, math.nan, 0.0)]
+    return goals
+
+
+def test_c_goal_check_answers_like_the_python_simulator_at_the_reach_bound(host_build):
+    """Differential at SET_GOAL's bound: the C core (host build, no policy) and the simulator
+    answer every goal around the reach bound alike: OUT_OF_RANGE past it, NO_POLICY inside,
+    NOT_FINITE with the axis. Before the float64 check the C core said NO_POLICY for goals a
+    float32 step past the bound."""
+    from dhlearn.mcu.firmware import Firmware
+
+    sim = Firmware(CFG, now=0.0, entropy=_Lcg(7))
+    d = Driver(host_build / "dhl_driver", seed=7)
+    goals = _goals_at_the_reach_bound(np.random.default_rng(5))
+    codes: dict[int, int] = {}
+    try:
+        d.step(0)
+        # times off the 10 ms stream grid: at exactly t = 50 ms the simulator's float seconds put the
+        # stream a rounding later than the C core's integer microseconds (not what this test is about)
+        seq, t = 0, 1500
+        lcg = _Lcg(7)
+
+        def both(data: bytes) -> list[spec.Reply]:
+            c = d.step(t, data)
+            p = spec.Stream().feed(sim.step(data, t * 1e-6))
+            assert len(c) == len(p) and all(_same_reply(x, y) for x, y in zip(c, p)), (t, data.hex(), c, p)
+            return c
+
+        both(spec.frame(spec.HELLO, seq, spec.p_hello(CFG.limits_hash(), CFG.n_joints)))
+        sid = int.from_bytes(lcg(4), "little")
+        ctr = 1
+        seq, t = seq + 1, t + 1000
+        assert [r.msg_type for r in both(spec.frame(spec.ENABLE, seq, spec.p_session(sid, ctr)))] == [spec.ACK]
+        for g in goals:
+            ctr, seq, t = ctr + 1, seq + 1, t + 1000
+            if ctr % 20 == 0:  # keep the session's watchdog fed (a refused goal does not feed it)
+                both(spec.frame(spec.HEARTBEAT, seq, spec.p_session(sid, ctr)))
+                ctr, seq, t = ctr + 1, seq + 1, t + 1000
+            answers = [r for r in both(spec.frame(spec.SET_GOAL, seq, spec.p_goal(sid, ctr, *g)))
+                       if r.msg_type in (spec.ACK, spec.NACK)]  # the 100 Hz state stream aside
+            assert len(answers) == 1 and answers[0].msg_type == spec.NACK, answers
+            r = answers[0]
+            codes[r.fields["code"]] = codes.get(r.fields["code"], 0) + 1
+    finally:
+        d.close()
+    from dhlearn.protocol.messages import ErrorCode
+
+    assert codes.get(int(ErrorCode.OUT_OF_RANGE), 0) > 100 and codes.get(int(ErrorCode.NO_POLICY), 0) > 100, codes
+    assert codes.get(int(ErrorCode.NOT_FINITE), 0) == 4, codes
 
 
 def test_signing_build_accepts_only_signed_frames(tmp_path):
