@@ -459,6 +459,7 @@ def test_mcu_sim_firmware_qemu_refuses_options_it_cannot_honour(tmp_path):
 HW_WATCHDOG_S = float(re.search(r"#define WDOG_TIMEOUT_S (\d+)u", (FIRMWARE / "board" / "mps2_an386" / "board.c").read_text())[1])
 RESTART_WAIT_S = 15.0  # s: for the reset and the first state of the new boot, on a loaded host
 REPLY_S = 3.0  # s: an answer through QEMU on a loaded host (a wait ends as soon as it comes)
+RESTART_TRIES = 4  # stops of QEMU before the test gives up on seeing the watchdog reset (see the test)
 
 
 @needs_qemu
@@ -477,18 +478,24 @@ def test_qemu_restart_is_latched_and_reported(arm_build):
         c.enable()
         before = c.get_state()
         assert before.state == McuState.ENABLED and before.faults == FaultFlags.NONE
-        os.kill(mcu.pid, signal.SIGSTOP)
-        try:
-            time.sleep(HW_WATCHDOG_S * 1.5)
-        finally:
-            os.kill(mcu.pid, signal.SIGCONT)
-        deadline = time.monotonic() + RESTART_WAIT_S
         st = before
-        while time.monotonic() < deadline and not (st.faults & FaultFlags.RESTART):
+        # Whether the watchdog resets the MCU after a stop is a race inside QEMU: on resume the
+        # firmware's loop may kick it before QEMU handles the expired timer (seen once on a quiet
+        # host: only the session watchdog tripped). Each try is a fresh chance; RESTART_TRIES bounds it.
+        for _ in range(RESTART_TRIES):
+            os.kill(mcu.pid, signal.SIGSTOP)
             try:
-                st = c.read_state(timeout=0.5)
-            except Exception:  # noqa: BLE001 - nothing comes while the NMI stage spins
-                continue
+                time.sleep(HW_WATCHDOG_S * 1.5)
+            finally:
+                os.kill(mcu.pid, signal.SIGCONT)
+            deadline = time.monotonic() + RESTART_WAIT_S
+            while time.monotonic() < deadline and not (st.faults & FaultFlags.RESTART):
+                try:
+                    st = c.read_state(timeout=0.5)
+                except Exception:  # noqa: BLE001 - nothing comes while the NMI stage spins
+                    continue
+            if st.faults & FaultFlags.RESTART:
+                break
         assert st.faults == FaultFlags.RESTART and st.state == McuState.FAULT, st
         assert not st.status & StatusFlags.SESSION and c.stats.out_of_order >= 1  # a new boot: its frame seq restarted
         assert "restarted" in _left_enabled_text(st, 250, mcu.port)
