@@ -31,7 +31,7 @@ import time
 import tty
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from dhlearn.config import load_robot_config
 from dhlearn.mcu.transport import open_pty
@@ -246,40 +246,22 @@ class QemuFirmware:
         whatever else arrived, so that the first client sees only fresh frames. Built on the
         generated schema layer (GET_STATE needs no session)."""
         assert self.fd is not None
-        buf = bytearray()
         seq = 0x4000  # far from a host's usual start, and harmless: GET_STATE changes nothing
         while time.monotonic() < deadline:
             if not self.running:
                 raise QemuError(f"QEMU exited ({self.proc.poll() if self.proc else '?'}): " + " | ".join(self.log))
             seq = (seq + 1) & 0xFFFF
-            head = bytes([PROTOCOL_VERSION, MsgType.GET_STATE, seq & 0xFF, seq >> 8, 0])
-            self._write_all(b"\x00" + cobs.encode(head + crc32(head).to_bytes(4, "little")) + b"\x00")
-            until = time.monotonic() + _PING_EVERY
-            while (left := until - time.monotonic()) > 0:
-                if not select.select([self.fd], [], [], left)[0]:
+            self._send(MsgType.GET_STATE, seq)
+            for body in self._bodies(time.monotonic() + _PING_EVERY):
+                payload = body[5:-4]
+                try:
+                    answered = ((body[1] == MsgType.JOINT_STATE and JointState.unpack(payload).last_rx_seq == seq)
+                                or (body[1] == MsgType.NACK and Nack.unpack(payload).seq == seq))
+                except Exception:  # another layout (another version): not our answer
                     continue
-                buf += self._read()
-                *blocks, rest = bytes(buf).split(b"\x00")
-                buf = bytearray(rest)
-                for block in blocks:
-                    try:
-                        body = cobs.decode(block)
-                    except cobs.CobsError:
-                        continue
-                    if len(body) < 9 or crc32(body[:-4]) != int.from_bytes(body[-4:], "little"):
-                        continue
-                    payload = body[5:-4]
-                    try:
-                        if body[1] == MsgType.JOINT_STATE and JointState.unpack(payload).last_rx_seq == seq:
-                            break
-                        if body[1] == MsgType.NACK and Nack.unpack(payload).seq == seq:
-                            break
-                    except Exception:  # another layout (another version): not our answer
-                        continue
-                else:
-                    continue
-                self._drain()
-                return
+                if answered:
+                    self._drain()
+                    return
         raise QemuError(f"the firmware in QEMU did not answer within {self.start_timeout:g} s")
 
     def _drain(self, span: float = 0.03) -> None:
@@ -296,12 +278,32 @@ class QemuFirmware:
         answers an unsigned HELLO with NACK UNSIGNED)."""
         assert self.fd is not None
         seq = 0x4100
-        head = bytes([PROTOCOL_VERSION, MsgType.HELLO, seq & 0xFF, seq >> 8, 5])
-        body = head + Hello(limits_hash=0, n_joints=0).pack()
+        self._send(MsgType.HELLO, seq, Hello(limits_hash=0, n_joints=0).pack())
+        for b in self._bodies(time.monotonic() + timeout):
+            try:
+                if b[1] == MsgType.INFO:
+                    info = Info.unpack(b[5:-4])
+                elif b[1] == MsgType.NACK and Nack.unpack(b[5:-4]).seq == seq:
+                    info = None
+                else:
+                    continue
+            except Exception:  # another layout (another version): not our answer
+                continue
+            self._drain()
+            return info
+        raise QemuError(f"the firmware in QEMU did not answer a HELLO within {timeout:g} s")
+
+    def _send(self, msg_type: int, seq: int, payload: bytes = b"") -> None:
+        """One unsigned frame of the current version (the start-up probes need no session)."""
+        body = bytes([PROTOCOL_VERSION, msg_type, seq & 0xFF, seq >> 8, len(payload)]) + payload
         self._write_all(b"\x00" + cobs.encode(body + crc32(body).to_bytes(4, "little")) + b"\x00")
+
+    def _bodies(self, until: float) -> Iterator[bytes]:
+        """The frame bodies (header, payload, CRC) that arrive intact before ``until`` (monotonic s);
+        blocks that do not decode or fail their CRC are skipped."""
+        assert self.fd is not None
         buf = bytearray()
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
+        while (left := until - time.monotonic()) > 0:
             if not select.select([self.fd], [], [], left)[0]:
                 continue
             buf += self._read()
@@ -309,23 +311,11 @@ class QemuFirmware:
             buf = bytearray(rest)
             for block in blocks:
                 try:
-                    b = cobs.decode(block)
+                    body = cobs.decode(block)
                 except cobs.CobsError:
                     continue
-                if len(b) < 9 or crc32(b[:-4]) != int.from_bytes(b[-4:], "little"):
-                    continue
-                try:
-                    if b[1] == MsgType.INFO:
-                        info = Info.unpack(b[5:-4])
-                    elif b[1] == MsgType.NACK and Nack.unpack(b[5:-4]).seq == seq:
-                        info = None
-                    else:
-                        continue
-                except Exception:  # another layout (another version): not our answer
-                    continue
-                self._drain()
-                return info
-        raise QemuError(f"the firmware in QEMU did not answer a HELLO within {timeout:g} s")
+                if len(body) >= 9 and crc32(body[:-4]) == int.from_bytes(body[-4:], "little"):
+                    yield body
 
     def _read(self) -> bytes:
         assert self.fd is not None
