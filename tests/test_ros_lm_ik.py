@@ -18,6 +18,7 @@ firmware in this process on a fake clock, as in tests/test_ros.py part 1. Checke
 from __future__ import annotations
 
 import threading
+import time
 import types
 
 import numpy as np
@@ -40,6 +41,9 @@ CFG = load_robot_config("paper6r")
 NAMES = list(CFG.joint_names)
 TOL_START = 1e-5  # rad: the simulator at the start the trajectory sent it to (float32 on the wire)
 SOLVE_WAIT_S = 30.0  # s: a blocked solve released by the test finishes within this (loaded host)
+# s of real time between two spins while a goal is solved in its thread: the real bridge spins at
+# its control rate; a flat-out spin here would starve the solving thread of the GIL (~20 s a test)
+SPIN_PAUSE_S = 0.001
 
 
 def _core(handler: PolicyGoalHandler):
@@ -77,6 +81,7 @@ def _submit_while_spinning(core, advance, goal, during=lambda: None):  # type: i
     while th.is_alive():
         advance(0.005)
         during()
+        time.sleep(SPIN_PAUSE_S)
     return res.get("e")
 
 
