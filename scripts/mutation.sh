@@ -9,7 +9,7 @@
 # Each module is mutated in its own copy of the tree under .mutation/ and its mutants run only
 # against the test files paired with it in scripts/mutation_targets.txt, with mutmut's per-mutant
 # timeout ([tool.mutmut] in pyproject.toml). Writes benchmarks/results/mutation.md (and .json);
-# survivors are explained in scripts/mutation_notes.toml. Needs the `mutation` extra:
+# survivors are explained in scripts/mutation_notes.toml and scripts/mutation_notes.d/*.toml. Needs the `mutation` extra:
 #   pip install -e ".[dev,mutation]"
 set -euo pipefail
 cd "$(dirname "$0")/.."

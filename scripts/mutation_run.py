@@ -37,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TARGETS = ROOT / "scripts" / "mutation_targets.txt"
 NOTES = ROOT / "scripts" / "mutation_notes.toml"
+NOTES_DIR = ROOT / "scripts" / "mutation_notes.d"
 STAGE = ROOT / ".mutation"
 RESULTS_JSON = ROOT / "benchmarks" / "results" / "mutation.json"
 RESULTS_MD = ROOT / "benchmarks" / "results" / "mutation.md"
@@ -74,13 +75,18 @@ def mutant_globs(module: str, functions: list[str]) -> list[str]:
 
 
 def read_notes() -> list[dict]:
-    if not NOTES.exists():
-        return []
-    notes = tomllib.loads(NOTES.read_text()).get("equivalent", [])
-    for i, note in enumerate(notes):
-        missing = {"module", "function", "mutated"} - set(note) | ({"why"} if "why" not in note and "killed_by" not in note else set())
-        if missing:
-            sys.exit(f"{NOTES.name}: [[equivalent]] #{i + 1} lacks {sorted(missing)}")
+    """The [[equivalent]] entries of scripts/mutation_notes.toml and of scripts/mutation_notes.d/*.toml
+    (one file a module, so that work on two modules never edits the same file)."""
+    notes: list[dict] = []
+    for path in [NOTES, *sorted(NOTES_DIR.glob("*.toml"))]:
+        if not path.exists():
+            continue
+        entries = tomllib.loads(path.read_text()).get("equivalent", [])
+        for i, note in enumerate(entries):
+            missing = {"module", "function", "mutated"} - set(note) | ({"why"} if "why" not in note and "killed_by" not in note else set())
+            if missing:
+                sys.exit(f"{path.relative_to(ROOT)}: [[equivalent]] #{i + 1} lacks {sorted(missing)}")
+        notes += entries
     return notes
 
 
@@ -407,7 +413,7 @@ def write_report(results: dict, run_info: dict) -> None:
         L.append(f"| {label} | {tests} | {r['tried']} | {r['killed']} | {r['survived']} | {r['timeout']} | "
                  f"{r['no_tests']} | {r['score']:.1f} % | {r['wall_s']:.0f} | {r['date']} |")
     L += ["", "## Mutants not killed", ""]
-    L += ["Each with the reason it is equivalent (from `scripts/mutation_notes.toml`); "
+    L += ["Each with the reason it is equivalent (from `scripts/mutation_notes.toml` and `scripts/mutation_notes.d/`); "
           "**UNEXPLAINED** marks one still to be killed or explained.", ""]
     any_left = False
     for module in sorted(results):
@@ -454,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reset-baseline", action="store_true",
                     help="forget the recorded first-run survivors of the modules run")
     ap.add_argument("--report-only", action="store_true",
-                    help="run nothing: re-read scripts/mutation_notes.toml and rewrite the report from mutation.json")
+                    help="run nothing: re-read the notes (scripts/mutation_notes.toml, scripts/mutation_notes.d/) and rewrite the report from mutation.json")
     ap.add_argument("--not-run", metavar="REASON",
                     help="run nothing: record the modules named as not run, for REASON (e.g. not landed yet)")
     ap.add_argument("--keep", action="store_true", help="keep .mutation/<module>/ after the run (for `mutmut show`)")
