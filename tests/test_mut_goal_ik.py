@@ -1,12 +1,15 @@
 """The lm_ik feature's IK answer (dhlearn/reach/goal_ik.py) at its edges, fast.
 
 - ``_nearest_turn``: whole turns only, the in-limit candidate nearest the start, a candidate exactly
-  on a limit allowed and one step past it refused, two turns away still found;
+  on a limit allowed and one step past it refused, two turns away still found, a tie to the lower
+  turn, a nearer turn taken when nearer by a single ulp;
 - ``solve_goal_ik``'s choice, through a stub solver whose answers are set by the test: the
   converged answer soonest reached (max over joints of |dq| / v_max, not |dq|), non-converged
   answers never taken, a goal with none gets the start and flag 0; what it asks of LM (the warm
   starts: q_start first, then in-limit draws; one seed each, the last GOAL_IK_RESEEDS; the
-  tolerance; no fallback refinement);
+  tolerance; no fallback refinement; rot_tol only when given); each goal timed by its own joints;
+- the random draws: exactly the given generator's (or one seeded GOAL_IK_RNG_SEED), in a fixed
+  order, uniform over the whole box of the limits;
 - the real solver on a few goals: in-limit answers on the goal, in q_start's dtype.
 """
 
@@ -171,3 +174,105 @@ def test_real_answers_are_in_limit_solutions_of_the_goal(paper):
     q = ans[:, :6]
     assert float((paper.fk_position(q) - goal).norm(dim=-1).max()) < POS_TOL
     assert bool(((q >= lo) & (q <= hi)).all())
+
+
+def test_a_tie_goes_to_the_lower_turn():
+    """Exactly half a turn from the start, two turns are equally near: the lower one is taken (the
+    first of equal distances), whichever side LM's own answer is on."""
+    lo, hi = torch.tensor([-7.0], dtype=F64), torch.tensor([7.0], dtype=F64)
+    q = torch.zeros(1, 1, dtype=F64)
+    pi = torch.tensor([[math.pi]], dtype=F64)
+    # candidates 0 and 2 pi are both pi from q0 = pi (exactly: 2 pi is twice the float pi)
+    assert float((TWO_PI - pi).abs()) == float(pi.abs())
+    assert torch.equal(_nearest_turn(q, pi, lo, hi), q)  # LM's own, the lower of the two
+    assert torch.equal(_nearest_turn(q, -pi, lo, hi), q - TWO_PI)  # -2 pi, below LM's own
+
+
+def test_the_nearest_turn_wins_by_a_single_ulp():
+    """The distances are compared as they are: a candidate nearer by one ulp is taken, even where
+    adding 1 rad to both would round them equal (no offset on in-limit candidates)."""
+    lo, hi = torch.tensor([-7.0], dtype=F64), torch.tensor([7.0], dtype=F64)
+    q = torch.zeros(1, 1, dtype=F64)
+    q0 = torch.tensor([[math.pi]], dtype=F64)
+    up = torch.tensor(10.0, dtype=F64)
+    for _ in range(4):  # a start a few ulp past pi: 2 pi is nearer than 0, by a few ulp
+        q0 = torch.nextafter(q0, up)
+        d_own, d_turn = float(q0 - 0.0), float(TWO_PI - q0)
+        if d_turn < d_own and d_own + 1.0 == d_turn + 1.0:
+            break
+    assert d_turn < d_own and d_own + 1.0 == d_turn + 1.0, "no start found where +1 rad rounds the distances equal"
+    assert torch.equal(_nearest_turn(q, q0, lo, hi), q + TWO_PI)
+
+
+def _draws(gen, B, n, lo, hi, seeds, calls):
+    """The warm starts and LM seeds solve_goal_ik should draw from ``gen``, in its order: the
+    seeds - 1 uniform float64 (B, n) fields in the limits, then one LM seed in [0, 2**31 - 1) per call."""
+    starts = [lo + torch.rand((B, n), generator=gen, dtype=F64) * (hi - lo) for _ in range(seeds - 1)]
+    return starts, [int(torch.randint(0, 2**31 - 1, (1,), generator=gen)) for _ in range(calls)]
+
+
+def test_the_random_starts_and_lm_seeds_are_the_given_generators_draws(paper, monkeypatch):
+    """What a deploy host reproduces: from a generator seeded s (or none: GOAL_IK_RNG_SEED) the
+    starts and LM's seeds are exactly these draws, and the given generator is the one advanced."""
+    n, Bn, seeds = paper.n_joints, 3, 4
+    lo, hi = paper.lower.to(F64), paper.upper.to(F64)
+    q_start = paper.home.to(F64).repeat(Bn, 1)
+    goal = torch.zeros(Bn, 3, dtype=F64)
+    for seed, given in ((7, True), (GOAL_IK_RNG_SEED, False)):
+        stub = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
+        monkeypatch.setattr(goal_ik, "solve_lm", stub)
+        gen = torch.Generator().manual_seed(seed)
+        solve_goal_ik(paper, goal, q_start, gen if given else None, seeds=seeds)
+        ref = torch.Generator().manual_seed(seed)
+        starts, lm_seeds = _draws(ref, Bn, n, lo, hi, seeds, seeds)
+        assert [c["seed"] for c in stub.calls] == lm_seeds
+        assert all(torch.equal(c["q0"], s) for c, s in zip(stub.calls[1:], starts, strict=True))
+        if given:  # the caller's generator was used: it is exactly as far on as the reference
+            assert torch.equal(torch.rand(4, generator=gen), torch.rand(4, generator=ref))
+    # a different generator seed gives different draws (the generator is not ignored)
+    assert lm_seeds != _draws(torch.Generator().manual_seed(7), Bn, n, lo, hi, seeds, seeds)[1]
+
+
+def test_the_random_starts_span_the_limits(paper, monkeypatch):
+    """Uniform over the whole box of the limits: over 2000 draws every joint comes within 2 % of
+    the range of both its limits (a uniform draw misses that with probability 0.98**2000 < 1e-17)."""
+    n, Bn = paper.n_joints, 2000
+    lo, hi = paper.lower.to(F64), paper.upper.to(F64)
+    q_start = paper.home.to(F64).repeat(Bn, 1)
+    stub = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
+    monkeypatch.setattr(goal_ik, "solve_lm", stub)
+    solve_goal_ik(paper, torch.zeros(Bn, 3, dtype=F64), q_start, torch.Generator().manual_seed(5), seeds=2)
+    q0 = stub.calls[1]["q0"]
+    assert bool(((q0 >= lo) & (q0 <= hi)).all())
+    assert bool((q0.amin(0) < lo + 0.02 * (hi - lo)).all()) and bool((q0.amax(0) > hi - 0.02 * (hi - lo)).all())
+
+
+def test_rot_tol_reaches_lm_only_when_given(paper, monkeypatch):
+    n, Bn = paper.n_joints, 2
+    q_start = paper.home.to(F64).repeat(Bn, 1)
+    for rot_tol, want in ((None, {}), (0.0125, {"rot_tol": 0.0125})):
+        stub = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
+        monkeypatch.setattr(goal_ik, "solve_lm", stub)
+        solve_goal_ik(paper, torch.zeros(Bn, 3, dtype=F64), q_start, None, seeds=2, rot_tol=rot_tol)
+        for c in stub.calls:
+            rest = {k: v for k, v in c.items() if k not in ("g", "q0", "max_seeds", "pos_tol", "refine_iters", "seed")}
+            assert rest == want
+
+
+def test_each_goal_is_timed_by_its_own_joints(paper, monkeypatch):
+    """t is the max over a goal's own joints, not over the batch: goal 0's far answers must not
+    decide goal 1's choice."""
+    n = paper.n_joints
+    v = paper.velocity_limit.to(F64)
+    q_start = paper.home.to(F64).repeat(2, 1)
+    first, second = q_start.clone(), q_start.clone()
+    first[0, 0] += 1.0 * v[0]  # goal 0: 1.0 s, then 0.5 s: the second
+    second[0, 0] += 0.5 * v[0]
+    first[1, 1] += 0.1 * v[1]  # goal 1: 0.1 s, then 0.2 s: the first
+    second[1, 1] += 0.2 * v[1]
+    ok = torch.ones(2, dtype=torch.bool)
+    stub = _Stub([first, second], [ok, ok])
+    monkeypatch.setattr(goal_ik, "solve_lm", stub)
+    out = solve_goal_ik(paper, torch.zeros(2, 3, dtype=F64), q_start, None, seeds=2)
+    assert torch.equal(out[0, :n], second[0]) and torch.equal(out[1, :n], first[1])
+    assert torch.equal(out[:, n], torch.ones(2, dtype=F64))

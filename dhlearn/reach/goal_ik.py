@@ -32,7 +32,8 @@ GOAL_IK_RNG_SEED = 0  # seed of the warm starts when no generator is given (a de
 def _nearest_turn(q: Tensor, q0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
     """Each joint of q shifted by a whole number of turns (the tool point does not change) to the
     in-limit value nearest q0: LM wraps its angles, and on arms with +-2 pi limits (UR5) the
-    wrapped answer can be a turn away from the start. (B, n) rad -> (B, n) rad."""
+    wrapped answer can be a turn away from the start; of two turns equally near (exactly half a
+    turn from q0) the lower is taken. (B, n) rad -> (B, n) rad."""
     k = torch.arange(-2, 3, dtype=q.dtype).view(5, 1, 1) * (2 * torch.pi)
     cand = q.unsqueeze(0) + k  # (5, B, n); k = 0 (LM's own, in limits) is always a candidate
     far = (cand - q0).abs() + torch.where((cand >= lo) & (cand <= hi), 0.0, torch.inf)
