@@ -10,6 +10,7 @@ model for both conventions, the order of ``apply``'s parameters against ``value`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -28,11 +29,18 @@ from dhlearn.calibrate.model import (
     rigid_fit,
     so3_exp,
 )
-from dhlearn.config import load_robot_config
+from dhlearn.config import ToolConfig, load_robot_config
 
 F64 = torch.float64
 EXACT_TOL = 1e-12  # float64 rotations / points of O(1) size through a few products
 JAC_AUTOGRAD_TOL = 1e-12  # the analytic identification Jacobian vs autograd (test_calibrate's)
+F32_TOL = 1e-5  # a float32 model vs the float64 one: metre-sized points and unit vectors, ~100 ulp
+# rigid_fit on points |c| = ~1 km from the origin spread sigma = 0.1 m: centring both sets leaves the
+# rounding of the coordinates, eps |c| / sigma ~ 2e-12, in R; 1e-11 is ~5x that (measured <= 2.2e-13
+# over 12 seeds); t = cd - R cs inherits R's error times |c|
+FAR_FIT_R_TOL = 1e-11
+FAR_FIT_T_TOL = 1e-8
+TOOL = ToolConfig(xyz=(0.01, -0.02, 0.12), rpy=(0.1, 0.2, -0.3))  # none of them a float32 number
 
 
 def _skew(w):
@@ -241,3 +249,58 @@ def test_residuals_are_model_minus_measurement():
     assert r6.shape == (4, 6)
     assert torch.allclose(r6[:, :3], dp.expand(4, 3), rtol=0, atol=EXACT_TOL)
     assert torch.allclose(r6[:, 3:], w.expand(4, 3), rtol=0, atol=1e-12)
+
+
+def test_matrix_to_quat_of_half_turns_in_float32():
+    """A half turn's rotation vector has norm float32(pi) > pi, so cos(angle / 2) = -4.4e-8 < 0:
+    the flip to w >= 0 is taken, and the result is still that rotation."""
+    axes = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=F64)
+    R = (2 * axes[:, :, None] * axes[:, None, :] - torch.eye(3, dtype=F64)).float()  # 2 a a^T - I
+    q = matrix_to_quat(R)
+    assert q.dtype == torch.float32 and bool((q[:, 3] >= 0).all())
+    assert torch.allclose(quat_to_matrix(q), R, rtol=0, atol=F32_TOL)
+    assert torch.allclose(q[:, :3].abs(), axes.float().abs(), rtol=0, atol=F32_TOL)
+
+
+def test_rigid_fit_far_from_the_origin():
+    """Centring both point sets keeps the fit's error at the rounding of the coordinates: with
+    points ~1 km away, spread over 0.1 m, R comes back to ~eps |c| / sigma, not (|c| / sigma)^2."""
+    R_true = so3_exp(torch.tensor([0.4, -1.1, 2.0], dtype=F64))
+    t_true = torch.tensor([-400.0, 250.0, 900.0], dtype=F64)
+    for seed in (0, 1):
+        g = torch.Generator().manual_seed(seed)
+        src = 0.1 * torch.randn(12, 3, generator=g, dtype=F64) + torch.tensor([300.0, -800.0, 500.0], dtype=F64)
+        R, t = rigid_fit(src, src @ R_true.T + t_true)
+        assert float((R - R_true).abs().max()) < FAR_FIT_R_TOL
+        assert float((t - t_true).abs().max()) < FAR_FIT_T_TOL
+
+
+def test_from_config_takes_the_tool_in_float64():
+    """A config with a tool off the flange and turned: every field of the geometry is float64 and
+    the prediction is the robot's FK to rounding (a float32 step on the way costs ~1e-9)."""
+    cfg = dataclasses.replace(load_robot_config("paper6r"), tool=TOOL)
+    g = Geometry.from_config(cfg)
+    for field in (g.dh, g.tool_xyz, g.tool_R, g.dev_R, g.dev_t):
+        assert field.dtype == F64
+    assert torch.equal(g.tool_xyz, torch.tensor(TOOL.xyz, dtype=F64))
+    q = _q(cfg, 4, seed=12)
+    T = dhlearn.Robot(cfg).fk(q)
+    p, R = g.predict(q)
+    assert torch.allclose(p, T[:, :3, 3], rtol=0, atol=EXACT_TOL)
+    assert torch.allclose(R, T[:, :3, :3], rtol=0, atol=EXACT_TOL)
+
+
+def test_a_float32_model_follows_q():
+    """With a float32 device frame and float32 q the model's points, readings and Jacobian are
+    float32 (the float64 tool is cast to q), and agree with the float64 model."""
+    cfg = dataclasses.replace(load_robot_config("ur5"), tool=TOOL)
+    dev_R = so3_exp(torch.tensor([0.3, -0.1, 0.7], dtype=F64))
+    dev_t = torch.tensor([1.0, 2.0, -0.5], dtype=F64)
+    g64 = Geometry.from_config(cfg, dev_R, dev_t)
+    g32 = Geometry.from_config(cfg, dev_R.float(), dev_t.float())
+    q = _q(cfg, 3, seed=13)
+    got = (g32.base_points(q.float()), *g32.predict(q.float()), g32.jacobian(q.float()))
+    want = (g64.base_points(q), *g64.predict(q), g64.jacobian(q))
+    for a, b in zip(got, want, strict=True):
+        assert a.dtype == torch.float32 and a.shape == b.shape
+        assert torch.allclose(a.double(), b, rtol=0, atol=F32_TOL)
