@@ -235,8 +235,9 @@ def test_the_random_starts_and_lm_seeds_are_the_given_generators_draws(paper, mo
 
 def test_the_random_starts_span_the_limits(paper, monkeypatch):
     """Uniform over the whole box of the limits: over 2000 draws every joint comes within 2 % of
-    the range of both its limits (a uniform draw misses that with probability 0.98**2000 < 1e-17)."""
-    n, Bn = paper.n_joints, 2000
+    the range of both its limits (a uniform draw misses one such band with probability
+    0.98**2000 < 3e-18)."""
+    Bn = 2000
     lo, hi = paper.lower.to(F64), paper.upper.to(F64)
     q_start = paper.home.to(F64).repeat(Bn, 1)
     stub = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
@@ -248,7 +249,7 @@ def test_the_random_starts_span_the_limits(paper, monkeypatch):
 
 
 def test_rot_tol_reaches_lm_only_when_given(paper, monkeypatch):
-    n, Bn = paper.n_joints, 2
+    Bn = 2
     q_start = paper.home.to(F64).repeat(Bn, 1)
     for rot_tol, want in ((None, {}), (0.0125, {"rot_tol": 0.0125})):
         stub = _Stub([q_start], [torch.zeros(Bn, dtype=torch.bool)])
