@@ -40,7 +40,9 @@ fi
 
 case "$job" in
     demo) exec .venv/bin/dhlearn demo "$@" ;;
-    test) exec .venv/bin/python -m pytest -q "$@" ;;
+    # one worker per core, a test file per worker (files share their module fixtures: firmware
+    # builds, QEMU, exports); DHLEARN_TEST_WORKERS=0 runs in this process
+    test) exec .venv/bin/python -m pytest -q -n "${DHLEARN_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
     none) echo "setup: done (.venv ready)" ;;
     *) echo "usage: bash scripts/setup.sh demo|test|none [args]" >&2; exit 2 ;;
 esac
