@@ -15,18 +15,22 @@ Goal-time inputs. An exported policy may take inputs fixed when its goal is set 
 policy's ``q_ik``, the goal's LM IK answer; :mod:`dhlearn.policy.goal_inputs`). :class:`RuntimePolicy`
 solves them once per accepted goal in ``set_goal`` (the subscriber's thread, before any motion
 toward the goal), from the measured joints, and feeds them on every step; a goal whose IK does not
-converge is refused like any bad goal. Goals are numbered as they arrive: when two goals are
-solved at once (two subscribers' threads), an answer is installed only if no later goal has been
-installed (or motion stopped) meanwhile, and always together with the goal it was solved for;
-the result is that of handling the goals one at a time in arrival order.
+converge is refused like any bad goal.
+
+Both handlers number goals as they arrive (:class:`ArrivalOrder`): when two goals are solved at
+once (two subscribers' threads), an answer is installed only if no later goal has been installed
+(or motion stopped) meanwhile, and always together with the goal it was solved for; the result
+is that of handling the goals one at a time in arrival order. A solve still running when motion
+is stopped belongs to the stopped motion: its answer is dropped.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import inspect
 import threading
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 
@@ -35,7 +39,7 @@ from dhlearn.policy.goal_inputs import ik_valid
 from dhlearn.policy.metadata import PolicyError
 from dhlearn.ros.validate import CartesianGoal, RejectedMessage
 
-__all__ = ["GoalHandler", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyEpisode", "PolicyFn",
+__all__ = ["GoalHandler", "ArrivalOrder", "IkGoalHandler", "PolicyGoalHandler", "RuntimePolicy", "PolicyEpisode", "PolicyFn",
            "load_policy", "IK_GOAL_TOL"]
 
 IK_GOAL_TOL = 1e-4  # m: an IK solution farther than this from the goal position is refused
@@ -55,6 +59,40 @@ class GoalHandler(Protocol):
     def cancel(self) -> None: ...
 
 
+class ArrivalOrder:
+    """Goals numbered as they arrive, for a handler whose ``set_goal`` may run in several threads.
+
+    ``number = order.arrive()`` when ``set_goal`` is entered; the answer is then installed inside
+    ``with order.install(number, position):``, which refuses it (:class:`RejectedMessage`) if a
+    later goal was installed, or motion stopped (:meth:`cancel`), since it arrived. The handler's
+    ``step`` and ``cancel`` take :attr:`lock` too, so an install is never half seen.
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self._arrived = 0  # goals numbered as set_goal is entered
+        self._installed = 0  # the newest number installed, or cancelled (stale answers are dropped)
+
+    def arrive(self) -> int:
+        with self.lock:
+            self._arrived += 1
+            return self._arrived
+
+    @contextlib.contextmanager
+    def install(self, number: int, position: np.ndarray) -> Iterator[None]:
+        with self.lock:
+            if number <= self._installed:
+                raise RejectedMessage(f"goal {np.round(position, 4).tolist()} m was superseded while it was being "
+                                      "prepared (a later goal was accepted, or motion was stopped); dropped")
+            self._installed = number
+            yield
+
+    def cancel(self) -> None:
+        """Every goal that has arrived is done with: a solve still running belongs to a stopped
+        motion. Call with :attr:`lock` held."""
+        self._installed = self._arrived
+
+
 class IkGoalHandler:
     """Reach goals with the project's Levenberg-Marquardt IK (warm-started at the current joints).
 
@@ -72,6 +110,7 @@ class IkGoalHandler:
         self.pos_tol, self.rot_tol = float(pos_tol), float(rot_tol)
         self._target: np.ndarray | None = None
         self.last_result = None
+        self._order = ArrivalOrder()
 
     def _solve(self, target, q0):  # type: ignore[no-untyped-def]
         ik = getattr(self.robot, "ik", None)
@@ -98,10 +137,10 @@ class IkGoalHandler:
             target = torch.eye(4, dtype=torch.float64)
             target[:3, :3] = torch.as_tensor(goal.rotation, dtype=torch.float64)
             target[:3, 3] = torch.as_tensor(goal.position, dtype=torch.float64)
+        number = self._order.arrive()
         q0 = torch.as_tensor(np.asarray(q_now, dtype=np.float64))
         with torch.no_grad():
-            res = self._solve(target, q0)
-        self.last_result = res
+            res = self._solve(target, q0)  # outside the lock: a slow solve never blocks the loop's step
         pos_err, rot_err = float(res.pos_err), float(res.rot_err)
         q = res.q.detach().cpu().numpy().astype(np.float64).reshape(-1)
         if not (bool(res.converged) or (pos_err <= self.pos_tol and rot_err <= self.rot_tol)) \
@@ -110,14 +149,19 @@ class IkGoalHandler:
                 f"goal {np.round(goal.position, 4).tolist()} m is outside the workspace within the joint limits: "
                 f"best IK solution misses it by {pos_err * 1000:.1f} mm / {rot_err:.3f} rad"
             )
-        self._target = q
+        with self._order.install(number, goal.position):
+            self.last_result = res
+            self._target = q
 
     def step(self, q_now: np.ndarray) -> np.ndarray | None:
-        t, self._target = self._target, None  # one target per goal; the MCU tracks it
+        with self._order.lock:
+            t, self._target = self._target, None  # one target per goal; the MCU tracks it
         return t
 
     def cancel(self) -> None:
-        self._target = None
+        with self._order.lock:
+            self._order.cancel()
+            self._target = None
 
 
 class PolicyGoalHandler:
@@ -134,9 +178,7 @@ class PolicyGoalHandler:
 
     def __init__(self, policy: PolicyFn | RuntimePolicy) -> None:
         self.policy = policy
-        self._lock = threading.Lock()
-        self._arrived = 0  # goals numbered as set_goal is entered
-        self._installed = 0  # the newest number installed, or cancelled (stale answers are dropped)
+        self._order = ArrivalOrder()
         self._episode: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property
@@ -148,9 +190,7 @@ class PolicyGoalHandler:
     def set_goal(self, goal: CartesianGoal, q_now: np.ndarray) -> None:
         if goal.rotation is not None:
             raise RejectedMessage("the policy goal mode takes position goals (PointStamped); use --goal-mode ik for poses")
-        with self._lock:
-            self._arrived += 1
-            number = self._arrived
+        number = self._order.arrive()
         position, q0 = goal.position.copy(), np.asarray(q_now, dtype=np.float64).copy()
         policy = self.policy
         start = getattr(policy, "start", None)
@@ -160,11 +200,7 @@ class PolicyGoalHandler:
         else:
             def episode(q: np.ndarray) -> np.ndarray:
                 return policy(q, position)
-        with self._lock:
-            if number <= self._installed:
-                raise RejectedMessage(f"goal {np.round(position, 4).tolist()} m was superseded while it was being "
-                                      "prepared (a later goal was accepted, or motion was stopped); dropped")
-            self._installed = number
+        with self._order.install(number, position):
             reset = getattr(policy, "reset", None) if start is None else None
             if reset is not None:
                 reset(q0)
@@ -177,8 +213,8 @@ class PolicyGoalHandler:
         return np.asarray(episode(np.asarray(q_now, dtype=np.float64)), dtype=np.float64).reshape(-1)
 
     def cancel(self) -> None:
-        with self._lock:
-            self._installed = self._arrived  # a solve still running belongs to a stopped motion
+        with self._order.lock:
+            self._order.cancel()
             self._episode = None
 
 
