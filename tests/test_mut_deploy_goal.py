@@ -241,3 +241,175 @@ def test_the_success_radius_is_exclusive(runtime, clock):
     assert deploy_on_mcu(runtime, GoalClient(), GOAL, tol_m=d, timeout_s=2 * DT).outcome == "timeout"
     r = deploy_on_mcu(runtime, GoalClient(), GOAL, tol_m=math.nextafter(d, math.inf), timeout_s=2 * DT)
     assert r.outcome == "success"
+
+
+# ----------------------------------------------------------------------------- what the survivors showed
+# (mutmut 3 on deploy_goal.py; scripts/mutation_notes.d/deploy_goal.toml lists each and its killer)
+
+FAST_HZ = 64.0  # a period of 2**-6 s: the schedule's sums and the echo's half second are exact in binary
+FDT = 1.0 / FAST_HZ
+T0 = 1024.0  # the host clock does not start at 0: times are measured from the loop's t0, wall_s from the call
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory):  # type: ignore[no-untyped-def]
+    return write_policy(tmp_path_factory.mktemp("mut_deploy_goal_path"))
+
+
+@pytest.fixture(scope="module")
+def fast(tmp_path_factory) -> PolicyRuntime:
+    import json
+
+    path = write_policy(tmp_path_factory.mktemp("mut_deploy_goal_fast"))
+    meta = path.with_name("policy.json")
+    d = json.loads(meta.read_text())
+    d["control"]["rate_hz"] = FAST_HZ  # not in the limits hash nor the graph's SHA-256
+    meta.write_text(json.dumps(d))
+    return PolicyRuntime(path)
+
+
+def test_a_policy_with_goal_time_inputs_is_refused_naming_its_source(runtime, monkeypatch):
+    monkeypatch.setattr(PolicyRuntime, "goal_input_names", property(lambda self: ["q_ik"]))
+    c = GoalClient()
+    with pytest.raises(DeployError) as e:
+        deploy_on_mcu(runtime, c, GOAL)
+    assert runtime.meta.source.endswith("policy.json")
+    assert str(e.value) == f"{runtime.meta.source}: {DG.NOT_ON_MCU}" and c.calls == []
+
+
+def test_a_policy_path_is_loaded_and_a_bad_one_is_a_deploy_error(policy_path, clock):
+    r = deploy_on_mcu(policy_path, GoalClient(), AT_TOOL)
+    assert r.outcome == "success" and r.q.shape == (1, 3)
+    missing = policy_path.parent / "nothing" / "policy.onnx"
+    with pytest.raises(DeployError) as e:
+        deploy_on_mcu(missing, GoalClient(), AT_TOOL)
+    assert str(e.value) == f"{missing}: no such policy file (dhlearn export writes policy.onnx)"
+    assert isinstance(e.value.__cause__, DG.PolicyError)
+
+
+def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
+    from pathlib import Path
+
+    opened = []
+
+    class Own(GoalClient):
+        def __init__(self, url, *, timeout, key=None):  # type: ignore[no-untyped-def]  # noqa: D107
+            super().__init__()
+            self.port_url = url
+            opened.append(dict(url=url, timeout=timeout, key=key, client=self))
+
+        def close(self):  # type: ignore[no-untyped-def]
+            self.calls.append("close")
+
+    monkeypatch.setattr(DG, "McuClient", Own)
+    r = deploy_on_mcu(runtime, Path("/dev/ttyFAKE0"), AT_TOOL, link_timeout_s=0.25, key=b"k" * 32)
+    (o,) = opened
+    assert (o["url"], o["timeout"], o["key"]) == ("/dev/ttyFAKE0", 0.25, b"k" * 32)
+    assert r.outcome == "success" and names(o["client"])[-2:] == ["disable", "close"]
+
+
+def test_a_port_that_cannot_be_opened_is_a_deploy_error_naming_it(runtime):
+    with pytest.raises(DeployError) as e:
+        deploy_on_mcu(runtime, "/nonexistent/ttyFAKE", GOAL)
+    assert str(e.value).startswith("cannot open '/nonexistent/ttyFAKE': ")
+    assert isinstance(e.value.__cause__, McuLinkError)
+
+
+def test_a_latched_watchdog_fault_names_the_mcus_watchdog_period(runtime):
+    c = GoalClient(ginfo(watchdog_ms=250), states=[state(state=McuState.FAULT)])
+    with pytest.raises(DeployError) as e:
+        deploy_on_mcu(runtime, c, GOAL)
+    assert str(e.value) == ("the MCU's watchdog tripped (no command for 250 ms); it holds the arm; check the arm, "
+                            "then clear it (dhlearn mcu clear --port loop://mcu) and deploy again")
+
+
+def test_ctrl_c_message(runtime, clock):
+    r = deploy_on_mcu(runtime, GoalClient(fail={"heartbeat": [None, KeyboardInterrupt()]}), GOAL, tol_m=NEVER_M)
+    assert (r.outcome, r.message) == ("interrupted", "interrupted (Ctrl-C); arm disabled (holding)")
+
+
+def test_a_session_lost_under_a_tripped_watchdog_is_a_fault_read_from_the_mcu(runtime, clock):
+    """BAD_SESSION in the loop: _nack_outcome reads the MCU's state with this client; a latched
+    watchdog fault is the outcome (nothing to disable), with the MCU's own watchdog period."""
+    e = nack(ErrorCode.BAD_SESSION)
+    c = GoalClient(ginfo(watchdog_ms=250), states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS),
+                                                   state(state=McuState.FAULT)], fail={"heartbeat": [None, e]})
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "fault" and "disable" not in names(c)
+    assert r.message == (f"{e}: the MCU's watchdog tripped (no command for 250 ms); it holds the arm; "
+                         "clear it with dhlearn mcu clear --port loop://mcu")
+
+
+def test_link_counters_when_the_client_is_open_and_none_when_closed(runtime, clock):
+    c = GoalClient()
+    r = deploy_on_mcu(runtime, c, AT_TOOL)
+    assert r.link == c.stats.as_dict() and r.link["frames_tx"] == len(c.calls) == 7  # LoopClient counts every call
+    c = GoalClient()
+    c._closed = True
+    assert deploy_on_mcu(runtime, c, AT_TOOL).link == {}
+
+
+def test_result_arrays_have_their_shapes_and_dtypes_also_when_empty(runtime, clock):
+    r = deploy_on_mcu(runtime, GoalClient(), [[0.0], [0.0], [0.0]])  # success at the first sample
+    assert r.goal.dtype == np.float64 and r.goal.tolist() == [0.0, 0.0, 0.0]
+    assert r.targets.shape == (0, 3) and r.latency_s.shape == (0,) and r.latency_s.dtype == np.float64
+    assert r.q.shape == (1, 3) and r.tool.shape == (1, 3) and r.t.shape == (1,) and r.cycle_s.shape == (1,)
+    c = GoalClient(states=[state(status=GOAL_STATUS), state(state=McuState.DISABLED)])  # no sample at all
+    r = deploy_on_mcu(runtime, c, GOAL)
+    assert r.q.shape == (0, 3) and r.tool.shape == (0, 3) and r.t.shape == (0,) and r.latency_s.shape == (0,)
+    assert all(a.dtype == np.float64 for a in (r.q, r.tool, r.t, r.cycle_s, r.latency_s, r.targets))
+    assert math.isnan(r.error_m)
+
+
+def test_times_and_the_tool_error_on_the_host_clock_and_the_echo_at_each_half_second(fast, clock, monkeypatch):
+    """At 64 Hz every sample time is exact: t from the loop's start, the first echo line at 0.50 s
+    exactly (>= 0.5), the next 0.5 s after it; the tool error |goal - p| of a tool 12.5 mm off."""
+    off = np.array([0.0125, 0.0, 0.0])
+    monkeypatch.setattr(fast, "tool_position", lambda q: np.asarray(GOAL) + off)
+    clock.t = T0
+    lines: list[str] = []
+    r = deploy_on_mcu(fast, GoalClient(), GOAL, timeout_s=1.25, echo=lines.append)
+    assert r.outcome == "timeout" and r.t.tolist() == [k * FDT for k in range(81)]
+    assert lines == [f"t {t:5.2f} s  tool error    12.50 mm (policy on the MCU)" for t in (0.5, 1.0)]
+    assert r.error_m == pytest.approx(0.0125, abs=1e-15)
+    assert r.wall_s == clock.t - T0 == 80 * FDT
+
+
+@pytest.mark.parametrize("late, overruns", [(2 * FDT, 0), (3 * FDT, 1)])
+def test_a_period_late_by_exactly_two_periods_is_not_an_overrun(fast, clock, late, overruns):
+    c = GoalClient()
+    k = {"n": 0}
+    real = c.get_state
+
+    def slow(timeout=None):  # type: ignore[no-untyped-def]
+        k["n"] += 1
+        if k["n"] == 3:  # the second period's state comes late
+            clock.advance(late)
+        return real(timeout)
+
+    c.get_state = slow  # type: ignore[method-assign]
+    clock.t = T0
+    r = deploy_on_mcu(fast, c, GOAL, tol_m=NEVER_M, timeout_s=6 * FDT)
+    assert r.overruns == overruns
+    # the second sample is taken late; then either the old grid is caught up without a sleep, or
+    # (more than two periods late) the schedule restarts from that moment
+    assert r.t[1] == FDT + late
+    if overruns:
+        assert r.t.tolist()[:4] == [0.0, 4 * FDT, 4 * FDT, 5 * FDT]
+    else:
+        assert r.t.tolist()[:5] == [0.0, 3 * FDT, 3 * FDT, 3 * FDT, 4 * FDT]
+
+
+def test_every_late_period_is_an_overrun(fast, clock):
+    c = GoalClient()
+    k = {"n": 0}
+    real = c.get_state
+
+    def slow(timeout=None):  # type: ignore[no-untyped-def]
+        k["n"] += 1
+        if k["n"] in (3, 6):
+            clock.advance(3 * FDT)
+        return real(timeout)
+
+    c.get_state = slow  # type: ignore[method-assign]
+    assert deploy_on_mcu(fast, c, GOAL, tol_m=NEVER_M, timeout_s=12 * FDT).overruns == 2
