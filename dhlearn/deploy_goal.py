@@ -16,7 +16,8 @@ clipped to the limits -> actuator. The host:
 3. ENABLE, SET_GOAL; then every control period a HEARTBEAT (the watchdog still applies: a host
    that stops heartbeating gets a held arm and a latched fault) and a GET_STATE, whose tool
    point (FK of the measured ``q``, through the same exported graph, on the host) is the stop test;
-4. stops on success (DISABLE: hold), timeout, Ctrl-C, link loss, fault or e-stop, as
+4. stops on success (DISABLE: hold), timeout, Ctrl-C, link loss, fault or e-stop, or a joint
+   state whose FK the host refuses (a NaN position: DISABLE, outcome ``refused``), as
    :func:`dhlearn.deploy.deploy` does, and returns the same :class:`~dhlearn.deploy.DeployResult`
    (``targets`` is empty: the targets never cross the link).
 """
@@ -188,6 +189,9 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         outcome = "link_lost"
         message = (f"link lost: {e}. The MCU's watchdog ({info.watchdog_ms} ms without a command) holds the arm "
                    f"and latches a fault; restore the link, check the arm, then dhlearn mcu clear --port {port_name}")
+    except PolicyError as e:  # the host's FK of the measured q (a NaN position): no stop test without it
+        outcome, message = "refused", f"the MCU's joint state was refused: {e}; arm disabled (holding)"
+        finish()
     stats = client.stats.as_dict() if client.is_open else {}
     return DeployResult(
         outcome=outcome, message=message, goal=goal,

@@ -413,3 +413,14 @@ def test_every_late_period_is_an_overrun(fast, clock):
 
     c.get_state = slow  # type: ignore[method-assign]
     assert deploy_on_mcu(fast, c, GOAL, tol_m=NEVER_M, timeout_s=12 * FDT).overruns == 2
+
+
+def test_a_joint_state_the_hosts_fk_refuses_disables_and_is_a_result(runtime, clock):
+    """A NaN joint position in JOINT_STATE: the stop test cannot be computed; the run ends
+    'refused' with a DISABLE, as host-mode deploy does (not a PolicyError out of deploy_on_mcu)."""
+    c = GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS),
+                           state(status=GOAL_STATUS, q=(0.1, math.nan, 0.3))])
+    r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M)
+    assert r.outcome == "refused" and names(c)[-1] == "disable" and len(r.t) == 1
+    assert r.message == ("the MCU's joint state was refused: input 'q' has non-finite values: [[0.1, nan, 0.3]]; "
+                         "arm disabled (holding)")
