@@ -5,7 +5,9 @@ watch loop, with whether it disables the arm."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -258,8 +260,6 @@ def policy_path(tmp_path_factory):  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="module")
 def fast(tmp_path_factory) -> PolicyRuntime:
-    import json
-
     path = write_policy(tmp_path_factory.mktemp("mut_deploy_goal_fast"))
     meta = path.with_name("policy.json")
     d = json.loads(meta.read_text())
@@ -288,8 +288,6 @@ def test_a_policy_path_is_loaded_and_a_bad_one_is_a_deploy_error(policy_path, cl
 
 
 def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
-    from pathlib import Path
-
     opened = []
 
     class Own(GoalClient):
