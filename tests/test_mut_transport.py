@@ -523,7 +523,7 @@ def test_every_client_refused_during_a_session_is_counted():
     assert c.refused == 2 and c.connections == 1
 
 
-def _served_after(url: str, fw: Firmware) -> None:
+def _served_after(url: str) -> None:
     """A new client is taken and answered (the loop lives on, the decoder holds no garbage)."""
     d = _connect(url)
     try:
@@ -547,7 +547,7 @@ def test_a_client_reset_ends_its_session_and_the_next_client_is_served():
     try:
         _until(lambda: not fw.session_open, "the reset ends the session")
         assert fw.counters.sessions_ended == 1 and th.is_alive()
-        _served_after(url, fw)
+        _served_after(url)
     finally:
         _finish(stop, th)
     (c,) = result
@@ -581,7 +581,7 @@ def test_a_send_to_a_vanished_peer_ends_its_session_and_the_next_client_is_serve
         a.sendall(spec.frame(spec.GET_STATE, 1, b""))  # its reply goes to a socket reset meanwhile
         _until(lambda: not fw.session_open, "the failed send ends the session")
         assert fw.victim is None and fw.counters.sessions_ended == 1 and th.is_alive()
-        _served_after(url, fw)
+        _served_after(url)
     finally:
         _finish(stop, th)
     (c,) = result
