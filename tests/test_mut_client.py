@@ -1087,3 +1087,99 @@ def test_each_timeout_is_counted():
         with pytest.raises(McuTimeoutError):
             c.read_state(timeout=0.001)
     assert c.stats.timeouts == 3
+
+
+# ----------------------------------------------------------------------------- which reply answers which frame
+def _nack(seq: int, msg_type: int, code: int = int(ErrorCode.NOT_ENABLED), mcu_seq: int = 0) -> bytes:
+    return reply(spec.NACK, mcu_seq, struct.pack("<HBBBB", seq, msg_type, code, 0, 0))
+
+
+def test_a_pending_nack_of_an_earlier_targets_frame_answers_only_that_frame():
+    """A NACK of targets frame 1 that nobody has waited for yet is not the answer of targets
+    frame 2 (same type, other seq): not to its ACK wait, not to its JOINT_STATE wait."""
+    first_seq: list[int] = []
+
+    def on_write(port, data):  # type: ignore[no-untyped-def]
+        for f in FrameDecoder().feed(data):
+            if f.msg_type == spec.HELLO:
+                port.rx += reply(spec.INFO, 0, spec.p_info(info_fields()))
+            elif f.msg_type == spec.SET_JOINT_TARGETS:
+                counter = struct.unpack_from("<II", f.payload)[1]
+                if not first_seq:
+                    first_seq.append(f.seq)
+                    port.rx += _nack(f.seq, spec.SET_JOINT_TARGETS, mcu_seq=1)
+                else:
+                    port.rx += reply(spec.ACK, 2, struct.pack("<HBBI", f.seq, spec.SET_JOINT_TARGETS, 2, counter))
+                    port.rx += reply(spec.JOINT_STATE, 3, spec.p_joint_state(js_fields(last_target_counter=counter)))
+
+    c, port = script_client(on_write)
+    c.handshake(CFG)
+    c1 = c.set_joint_targets(CFG.home)
+    c.poll()
+    assert [r.seq for r in c._replies] == first_seq  # the NACK waits for its own frame's wait
+    c2 = c.set_joint_targets(CFG.home, wait_ack=True)  # the ACK of frame 2, not frame 1's NACK
+    assert c.wait_state(c2).last_target_counter == c2
+    with pytest.raises(McuNackError) as e:
+        c.wait_state(c1)
+    assert e.value.nack.seq == first_seq[0] and len(c._replies) == 0
+
+
+def test_a_late_nack_of_an_earlier_hello_is_not_the_answer_of_this_one():
+    """The first HELLO goes unanswered (timeout); its NACK arrives while the second HELLO waits,
+    just before the second one's INFO: the second hello() returns that INFO."""
+    hellos: list[int] = []
+
+    def on_write(port, data):  # type: ignore[no-untyped-def]
+        for f in FrameDecoder().feed(data):
+            if f.msg_type == spec.HELLO:
+                hellos.append(f.seq)
+                if len(hellos) == 2:
+                    port.rx += _nack(hellos[0], spec.HELLO, int(ErrorCode.UNSIGNED), mcu_seq=1)
+                    port.rx += reply(spec.INFO, 2, spec.p_info(info_fields(session_id=77)))
+
+    c, port = script_client(on_write)
+    with pytest.raises(McuTimeoutError):
+        c.hello()
+    assert c.hello().session_id == 77
+    assert [r.seq for r in c._replies] == [hellos[0]]  # left for nobody: the first hello gave up
+
+
+def _unanswered_targets(c, k: int) -> list[int]:  # type: ignore[no-untyped-def]
+    """k targets frames that get no answer: their seqs."""
+    from dhlearn.protocol.messages import GetState
+
+    return [c._send(GetState()) for _ in range(k)]
+
+
+def _is_remembered(c, port, seq: int) -> bool:  # type: ignore[no-untyped-def]
+    """Whether a NACK naming ``seq`` (GET_STATE) is taken as an answer (not counted stale)."""
+    before = c.stats.stale_replies
+    port.rx += _nack(seq, spec.GET_STATE)
+    c.poll()
+    return c.stats.stale_replies == before
+
+
+def test_the_newest_unanswered_frames_are_remembered_up_to_the_bound():
+    from dhlearn.protocol.client import _UNANSWERED_KEPT
+
+    c, port = script_client()
+    seqs = _unanswered_targets(c, _UNANSWERED_KEPT + 5)
+    assert len(c._unanswered) == _UNANSWERED_KEPT
+    assert not _is_remembered(c, port, seqs[-_UNANSWERED_KEPT - 1])  # one past the bound: forgotten
+    assert _is_remembered(c, port, seqs[-_UNANSWERED_KEPT])  # the oldest of the newest KEPT
+    assert _is_remembered(c, port, seqs[-1])
+
+
+def test_a_seq_used_again_after_the_wrap_counts_as_the_newest_frame():
+    """After 65536 frames the seq wraps; a frame with a seq still remembered (its first use never
+    answered) replaces that entry as the newest, so the bound forgets the older ones first. The
+    client's seq counter is set to the wrapped value directly instead of sending 65536 frames."""
+    from dhlearn.protocol.client import _UNANSWERED_KEPT
+
+    c, port = script_client()
+    a = _unanswered_targets(c, 3)[0]  # a, then two more
+    c._tx_seq = a  # the wrap
+    assert _unanswered_targets(c, 1) == [a]
+    c._tx_seq = (a + 0x1000) & 0xFFFF  # far from the others, so no other seq is used again
+    _unanswered_targets(c, _UNANSWERED_KEPT - 1)  # a's second use is now the oldest of the newest KEPT
+    assert _is_remembered(c, port, a)
