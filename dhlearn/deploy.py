@@ -440,6 +440,12 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             client.enable(timeout=link_timeout_s)
     except McuError as e:
         raise DeployError(f"the MCU refused ENABLE: {e}") from e
+    except KeyboardInterrupt:  # while ENABLE's ACK was awaited: it may have got through
+        try:
+            client.disable(timeout=link_timeout_s)
+        except McuError:
+            pass  # the watchdog holds the arm
+        raise
 
     n = rt.n
     need_us = int(round(dt * 1e6)) + int(math.ceil(1e6 / max(info.servo_rate_hz, 1)))  # one period + one servo tick

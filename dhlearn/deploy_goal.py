@@ -117,11 +117,14 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     try:
         client.enable(timeout=link_timeout_s)
         client.set_goal(goal, timeout=link_timeout_s)
-    except McuError as e:
+    except (McuError, KeyboardInterrupt) as e:
+        # an ENABLE that got through (a Ctrl-C while its ACK was awaited, a refused goal) is undone
         try:
             client.disable(timeout=link_timeout_s)
         except McuError:
             pass  # the watchdog holds the arm
+        if isinstance(e, KeyboardInterrupt):
+            raise
         raise DeployError(f"the MCU refused the goal: {e}") from e
 
     n = rt.n

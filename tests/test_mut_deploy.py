@@ -580,3 +580,14 @@ def test_a_port_that_cannot_be_opened_is_a_deploy_error_naming_it(runtime):
         deploy(runtime, "/nonexistent/ttyFAKE", GOAL)
     assert str(e.value).startswith("cannot open '/nonexistent/ttyFAKE': ")
     assert isinstance(e.value.__cause__, McuLinkError)
+
+
+def test_ctrl_c_while_enable_is_answered_disables_and_propagates(runtime):
+    """A Ctrl-C while ENABLE's ACK is awaited: the ENABLE may have got through, so DISABLE goes
+    out before the interrupt reaches the caller (the CLI's exit 130); a DISABLE that fails then
+    leaves the arm to the watchdog and the interrupt still propagates."""
+    for disable_fails in (None, McuTimeoutError("gone")):
+        c = LoopClient(fail={"enable": KeyboardInterrupt(), "disable": disable_fails})
+        with pytest.raises(KeyboardInterrupt):
+            deploy(runtime, c, GOAL, rate_hz=FAST_HZ, tol_m=NEVER_M, link_timeout_s=0.25)
+        assert names(c)[-2:] == ["enable", "disable"] and c.timeouts[-1] == ("disable", 0.25)

@@ -422,3 +422,15 @@ def test_a_joint_state_the_hosts_fk_refuses_disables_and_is_a_result(runtime, cl
     assert r.outcome == "refused" and names(c)[-1] == "disable" and len(r.t) == 1
     assert r.message == ("the MCU's joint state was refused: input 'q' has non-finite values: [[0.1, nan, 0.3]]; "
                          "arm disabled (holding)")
+
+
+@pytest.mark.parametrize("where", ["enable", "set_goal"])
+def test_ctrl_c_while_enable_or_the_goal_is_answered_disables_and_propagates(runtime, where):
+    """A Ctrl-C while ENABLE's or SET_GOAL's ACK is awaited: the ENABLE may have got through, so
+    DISABLE goes out before the interrupt reaches the caller; a failing DISABLE leaves the arm to
+    the watchdog and the interrupt still propagates."""
+    for disable_fails in (None, McuTimeoutError("gone")):
+        c = GoalClient(fail={where: KeyboardInterrupt(), "disable": disable_fails})
+        with pytest.raises(KeyboardInterrupt):
+            deploy_on_mcu(runtime, c, GOAL, link_timeout_s=0.25)
+        assert names(c)[-2:] == [where, "disable"] and c.timeouts[-1] == ("disable", 0.25)
