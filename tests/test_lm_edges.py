@@ -48,6 +48,8 @@ def _pose(scale_rot: float = 1.0, bottom: float = 0.0, flip: bool = False) -> to
     [
         ([0.1, 0.2, 0.3], False, TypeError, r"^IK target must be a torch\.Tensor, got list$"),
         (torch.zeros(3, dtype=torch.int32), False, TypeError, r"^IK target must be float32 or float64, got torch\.int32$"),
+        (torch.zeros(3, dtype=torch.float16), False, TypeError, r"^IK target must be float32 or float64, got torch\.float16$"),
+        (torch.eye(4, dtype=torch.bfloat16), True, TypeError, r"^IK target must be float32 or float64, got torch\.bfloat16$"),
         (torch.zeros(2, 4), False, ValueError,
          r"^IK target must have shape \(\.\.\., 4, 4\) poses or \(\.\.\., 3\) positions, got \(2, 4\)$"),
         (torch.tensor(1.0), False, ValueError, r"positions, got \(\)$"),
@@ -62,6 +64,17 @@ def _pose(scale_rot: float = 1.0, bottom: float = 0.0, flip: bool = False) -> to
 def test_target_errors_name_the_problem(target, pose_only, err, message):
     with pytest.raises(err, match=message):
         check_target(target, pose_only=pose_only)
+
+
+def test_a_half_precision_target_is_refused_before_any_solve(paper):
+    """float16 / bfloat16 targets passed the check before and failed deep inside the LM solve
+    (no LU for them); now every solver refuses them up front, naming the dtype."""
+    T = paper.fk(paper.home.to(F64)[None])
+    for dt in (torch.float16, torch.bfloat16):
+        with pytest.raises(TypeError, match=rf"^IK target must be float32 or float64, got {dt}$"):
+            solve_lm(paper, T.to(dt))
+        with pytest.raises(TypeError, match=rf"^IK target must be float32 or float64, got {dt}$"):
+            solve_lm(paper, T.to(dt), dtype=torch.float32)  # the search could run, the result could not
 
 
 def test_nan_count_of_a_pose_batch():

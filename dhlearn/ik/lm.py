@@ -56,12 +56,13 @@ def check_target(target: Tensor, pose_only: bool = False) -> bool:
     """Validate an IK target; return True for poses (..., 4, 4), False for positions (..., 3).
 
     Raises:
-        TypeError: not a floating-point tensor.
+        TypeError: not a float32 or float64 tensor (float16 and bfloat16 pass no solver: their
+            linear solves are not implemented).
         ValueError: wrong shape, NaN or infinite entries, or a pose that is not rigid.
     """
     if not isinstance(target, Tensor):
         raise TypeError(f"IK target must be a torch.Tensor, got {type(target).__name__}")
-    if not target.is_floating_point():
+    if target.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"IK target must be float32 or float64, got {target.dtype}")
     is_pose = target.ndim >= 2 and tuple(target.shape[-2:]) == (4, 4)
     if not is_pose and (pose_only or target.ndim == 0 or target.shape[-1] != 3):
