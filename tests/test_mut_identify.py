@@ -536,10 +536,21 @@ def test_fit_with_orientation_recovers_the_tools_turn():
             assert abs(f.geometry.value(k) - true.value(k)) < RECOVER_TOL, k
 
 
-def test_fit_at_the_exact_solution_stops_after_one_try():
+def test_fit_at_the_exact_solution_stops_after_one_try(monkeypatch):
+    """No step lowers a zero cost: every try fails, lam grows by 4 from 1e-3 until it reaches 1e12
+    (ceil(log4(1e15)) = 25 tries), and the fit returns the start after one iteration."""
+    evaluated = []
+    real = I._residual_rows
+
+    def spy(g, *a):
+        evaluated.append(g)
+        return real(g, *a)
+
+    monkeypatch.setattr(I, "_residual_rows", spy)
     f = fit(CFG, _meas(Geometry.from_config(CFG), _q(8, seed=13)), frame="base")
     assert f.iterations == 1 and f.cost_history == [0.0, 0.0]
     assert torch.equal(f.geometry.dh, f.start.dh) and f.sigma == 0.0
+    assert len(evaluated) == 1 + math.ceil(math.log(1e12 / 1e-3, 4)) == 26  # the start, then each try
 
 
 def test_fit_passes_its_frame_orientation_and_rot_weight_to_the_selection(monkeypatch):
@@ -615,6 +626,31 @@ def test_first_lm_steps_are_the_damped_weighted_least_squares(monkeypatch, loss)
     assert f.iterations == 2 and f.cost_history == pytest.approx(costs, rel=1e-9, abs=0)
     if loss == "huber":
         assert float(w.min()) < 1  # the blunder is discounted: the weights mattered
+
+
+def test_fit_returns_the_least_squares_minimum(monkeypatch):
+    """The linear problem's minimum in closed form (lstsq of A d = -r0): the fit stops there, not
+    merely near it (to LS_TOL, a millionth of the smallest standard deviation)."""
+    meas, A, r0, free = _linear_problem(monkeypatch)
+    d = torch.linalg.lstsq(A, -r0.reshape(-1, 1), driver="gelsd").solution[:, 0]
+    f = fit(CFG, meas, frame="base")
+    g0 = Geometry.from_config(CFG)
+    LS_TOL = 1e-6 * min(f.std.values())
+    assert max(abs(f.geometry.value(k) - g0.value(k) - float(d[i])) for i, k in enumerate(free)) < LS_TOL
+
+
+@pytest.mark.parametrize("loss", ["huber", "soft_l1"])
+def test_robust_fit_stops_where_the_weighted_gradient_vanishes(monkeypatch, loss):
+    """IRLS's fixed point: sum_i w_i A_i^T r_i = 0 with the weights of the final residuals (to a
+    millionth of the gradient at the start)."""
+    meas, A, r0, free = _linear_problem(monkeypatch)
+    f = fit(CFG, meas, frame="base", loss=loss, loss_scale=1e-3)
+    q = torch.as_tensor(meas.q)
+    grad = []
+    for r in (r0, f.geometry.residuals(q, torch.as_tensor(meas.p))):
+        _, w = _rho_sum(r, loss, 1e-3)
+        grad.append(A.T @ (r * w[:, None]).reshape(-1))
+    assert float(grad[0].norm()) > 0 and float(grad[1].norm()) < 1e-6 * float(grad[0].norm())
 
 
 @pytest.mark.parametrize("loss", ["linear", "huber", "soft_l1"])
