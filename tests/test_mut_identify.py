@@ -233,7 +233,8 @@ def _basis_design():
         "theta_offset5": "tiny_kept",  # one step above it: a new direction, kept
         "d6": "dup_tool_z",  # -2.5 x tool_z's column: tool_z with coefficient -1
         "d3": "combo4",  # four earlier columns: the three largest are the partners
-        "a4": "combo_cut",  # 1, 0.051, 0.049: the last is below 5 % of the largest
+        "alpha4": "combo_keep",  # 1, 0.8, 0.051: the last just above 5 % of the largest (not of 1)
+        "a4": "combo_cut",  # 1, 0.049: the last just below 5 % of the largest
         "theta_offset6": "zero",
     }
     e = lambda r: torch.eye(36, dtype=F64)[r]  # noqa: E731
@@ -259,8 +260,10 @@ def _basis_design():
         elif kind == "combo4":
             S[:, c] = 3.0 * (1.0 * e(rows_of["dev_tx"]) + 0.6 * e(rows_of["tool_x"]) - 0.3 * e(rows_of["a2"])
                              + 0.2 * e(rows_of["dev_rx"]))
+        elif kind == "combo_keep":
+            S[:, c] = 1.0 * e(rows_of["d2"]) + 0.8 * e(rows_of["alpha3"]) - 0.051 * e(rows_of["a3"])
         elif kind == "combo_cut":
-            S[:, c] = 1.0 * e(rows_of["d2"]) + 0.051 * e(rows_of["alpha3"]) - 0.049 * e(rows_of["a3"])
+            S[:, c] = 1.0 * e(rows_of["d2"]) - 0.049 * e(rows_of["a3"])
         pos += 1
     return S
 
@@ -269,7 +272,8 @@ def test_select_keeps_new_directions_and_holds_zero_and_dependent_columns_with_t
     S = _basis_design()
     assert float(torch.linalg.vector_norm(S, dim=0).max()) == 8.0
     free, held = select_parameters(_stub_from_point_rows(S), torch.zeros(12, 6, dtype=F64))
-    held_names = ["tool_rx", "tool_ry", "tool_rz", "d3", "a4", "theta_offset4", "alpha5", "theta_offset6", "d6"]
+    held_names = ["tool_rx", "tool_ry", "tool_rz", "d3", "alpha4", "a4", "theta_offset4", "alpha5", "theta_offset6",
+                  "d6"]
     assert [h.name for h in held] == held_names  # in param_names order
     assert free == [k for k in NAMES if k not in held_names]  # theta_offset5 (one step above zero) kept
     h = {x.name: x for x in held}
@@ -283,9 +287,11 @@ def test_select_keeps_new_directions_and_holds_zero_and_dependent_columns_with_t
     n4 = math.sqrt(1 + 0.36 + 0.09 + 0.04)
     assert [p for p, _ in h["d3"].partners] == ["dev_tx", "tool_x", "a2"]  # largest first, three at most
     assert [c for _, c in h["d3"].partners] == pytest.approx([1 / n4, 0.6 / n4, -0.3 / n4], abs=1e-14)
-    n3 = math.sqrt(1 + 0.051 ** 2 + 0.049 ** 2)
-    assert [c for _, c in h["a4"].partners] == pytest.approx([1 / n3, 0.051 / n3], abs=1e-14)
-    assert [p for p, _ in h["a4"].partners] == ["d2", "alpha3"]  # a3's 0.049 < 5 % of the largest
+    n3 = math.sqrt(1 + 0.64 + 0.051 ** 2)
+    assert [p for p, _ in h["alpha4"].partners] == ["d2", "alpha3", "a3"]  # 0.051 > 5 % of the largest
+    assert [c for _, c in h["alpha4"].partners] == pytest.approx([1 / n3, 0.8 / n3, -0.051 / n3], abs=1e-14)
+    n2 = math.sqrt(1 + 0.049 ** 2)
+    assert h["a4"].partners == (("d2", pytest.approx(1 / n2, abs=1e-14)),)  # a3's 0.049 < 5 % of the largest
 
 
 def _threshold_design(y: float, x: float = 3.0):
@@ -465,6 +471,18 @@ def test_start_geometry_registers_the_device_frame_exactly(n, orientation):
     assert torch.equal(g.dh, n0.dh) and torch.equal(g.tool_xyz, n0.tool_xyz) and torch.equal(g.tool_R, n0.tool_R)
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_start_geometry_from_fewer_than_three_points_is_their_rigid_fit(n):
+    """Without orientations the points are registered however few (the pose count check stands
+    before a fit); the orientation average is only for oriented poses."""
+    R, t = _device_frame()
+    q = _q(n, seed=6)
+    meas = _meas(Geometry.from_config(CFG, R, t), q)
+    g = start_geometry(CFG, meas)
+    R_ref, t_ref = rigid_fit(Geometry.from_config(CFG).base_points(q), torch.as_tensor(meas.p))
+    assert torch.equal(g.dev_R, R_ref) and torch.equal(g.dev_t, t_ref)
+
+
 def test_start_geometry_with_three_oriented_poses_registers_the_points():
     """From three poses on, the points are registered (Kabsch), even with orientations: on a
     built arm that differs from the orientation average."""
@@ -603,21 +621,23 @@ def _marquardt(A, r, w, lam):
     return torch.linalg.lstsq(aug, rhs[:, None], driver="gelsd").solution[:, 0]
 
 
-@pytest.mark.parametrize("loss", ["linear", "huber"])
-def test_first_lm_steps_are_the_damped_weighted_least_squares(monkeypatch, loss):
+@pytest.mark.parametrize("loss, scale", [("linear", I.DEFAULT_LOSS_SCALE), ("huber", I.DEFAULT_LOSS_SCALE),
+                                         ("huber", 1e-5)])  # weights ~3e-3: weighted columns' norms < 1
+def test_first_lm_steps_are_the_damped_weighted_least_squares(monkeypatch, loss, scale):
     """Marquardt's first two steps (lam = 1e-3, then 1e-3 / 3 after a success; a failed try
     multiplies lam by 4), with the IRLS weights of the current residuals."""
     meas, A, r, _ = _linear_problem(monkeypatch)
-    f = fit(CFG, meas, frame="base", loss=loss, max_iter=2)
+    kw = {} if scale == I.DEFAULT_LOSS_SCALE else {"loss_scale": scale}
+    f = fit(CFG, meas, frame="base", loss=loss, max_iter=2, **kw)
     costs = []
-    cost, w = _rho_sum(r, loss, I.DEFAULT_LOSS_SCALE)
+    cost, w = _rho_sum(r, loss, scale)
     costs.append(cost)
     lam = 1e-3
     for _ in range(2):
         while True:
             d = _marquardt(A, r, w, lam)
             r_new = r + (A @ d).reshape(-1, 3)
-            c_new, w_new = _rho_sum(r_new, loss, I.DEFAULT_LOSS_SCALE)
+            c_new, w_new = _rho_sum(r_new, loss, scale)
             if c_new < cost:
                 r, cost, w, lam = r_new, c_new, w_new, lam / 3
                 break
@@ -626,6 +646,8 @@ def test_first_lm_steps_are_the_damped_weighted_least_squares(monkeypatch, loss)
     assert f.iterations == 2 and f.cost_history == pytest.approx(costs, rel=1e-9, abs=0)
     if loss == "huber":
         assert float(w.min()) < 1  # the blunder is discounted: the weights mattered
+    if scale < 1e-4:
+        assert float(torch.linalg.vector_norm(A * w.sqrt().repeat_interleave(3)[:, None], dim=0).max()) < 1
 
 
 def test_fit_returns_the_least_squares_minimum(monkeypatch):
@@ -691,6 +713,10 @@ def test_covariance_with_orientation_weights_the_rotation_rows():
     cov = s2 * torch.linalg.inv(A.T @ A)
     assert f.sigma == pytest.approx(math.sqrt(s2), rel=1e-6)
     assert [f.std[k] for k in f.free] == pytest.approx(torch.diagonal(cov).sqrt().tolist(), rel=1e-6)
+    norms = torch.linalg.vector_norm(A, dim=0)
+    assert float(norms.min()) < 1  # the tool's turn is seen through 0.2 m/rad rows only
+    sv = np.linalg.svd((A / norms).numpy(), compute_uv=False)
+    assert f.singular_values == pytest.approx(sv.tolist(), rel=1e-6)
 
 
 @pytest.mark.parametrize("n_free, dof", [(11, 1), (12, 1)])  # 12 rows: one redundant, none (clamped to 1)
@@ -707,10 +733,13 @@ def test_degrees_of_freedom_at_their_lower_bound(monkeypatch, n_free, dof):
 def test_max_iter_bounds_the_iterations():
     true = Geometry.from_config(CFG).apply(_delta(BASE_SET, 2e-3, seed=21))
     meas = _meas(true, _q(10, seed=22))
-    for m in (1, 2):
+    for m in (0, 1, 2):
         f = fit(CFG, meas, frame="base", max_iter=m)
         assert f.iterations == m and len(f.cost_history) == m + 1
-        assert f.cost_history[-1] < f.cost_history[0]
+        if m == 0:  # no step: the start, with its statistics
+            assert torch.equal(f.geometry.dh, f.start.dh) and f.sigma > 1e-4
+        else:
+            assert f.cost_history[-1] < f.cost_history[0]
 
 
 # ----------------------------------------------------------------------------- errors and merging
@@ -746,6 +775,7 @@ def test_merge_errors_puts_each_pose_back_in_place_and_weights_the_folds_by_size
     b = {"rms_m": 0.0, "max_m": 4.0, "per_pose_m": [4.0], "rows": [20], "rot_rms_rad": 0.4, "rot_max_rad": 0.5}
     out = I._merge_errors([(np.array([0, 2, 3]), a), (np.array([1]), b)], 4)
     assert out["per_pose_m"] == [1.0, 4.0, 3.0, 2.0] and out["rows"] == [10, 20, 30, 40]
+    assert all(type(v) is int for v in out["rows"])  # file line numbers, as integers in the report
     assert out["rms_m"] == pytest.approx(math.sqrt((1 + 16 + 9 + 4) / 4), rel=1e-15)
     assert out["max_m"] == 4.0
     assert out["rot_rms_rad"] == pytest.approx(math.sqrt((3 * 0.01 + 1 * 0.16) / 4), rel=1e-15)
@@ -796,6 +826,15 @@ def test_holdout_split_sizes_at_the_rounding_boundaries(holdout, n_test):
     assert len(v["after"]["rows"]) == len(v["before"]["rows"]) == n_test
     assert sorted(v["after"]["rows"] + v["train_after"]["rows"]) == list(meas.rows)
     assert v["after"]["rows"] == sorted(v["after"]["rows"])
+
+
+def test_the_split_is_set_by_the_seed():
+    meas = _built(14)
+
+    def rows(seed):
+        return calibrate(CFG, meas, holdout=0.5, seed=seed, max_iter=1).validation["after"]["rows"]
+
+    assert rows(7) == rows(7) and rows(7) != rows(8)
 
 
 def test_held_out_errors_come_from_a_fit_on_the_other_poses():
@@ -862,5 +901,13 @@ def test_k_fold_leaving_too_few_poses_is_refused_with_the_remedy():
 def test_calibrate_counts_poses_in_the_frame_it_fits_in():
     with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses give 18 values for 18 identifiable parameters"):
         calibrate(CFG, _built(6, frame="base"), holdout=0, frame="base")
-    v = calibrate(CFG, _built(9, frame="base"), holdout=0.2, frame="base", seed=0).validation  # 2 out, 7 left: 21 > 18
+    # 2 poses out, 7 left: 21 values > 18
+    v = calibrate(CFG, _built(9, frame="base"), holdout=0.2, frame="base", seed=0).validation
     assert v["n_train"] == 7
+    # and so do the checks of what is left for training (18 parameters in the base frame, not 20)
+    with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses left after holding out 2 for validation give "
+                                               r"18 values for 18 identifiable"):
+        calibrate(CFG, _built(8, frame="base"), holdout=0.25, frame="base")
+    with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses left after holding out 6 for validation give "
+                                               r"18 values for 18 identifiable"):
+        calibrate(CFG, _built(12, frame="base"), folds=2, frame="base")
