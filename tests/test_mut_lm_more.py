@@ -21,7 +21,16 @@ import pytest
 import torch
 
 import dhlearn.ik.lm as lm
-from dhlearn.ik.lm import _LAMBDA_MIN_F32, _LAMBDA_MIN_F64, _ROTATION_TOL, LMOptions, _rot_log, _Search, check_target
+from dhlearn.ik.lm import (
+    _LAMBDA_MIN_F32,
+    _LAMBDA_MIN_F64,
+    _ROTATION_TOL,
+    LMOptions,
+    _rot_log,
+    _Search,
+    check_target,
+    solve_lm,
+)
 from dhlearn.kinematics import rotation_log
 from test_mut_lm import POLISHED, near, paper  # noqa: F401 - fixtures
 
@@ -331,8 +340,6 @@ def test_the_cross_dtype_polish_never_leaves_the_limits(paper):
 def test_a_float64_pose_target_solved_in_float32_is_polished_to_float64_rounding(paper, near):
     """The search in float32 leaves errors at float32 rounding; the one float64 step on position
     and rotation together takes both to float64 rounding (below POLISHED); without it they stay."""
-    from dhlearn.ik.lm import solve_lm
-
     qs, goal, q0, lo, hi = near
     shiny = solve_lm(paper, goal, q0=q0, dtype=F32, seed=0)
     plain = solve_lm(paper, goal, q0=q0, dtype=F32, seed=0, polish=False)
