@@ -591,3 +591,151 @@ def test_ctrl_c_while_enable_is_answered_disables_and_propagates(runtime):
         with pytest.raises(KeyboardInterrupt):
             deploy(runtime, c, GOAL, rate_hz=FAST_HZ, tol_m=NEVER_M, link_timeout_s=0.25)
         assert names(c)[-2:] == ["enable", "disable"] and c.timeouts[-1] == ("disable", 0.25)
+
+
+# ----------------------------------------------------------------------------- pose goals: deploy's checks before the loop
+def _as_pose_policy(runtime, angle_tol_deg: float = 2.0):  # type: ignore[no-untyped-def]
+    """The same graph, with the metadata of a pose-reach policy (goal_pose); what deploy reads of it
+    before the loop is only the metadata."""
+    import copy
+    import dataclasses
+
+    from dhlearn.policy.metadata import GoalPoseSection
+
+    rt = copy.copy(runtime)
+    rt.meta = dataclasses.replace(runtime.meta, goal_pose=GoalPoseSection(angle_tol_deg=angle_tol_deg))
+    return rt
+
+
+def _loop_args(monkeypatch) -> dict:  # type: ignore[no-untyped-def]
+    """deploy's arguments to its loop, captured in place of the loop."""
+    import inspect
+
+    seen: dict = {}
+    names_ = list(inspect.signature(D._run).parameters)
+
+    def fake_run(*args, **kw):  # type: ignore[no-untyped-def]
+        seen.update(dict(zip(names_, args)), **kw)
+        return "ran"
+
+    monkeypatch.setattr(D, "_run", fake_run)
+    return seen
+
+
+R_GOAL = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # 90 deg about z
+
+
+def test_a_pose_policy_needs_the_goal_orientation_and_a_position_policy_refuses_one(runtime, monkeypatch):
+    seen = _loop_args(monkeypatch)
+    pose = _as_pose_policy(runtime)
+    with pytest.raises(DeployError) as e:
+        deploy(pose, LoopClient(), GOAL)
+    assert str(e.value) == (f"{pose.meta.source}: a pose-reach policy (goal_pose) needs the goal orientation "
+                            "(--rpy R P Y)")
+    with pytest.raises(DeployError) as e:
+        deploy(runtime, LoopClient(), GOAL, rotation=R_GOAL)
+    assert str(e.value) == f"{runtime.meta.source} reaches positions only (no goal_pose): it takes no goal orientation (--rpy)"
+    assert not seen  # nothing reached the loop
+    # a position policy without a rotation: no angle in the loop
+    assert deploy(runtime, LoopClient(), GOAL) == "ran" and seen["rotation"] is None and seen["tol_rad"] is None
+
+
+def test_the_angle_tolerance_is_the_trained_one_unless_given_and_reaches_the_loop(runtime, monkeypatch):
+    seen = _loop_args(monkeypatch)
+    pose = _as_pose_policy(runtime, angle_tol_deg=3.0)
+    assert deploy(pose, LoopClient(), GOAL, rotation=R_GOAL) == "ran"
+    assert seen["rotation"] is R_GOAL and seen["tol_rad"] == math.radians(3.0)
+    assert deploy(pose, LoopClient(), GOAL, rotation=R_GOAL, tol_deg="0.5") == "ran"
+    assert seen["tol_rad"] == math.radians(0.5)
+
+
+@pytest.mark.parametrize("tol_deg", [0.0, -1.0, math.nan])
+def test_an_angle_tolerance_that_is_not_positive_is_refused(runtime, monkeypatch, tol_deg):
+    seen = _loop_args(monkeypatch)
+    with pytest.raises(DeployError) as e:
+        deploy(_as_pose_policy(runtime), LoopClient(), GOAL, rotation=R_GOAL, tol_deg=tol_deg)
+    assert str(e.value) == f"tol_deg must be > 0, got {tol_deg!r}" and not seen
+
+
+def test_the_smallest_angle_tolerances_are_accepted(runtime, monkeypatch):
+    seen = _loop_args(monkeypatch)
+    for tol_deg in (1e-300, 0.5, 1.0):  # > 0 is the bound: not >= 0, not > 1 (rad)
+        assert deploy(_as_pose_policy(runtime), LoopClient(), GOAL, rotation=R_GOAL, tol_deg=tol_deg) == "ran"
+        assert seen["tol_rad"] == math.radians(tol_deg) and seen["tol_rad"] > 0
+
+
+# ----------------------------------------------------------------------------- a session lost under the run
+def _session_nack(code: ErrorCode = ErrorCode.NO_SESSION) -> McuNackError:
+    return McuNackError(Nack(seq=3, msg_type=0x10, code=int(code), detail=0), "SET_JOINT_TARGETS")
+
+
+@pytest.mark.parametrize("code", [ErrorCode.NO_SESSION, ErrorCode.BAD_SESSION])
+def test_a_session_lost_under_a_tripped_watchdog_is_the_latched_fault(code):
+    from dhlearn.protocol.messages import FaultFlags
+
+    e = _session_nack(code)
+    c = LoopClient(states=[state(state=McuState.FAULT, status=0, faults=int(FaultFlags.WATCHDOG))])
+    outcome, message, disable = D._nack_outcome(e, "/dev/ttyX", c, 250)
+    assert (outcome, disable) == ("fault", False) and names(c) == ["get_state"]
+    assert message == (f"{e}: the MCU's watchdog tripped (no command for 250 ms); it holds the arm; "
+                       "clear it with dhlearn mcu clear --port /dev/ttyX")
+
+
+def test_a_session_lost_to_another_host_names_what_the_mcu_reports():
+    e = _session_nack()
+    c = LoopClient(states=[state(state=McuState.DISABLED, status=0)])
+    outcome, message, disable = D._nack_outcome(e, "/dev/ttyX", c, 250)
+    assert (outcome, disable) == ("fault", False)
+    assert message == (f"{e}: the MCU left ENABLED: it reports DISABLED with no fault latched, no session open: "
+                       "another host's HELLO or END_SESSION ended it, or the MCU restarted; it holds the arm")
+
+
+@pytest.mark.parametrize("st, reached", [(state(), True), ("silent", True), ("no client", False)])
+def test_a_session_nack_the_mcu_state_does_not_explain_is_a_refusal_with_disable(st, reached):
+    """Still ENABLED, or no state to read (a silent link, no client to ask): the plain refusal,
+    with a DISABLE; the state is asked for only with a client."""
+    e = _session_nack()
+    if st == "no client":
+        c = None
+    elif st == "silent":
+        c = LoopClient(fail={"get_state": McuTimeoutError("silent")})
+    else:
+        c = LoopClient(states=[st])
+    got = D._nack_outcome(e, "/dev/ttyX", c, 250)
+    assert got == ("refused", f"{e}; arm disabled (holding)", True)
+    assert (c is not None and names(c) == ["get_state"]) == reached
+
+
+def test_other_refusals_never_ask_for_the_state():
+    c = LoopClient(states=[state(state=McuState.DISABLED, status=0)])
+    e = nack(ErrorCode.OUT_OF_RANGE)
+    assert D._nack_outcome(e, "/dev/ttyX", c, 250) == ("refused", f"{e}; arm disabled (holding)", True)
+    assert c.calls == []
+
+
+def test_the_default_watchdog_period_is_zero_in_the_fault_text():
+    from dhlearn.protocol.messages import FaultFlags
+
+    c = LoopClient(states=[state(state=McuState.FAULT, status=0, faults=int(FaultFlags.WATCHDOG))])
+    assert "(no command for 0 ms)" in D._nack_outcome(_session_nack(), "/dev/ttyX", c)[1]
+
+
+def test_the_run_gives_the_session_nack_its_client_and_watchdog_period(runtime):
+    """A session lost under the loop (targets NACKed NO_SESSION): the run reads the MCU's state
+    through its own client and names the MCU's watchdog period."""
+    from dhlearn.protocol.messages import FaultFlags
+
+    tripped = state(state=McuState.FAULT, status=0, faults=int(FaultFlags.WATCHDOG))
+    c = LoopClient(info(watchdog_ms=321), states=[state(), state(), tripped], fail={"targets": [None, _session_nack()]})
+    r = deploy(runtime, c, GOAL, rate_hz=FAST_HZ, tol_m=NEVER_M)
+    assert r.outcome == "fault" and "(no command for 321 ms)" in r.message and names(c)[-1] == "get_state"
+
+
+def test_left_enabled_text_names_an_open_session_by_its_status_bit():
+    # the SESSION bit alone decides: another bit set is not a session
+    other = StatusFlags(int(StatusFlags.SESSION) << 1) if int(StatusFlags.SESSION) << 1 in [int(f) for f in StatusFlags] else None
+    st_open = state(state=McuState.DISABLED, status=StatusFlags.SESSION)
+    assert "its session is still open: a DISABLE in this session" in D._left_enabled_text(st_open, 250, "p")
+    if other is not None:
+        st_other = state(state=McuState.DISABLED, status=other)
+        assert "no session open" in D._left_enabled_text(st_other, 250, "p")
