@@ -554,10 +554,11 @@ def test_result_arrays_have_their_dtypes_also_when_empty(runtime, clock):
     assert r.t.shape == (0,) and math.isnan(r.error_m) and r.final_q is None
 
 
-def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
-    opened = []
+def opening_client(base: type, opened: list) -> type:
+    """A stand-in for ``McuClient(url, timeout=, key=)`` made from a scripted client class: each
+    client it opens is recorded in ``opened`` (url, timeout, key, client); ``close()`` is a call."""
 
-    class Own(LoopClient):
+    class Own(base):  # type: ignore[misc, valid-type]
         def __init__(self, url, *, timeout, key=None):  # type: ignore[no-untyped-def]  # noqa: D107
             super().__init__()
             self.port_url = url
@@ -566,7 +567,12 @@ def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_clos
         def close(self):  # type: ignore[no-untyped-def]
             self.calls.append("close")
 
-    monkeypatch.setattr(D, "McuClient", Own)
+    return Own
+
+
+def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
+    opened: list = []
+    monkeypatch.setattr(D, "McuClient", opening_client(LoopClient, opened))
     from pathlib import Path
 
     r = deploy(runtime, Path("/dev/ttyFAKE0"), GOAL, rate_hz=FAST_HZ, link_timeout_s=0.25, key=b"k" * 32)

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from policy_stubs import RATE_HZ, write_policy
-from test_mut_deploy import NEVER_M, FakeTime, LoopClient, info, nack, names, state
+from test_mut_deploy import NEVER_M, FakeTime, LoopClient, info, nack, names, opening_client, state
 
 import dhlearn.deploy_goal as DG
 from dhlearn.deploy import DeployError
@@ -208,9 +208,8 @@ def test_echo_every_half_second(runtime, clock):
     assert lines[0].endswith("mm (policy on the MCU)") and "tool error   374.17 mm" in lines[0]
 
 
-# 0.05 s is not exact in binary: the bound itself (late == 2 periods) is tried at 1024 Hz in test_mut_deploy
-@pytest.mark.parametrize("late, overruns", [(1.5 * DT, 0), (2.5 * DT, 1)])
-def test_a_late_period_restarts_the_schedule(runtime, clock, late, overruns):
+def _second_state_late(clock: FakeTime, late: float) -> GoalClient:
+    """A client whose second period's state comes ``late`` s late (the fake clock moves on)."""
     c = GoalClient()
     k = {"n": 0}
     real = c.get_state
@@ -222,6 +221,13 @@ def test_a_late_period_restarts_the_schedule(runtime, clock, late, overruns):
         return real(timeout)
 
     c.get_state = slow  # type: ignore[method-assign]
+    return c
+
+
+# 0.05 s is not exact in binary: the bound itself (late == 2 periods) is tried at 1024 Hz in test_mut_deploy
+@pytest.mark.parametrize("late, overruns", [(1.5 * DT, 0), (2.5 * DT, 1)])
+def test_a_late_period_restarts_the_schedule(runtime, clock, late, overruns):
+    c = _second_state_late(clock, late)
     r = deploy_on_mcu(runtime, c, GOAL, tol_m=NEVER_M, timeout_s=6 * DT)
     assert r.overruns == overruns
 
@@ -288,18 +294,8 @@ def test_a_policy_path_is_loaded_and_a_bad_one_is_a_deploy_error(policy_path, cl
 
 
 def test_a_port_path_opens_its_own_client_with_the_link_timeout_and_key_and_closes_it(runtime, clock, monkeypatch):
-    opened = []
-
-    class Own(GoalClient):
-        def __init__(self, url, *, timeout, key=None):  # type: ignore[no-untyped-def]  # noqa: D107
-            super().__init__()
-            self.port_url = url
-            opened.append(dict(url=url, timeout=timeout, key=key, client=self))
-
-        def close(self):  # type: ignore[no-untyped-def]
-            self.calls.append("close")
-
-    monkeypatch.setattr(DG, "McuClient", Own)
+    opened: list = []
+    monkeypatch.setattr(DG, "McuClient", opening_client(GoalClient, opened))
     r = deploy_on_mcu(runtime, Path("/dev/ttyFAKE0"), AT_TOOL, link_timeout_s=0.25, key=b"k" * 32)
     (o,) = opened
     assert (o["url"], o["timeout"], o["key"]) == ("/dev/ttyFAKE0", 0.25, b"k" * 32)
@@ -375,17 +371,7 @@ def test_times_and_the_tool_error_on_the_host_clock_and_the_echo_at_each_half_se
 
 @pytest.mark.parametrize("late, overruns", [(2 * FDT, 0), (3 * FDT, 1)])
 def test_a_period_late_by_exactly_two_periods_is_not_an_overrun(fast, clock, late, overruns):
-    c = GoalClient()
-    k = {"n": 0}
-    real = c.get_state
-
-    def slow(timeout=None):  # type: ignore[no-untyped-def]
-        k["n"] += 1
-        if k["n"] == 3:  # the second period's state comes late
-            clock.advance(late)
-        return real(timeout)
-
-    c.get_state = slow  # type: ignore[method-assign]
+    c = _second_state_late(clock, late)
     clock.t = T0
     r = deploy_on_mcu(fast, c, GOAL, tol_m=NEVER_M, timeout_s=6 * FDT)
     assert r.overruns == overruns
