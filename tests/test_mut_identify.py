@@ -911,3 +911,74 @@ def test_calibrate_counts_poses_in_the_frame_it_fits_in():
     with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses left after holding out 6 for validation give "
                                                r"18 values for 18 identifiable"):
         calibrate(CFG, _built(12, frame="base"), folds=2, frame="base")
+
+
+# ----------------------------------------------------------------------------- the frame and the seed by default
+BAD_FRAME = r"^frame must be 'device' or 'base', got 'Base'$"
+
+
+def test_every_entry_point_refuses_an_unknown_frame():
+    """A misspelt frame is an error wherever it is given, never quietly the device frame."""
+    meas = _built(8)
+    geom = Geometry.from_config(CFG)
+    calls = [lambda: I.select_parameters(geom, _q(4, seed=5), frame="Base"),
+             lambda: I.structural_parameters(CFG, frame="Base"),
+             lambda: I.check_pose_count(CFG, meas, frame="Base"),
+             lambda: fit(CFG, meas, frame="Base"),
+             lambda: calibrate(CFG, meas, frame="Base")]
+    for call in calls:
+        with pytest.raises(ValueError, match=BAD_FRAME):
+            call()
+    assert I.FRAMES == ("device", "base")
+
+
+def test_the_default_frame_is_the_device_frame_everywhere():
+    meas = _built(8)
+    geom = Geometry.from_config(CFG)
+    q = _q(12, seed=6)
+    (free_a, held_a), (free_b, held_b) = I.select_parameters(geom, q), I.select_parameters(geom, q, frame="device")
+    assert free_a == free_b  # (partner coefficients may differ in the last bit: LAPACK's lstsq)
+    assert [(h.name, h.reason, [p for p, _ in h.partners]) for h in held_a] == \
+        [(h.name, h.reason, [p for p, _ in h.partners]) for h in held_b]
+    assert I.structural_parameters(CFG) == I.structural_parameters(CFG, frame="device") == DEVICE_SET
+    I.check_pose_count(CFG, _built(7))  # 21 values > 20 device-frame parameters (18 in the base frame)
+    with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses give 18 values for 20 identifiable"):
+        I.check_pose_count(CFG, _built(6))
+    with pytest.raises(MeasurementError, match=r"^cal\.csv: 6 poses give 18 values for 20 identifiable"):
+        calibrate(CFG, _built(6), holdout=0)  # calibrate's own count, in the fit's default frame
+    free = calibrate(CFG, meas, holdout=0, max_iter=1).fit.free
+    assert free == fit(CFG, meas, frame="device", max_iter=1).free and set(DEVICE_PARAMS) <= set(free)
+
+
+def test_the_default_seed_is_zero():
+    meas = _built(14)
+    by_default = calibrate(CFG, meas, holdout=0.5, max_iter=1).validation
+    assert by_default["seed"] == 0
+    assert by_default["after"]["rows"] == calibrate(CFG, meas, holdout=0.5, seed=0, max_iter=1).validation["after"]["rows"]
+
+
+def test_fit_counts_poses_in_its_own_frame_on_an_arm_where_the_frames_need_other_counts():
+    """UR5: 23 identifiable parameters in the device frame, 19 in the base frame, so 7 poses (21
+    values) are enough for a base-frame fit and not for a device-frame one (on paper6r, 20 vs 18,
+    no pose count tells the two checks apart)."""
+    from dhlearn.config import load_robot_config
+
+    ur5 = load_robot_config("ur5")
+    assert len(I.structural_parameters(ur5, frame="base")) == 19 and len(I.structural_parameters(ur5)) == 23
+    geom = Geometry.from_config(ur5)
+    q = _q(7, seed=8)
+    p = geom.base_points(q).numpy()
+    meas = Measurements(q.numpy(), p, None, np.arange(2, 9), "ur5.csv")
+    assert fit(ur5, meas, frame="base", max_iter=1).free  # no MeasurementError
+    with pytest.raises(MeasurementError, match=r"^ur5\.csv: 7 poses give 21 values for 23 identifiable"):
+        fit(ur5, meas, max_iter=1)
+
+
+@pytest.mark.parametrize("how", [dict(holdout=0.5), dict(folds=2)])
+def test_the_validation_fits_take_the_fit_options(how):
+    """The fits on the training poses are fitted as asked: with max_iter=0 each one's geometry is
+    its start, so every held-out error after equals the one before."""
+    v = calibrate(CFG, _built(14), seed=3, max_iter=0, **how).validation
+    assert v["after"]["rms_m"] == v["before"]["rms_m"] and v["after"]["max_m"] == v["before"]["max_m"]
+    v = calibrate(CFG, _built(14), seed=3, max_iter=2, **how).validation  # they move when they iterate
+    assert v["after"]["rms_m"] != v["before"]["rms_m"]

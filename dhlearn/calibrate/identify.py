@@ -35,11 +35,12 @@ from dhlearn.calibrate.io import MeasurementError, Measurements
 from dhlearn.calibrate.model import (DEVICE_PARAMS, TOOL_ROT_PARAMS, Geometry, param_names, quat_to_matrix,
                                      rigid_fit)
 
-__all__ = ["IDENT_TOL", "LOSSES", "Held", "FitResult", "Calibration", "start_geometry", "select_parameters",
+__all__ = ["IDENT_TOL", "LOSSES", "FRAMES", "Held", "FitResult", "Calibration", "start_geometry", "select_parameters",
            "structural_parameters", "check_pose_count", "fit", "calibrate", "pose_errors", "DEFAULT_ROT_WEIGHT", "DEFAULT_LOSS_SCALE"]
 
 IDENT_TOL = 1e-6  # new direction (of a unit column) below which a parameter is not identifiable
 LOSSES = ("linear", "huber", "soft_l1")
+FRAMES = ("device", "base")  # the device frame is identified, or given equal to the base frame
 DEFAULT_ROT_WEIGHT = 0.1  # m/rad: an orientation residual of 1 mrad weighs as 0.1 mm of position
 DEFAULT_LOSS_SCALE = 0.5e-3  # m: per-pose residual where a robust loss starts to discount a pose
 STRUCTURE_POSES = 200  # random in-limit poses on which the arm's identifiable set is found
@@ -110,7 +111,15 @@ def start_geometry(config: Any, meas: Measurements, frame: str = "device") -> Ge
     return Geometry(g.dh, g.tool_xyz, g.tool_R, R, t, g.convention)
 
 
+def _check_frame(frame: str) -> None:
+    # every entry point comes through here (fit, select_parameters, structural_parameters,
+    # check_pose_count, calibrate): a misspelt frame must not quietly mean the device frame
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be 'device' or 'base', got {frame!r}")
+
+
 def _candidates(n: int, frame: str, orientation: bool) -> tuple[list[str], list[Held]]:
+    _check_frame(frame)
     names = param_names(n)
     skip: list[Held] = []
     if frame == "base":
@@ -236,8 +245,7 @@ def fit(config: Any, meas: Measurements, *, frame: str = "device", loss: str = "
         MeasurementError: fewer measured values (poses x 3, or x 6 with orientation) than the
             arm has identifiable parameters (``check_count``).
     """
-    if frame not in ("device", "base"):
-        raise ValueError(f"frame must be 'device' or 'base', got {frame!r}")
+    _check_frame(frame)
     _rho_and_weight(torch.zeros(1, dtype=_F64), loss, loss_scale)  # rejects an unknown loss early
     t0 = time.perf_counter()
     orientation = meas.quat is not None
