@@ -35,16 +35,20 @@ def _limits_hash(lower, upper, velocity) -> int:
 LIMITS_HASH = _limits_hash(LOWER, UPPER, [1.0] * N)
 
 
-def _io(names):
-    return [{"name": k, "shape": [BATCH_DIM, WIDTH[k]], "dtype": "float32"} for k in names]
+def _io(names, widths=None):
+    w = {**WIDTH, **(widths or {})}
+    return [{"name": k, "shape": [BATCH_DIM, w[k]], "dtype": "float32"} for k in names]
 
 
 def write_policy(folder: Path, *, inputs=("q", "q_target", "goal"), outputs=OUTPUTS, blob: bytes | None = None,
-                 sha: str | None | bool = True, nodes=None, limits_hash: int | None = None) -> Path:
+                 sha: str | None | bool = True, nodes=None, limits_hash: int | None = None,
+                 widths: dict[str, int] | None = None, sections: dict | None = None) -> Path:
     """An identity policy: q_target_next = q_target, tool_position = goal, action = q - q_target.
 
     ``blob`` replaces the graph's bytes; ``sha`` True records the right SHA-256, a string records
-    that one, None records none.
+    that one, None records none. ``widths`` gives the metadata widths of names :data:`WIDTH` lacks
+    (or overrides them), ``sections`` adds top-level policy.json sections (``goal_ik``, ``goal_pose``):
+    with a ``blob`` of the test's own graph, a policy with goal-time inputs or more outputs.
     """
     from onnx import TensorProto, helper, save_model
 
@@ -69,11 +73,12 @@ def write_policy(folder: Path, *, inputs=("q", "q_target", "goal"), outputs=OUTP
         "robot": {"name": "toy3", "n_joints": N, "joint_names": ["a", "b", "c"], "lower": LOWER, "upper": UPPER,
                   "velocity": [1.0] * N, "limits_hash": LIMITS_HASH if limits_hash is None else limits_hash, "config_hash": "x", "reach_m": REACH_M},
         "control": {"rate_hz": RATE_HZ},
-        "inputs": _io(inputs),
-        "outputs": _io(outputs),
+        "inputs": _io(inputs, widths),
+        "outputs": _io(outputs, widths),
         "observation": {},
         "action": {},
         "onnx": {"file": "policy.onnx", "opset": 17, **({"sha256": digest} if digest is not None else {})},
+        **(sections or {}),
     }
     (folder / "policy.json").write_text(json.dumps(meta))
     return path
