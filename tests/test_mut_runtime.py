@@ -67,7 +67,7 @@ def _runtime(tmp_path, goal_inputs: tuple[str, ...] = (), rotation_out: bool = F
 
 
 def _rotations(b: int) -> np.ndarray:
-    """(b, 3, 3) distinct rotations about z, exactly representable enough for float32 checks."""
+    """(b, 3, 3) distinct rotations about z (compared after float32 rounding, as the graph sees them)."""
     t = 0.3 + 0.4 * np.arange(b)
     c, s = np.cos(t), np.sin(t)
     z, o = np.zeros(b), np.ones(b)
