@@ -200,3 +200,17 @@ def test_a_list_with_a_missing_value_is_a_non_finite_input(tmp_path):
     rt = _runtime(tmp_path)
     with pytest.raises(PolicyError, match=r"^input 'q' has non-finite values: \[0\.1, nan, 0\.3\]$"):
         rt.run(q=[0.1, None, 0.3], q_target=Q, goal=GOAL)
+
+
+def test_an_input_beyond_float32s_range_is_refused_and_the_largest_float32_is_accepted(tmp_path):
+    """Finite in float64 but past float32's range, a value would reach the graph as inf: refused by
+    name. The largest float32 itself, and a float64 that rounds to it, are inputs like any other."""
+    rt = _runtime(tmp_path)
+    f32_max = float(np.finfo(np.float32).max)
+    past = 3.5e38  # > float32 max (3.4028235e38) and far from its rounding boundary
+    for bad in (past, -past, 1e39):
+        with pytest.raises(PolicyError, match=r"^input 'goal' has values beyond float32's range \(\+-3\.40282e\+38\): "):
+            rt._as_input("goal", [0.1, bad, 0.3])
+    for ok in (f32_max, -f32_max, np.nextafter(f32_max, 0.0)):
+        a = rt._as_input("goal", [0.1, ok, 0.3])
+        assert np.all(np.isfinite(a)) and a[0, 1] == np.float32(ok)

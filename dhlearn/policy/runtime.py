@@ -34,6 +34,7 @@ from dhlearn.policy.metadata import BATCH_DIM, PolicyError, PolicyMetadata, load
 __all__ = ["PolicyRuntime", "PolicyStep", "PolicyError", "LIMIT_SLACK"]
 
 LIMIT_SLACK = 1e-6  # rad: float32 rounding of a target clipped to a limit stays within this
+_F32_MAX = float(np.finfo(np.float32).max)  # the graph's inputs are float32
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,11 @@ class PolicyRuntime:
             raise PolicyError(f"input {name!r} must have shape ({width},) or (B, {width}), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise PolicyError(f"input {name!r} has non-finite values: {a.tolist()}")
-        return np.ascontiguousarray(a.reshape(-1, width), dtype=np.float32)
+        with np.errstate(over="ignore"):  # an overflow is refused below, by name
+            out = np.ascontiguousarray(a.reshape(-1, width), dtype=np.float32)
+        if not np.all(np.isfinite(out)):  # finite in float64, past float32's range: the graph would see inf
+            raise PolicyError(f"input {name!r} has values beyond float32's range (+-{_F32_MAX:.6g}): {a.tolist()}")
+        return out
 
     def run(self, **inputs: Any) -> dict[str, np.ndarray]:
         """Run the graph on named inputs (each (width,) or (B, width)); returns every output as
