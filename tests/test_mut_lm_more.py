@@ -362,3 +362,19 @@ def test_the_cross_dtype_verdict_takes_both_tolerances_inclusively(paper, near):
                              rot_tol=tols[1]).result(goal[:1])
         assert float(res.pos_err[0]) == pt and float(res.rot_err[0]) == rt
         assert bool(res.converged[0]) is want, tols
+
+
+@pytest.mark.parametrize("search, out", [(F32, F64), (F64, F32)], ids=DIRECTIONS)
+def test_the_cross_dtype_polish_step_takes_the_users_damping_floor(search, out):
+    """lambda_min given: the one step in the target's precision is damped by it, as every step of
+    the search and its polish are (not by the target dtype's default floor)."""
+    e, q1, lam_min = 1e-6, 0.5, 1e-7
+    arm = LinearArm()
+    q_sol = torch.tensor([[0.0, q1]], dtype=F64)
+    target = _stub_goal(q1, e, out)
+    res = _solved_search(arm, q_sol, _stub_goal(q1, e, search), False, lambda_min=lam_min).result(target)
+    e0 = float(target[0, 0]) - STUB_SCALE * q1
+    lam = lam_min + 0.01 * e0 * e0
+    want = e0 * lam / (STUB_SCALE**2 + lam)
+    assert float(res.pos_err[0]) == pytest.approx(want, rel=STEP_RTOL), (float(res.pos_err[0]), want)
+    assert lam_min != FLOOR[out]  # a floor the default would not give

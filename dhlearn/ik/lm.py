@@ -515,7 +515,7 @@ class _Search:
             J, dp, dw, pe_sol, re_sol, E = _measure(robot, q_out, g_out, is_pose, rw)
             if o.polish:  # one step in the target's precision
                 lo_o, hi_o = robot.lower.to(out_dtype), robot.upper.to(out_dtype)
-                lam_o = _LAMBDA_MIN_F64 if out_dtype == torch.float64 else _LAMBDA_MIN_F32
+                lam_o = o.damping_floor(out_dtype)  # the user's lambda_min, else the target dtype's floor
                 qn = _wrap_into(q_out + _step(J, dp, dw, rw, o.lambda_scale, lam_o), lo_o)
                 _, _, _, pen, ren, En = _measure(robot, qn, g_out, is_pose, rw)
                 take = (qn <= hi_o).all(-1) & (En < E)
