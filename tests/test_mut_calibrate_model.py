@@ -304,3 +304,19 @@ def test_a_float32_model_follows_q():
     for a, b in zip(got, want, strict=True):
         assert a.dtype == torch.float32 and a.shape == b.shape
         assert torch.allclose(a.double(), b, rtol=0, atol=F32_TOL)
+
+
+def test_float32_q_with_the_default_float64_device_frame_follows_q():
+    """dtype comes from q: float32 poses through a model whose device frame is float64 (its default
+    from_config) give float32 points, readings and Jacobian, within float32 rounding of float64."""
+    cfg = dataclasses.replace(load_robot_config("ur5"), tool=TOOL)
+    dev_R = so3_exp(torch.tensor([0.3, -0.1, 0.7], dtype=F64))
+    dev_t = torch.tensor([1.0, 2.0, -0.5], dtype=F64)
+    g = Geometry.from_config(cfg, dev_R, dev_t)
+    assert g.dev_R.dtype == g.dev_t.dtype == F64
+    q = _q(cfg, 3, seed=14)
+    got = (g.base_points(q.float()), *g.predict(q.float()), g.jacobian(q.float()))
+    want = (g.base_points(q), *g.predict(q), g.jacobian(q))
+    for a, b in zip(got, want, strict=True):
+        assert a.dtype == torch.float32 and a.shape == b.shape
+        assert torch.allclose(a.double(), b, rtol=0, atol=F32_TOL)

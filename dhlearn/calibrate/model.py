@@ -137,7 +137,8 @@ class Geometry:
         """What the device should read: q (N, n) -> ``(p_dev (N, 3) m, R_dev_tool (N, 3, 3))``."""
         R, _, p = self._chain(q)
         R_tool = R[:, -1] @ self.tool_R.to(q)
-        return p @ self.dev_R.T + self.dev_t, self.dev_R @ R_tool
+        dev_R = self.dev_R.to(q)  # dtype and device from q, as the chain's
+        return p @ dev_R.T + self.dev_t.to(q), dev_R @ R_tool
 
     def residuals(self, q: Tensor, p_meas: Tensor, R_meas: Tensor | None = None) -> Tensor:
         """Model minus measurement: (N, 3) m, or (N, 6) with ``log(R_model R_meas^T)`` (rad) appended."""
@@ -154,8 +155,9 @@ class Geometry:
         N, n = q.shape[0], self.n_joints
         zero = torch.zeros_like(p)
         R_tool = R[:, -1] @ self.tool_R.to(q)
+        dev_R = self.dev_R.to(q)  # dtype and device from q, as the chain's
         # device frame: p_dev = exp([w]) R_dev p + t
-        p_rot = p @ self.dev_R.T
+        p_rot = p @ dev_R.T
         eye = torch.eye(3, dtype=q.dtype).expand(N, 3, 3)
         dev_cols = [(torch.linalg.cross(eye[:, :, k], p_rot), eye[:, :, k]) for k in range(3)]
         dev_cols += [(eye[:, :, k], zero) for k in range(3)]
@@ -176,7 +178,7 @@ class Geometry:
                 (ax_th, zero),  # d: along the same z axis
             ]
         out = [torch.cat(c, -1) for c in dev_cols]
-        out += [torch.cat((dp @ self.dev_R.T, dw @ self.dev_R.T), -1) for dp, dw in base_cols]
+        out += [torch.cat((dp @ dev_R.T, dw @ dev_R.T), -1) for dp, dw in base_cols]
         return torch.stack(out, -1)
 
     # ---------------------------------------------------------------- update
