@@ -9,6 +9,8 @@ known in closed form (the survivors of runtime.py's mutation run: scripts/mutati
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -209,8 +211,10 @@ def test_an_input_beyond_float32s_range_is_refused_and_the_largest_float32_is_ac
     f32_max = float(np.finfo(np.float32).max)
     past = 3.5e38  # > float32 max (3.4028235e38) and far from its rounding boundary
     for bad in (past, -past, 1e39):
-        with pytest.raises(PolicyError, match=r"^input 'goal' has values beyond float32's range \(\+-3\.40282e\+38\): "):
-            rt._as_input("goal", [0.1, bad, 0.3])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # reported once, as the PolicyError: not also as NumPy's overflow warning
+            with pytest.raises(PolicyError, match=r"^input 'goal' has values beyond float32's range \(\+-3\.40282e\+38\): "):
+                rt._as_input("goal", [0.1, bad, 0.3])
     for ok in (f32_max, -f32_max, np.nextafter(f32_max, 0.0)):
         a = rt._as_input("goal", [0.1, ok, 0.3])
         assert np.all(np.isfinite(a)) and a[0, 1] == np.float32(ok)
