@@ -290,33 +290,20 @@ def test_from_config_takes_the_tool_in_float64():
     assert torch.allclose(R, T[:, :3, :3], rtol=0, atol=EXACT_TOL)
 
 
-def test_a_float32_model_follows_q():
-    """With a float32 device frame and float32 q the model's points, readings and Jacobian are
-    float32 (the float64 tool is cast to q), and agree with the float64 model."""
+@pytest.mark.parametrize("dev_dtype", [torch.float32, F64], ids=["float32_device_frame", "float64_device_frame"])
+def test_a_float32_model_follows_q(dev_dtype):
+    """dtype comes from q: float32 poses, with a float32 device frame or the float64 one from_config
+    makes by default, give float32 points, readings and Jacobian (the float64 tool and device frame
+    are cast to q), within float32 rounding of the float64 model."""
     cfg = dataclasses.replace(load_robot_config("ur5"), tool=TOOL)
     dev_R = so3_exp(torch.tensor([0.3, -0.1, 0.7], dtype=F64))
     dev_t = torch.tensor([1.0, 2.0, -0.5], dtype=F64)
     g64 = Geometry.from_config(cfg, dev_R, dev_t)
-    g32 = Geometry.from_config(cfg, dev_R.float(), dev_t.float())
+    g = Geometry.from_config(cfg, dev_R.to(dev_dtype), dev_t.to(dev_dtype))
+    assert g.dev_R.dtype == g.dev_t.dtype == dev_dtype
     q = _q(cfg, 3, seed=13)
-    got = (g32.base_points(q.float()), *g32.predict(q.float()), g32.jacobian(q.float()))
-    want = (g64.base_points(q), *g64.predict(q), g64.jacobian(q))
-    for a, b in zip(got, want, strict=True):
-        assert a.dtype == torch.float32 and a.shape == b.shape
-        assert torch.allclose(a.double(), b, rtol=0, atol=F32_TOL)
-
-
-def test_float32_q_with_the_default_float64_device_frame_follows_q():
-    """dtype comes from q: float32 poses through a model whose device frame is float64 (its default
-    from_config) give float32 points, readings and Jacobian, within float32 rounding of float64."""
-    cfg = dataclasses.replace(load_robot_config("ur5"), tool=TOOL)
-    dev_R = so3_exp(torch.tensor([0.3, -0.1, 0.7], dtype=F64))
-    dev_t = torch.tensor([1.0, 2.0, -0.5], dtype=F64)
-    g = Geometry.from_config(cfg, dev_R, dev_t)
-    assert g.dev_R.dtype == g.dev_t.dtype == F64
-    q = _q(cfg, 3, seed=14)
     got = (g.base_points(q.float()), *g.predict(q.float()), g.jacobian(q.float()))
-    want = (g.base_points(q), *g.predict(q), g.jacobian(q))
+    want = (g64.base_points(q), *g64.predict(q), g64.jacobian(q))
     for a, b in zip(got, want, strict=True):
         assert a.dtype == torch.float32 and a.shape == b.shape
         assert torch.allclose(a.double(), b, rtol=0, atol=F32_TOL)
