@@ -251,6 +251,15 @@ def _end_of_period(within: int, t: float, *, stop_on_success: bool, hold_periods
     return None
 
 
+def _disable_holding(client: McuClient, timeout_s: float) -> None:
+    """DISABLE at the end of a run, or after an ENABLE that may have got through; if it does not
+    get through (a lost link), the MCU's watchdog holds the arm."""
+    try:
+        client.disable(timeout=timeout_s)
+    except McuError:
+        pass
+
+
 def _nack_outcome(e: McuNackError, port_name: str, client: McuClient | None = None,
                   watchdog_ms: int = 0) -> tuple[str, str, bool]:
     """``(outcome, message, disable)`` for a refused command: a latched fault or e-stop already holds
@@ -441,10 +450,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     except McuError as e:
         raise DeployError(f"the MCU refused ENABLE: {e}") from e
     except KeyboardInterrupt:  # while ENABLE's ACK was awaited: it may have got through
-        try:
-            client.disable(timeout=link_timeout_s)
-        except McuError:
-            pass  # the watchdog holds the arm
+        _disable_holding(client, link_timeout_s)
         raise
 
     n = rt.n
@@ -466,13 +472,6 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     t0 = time.monotonic()
     t_next = t0
     last_echo = t0
-
-    def finish(disable: bool) -> None:
-        if disable:
-            try:
-                client.disable(timeout=link_timeout_s)
-            except McuError:
-                pass  # the watchdog holds the arm if DISABLE did not get through
 
     try:
         while True:
@@ -512,7 +511,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                                  where="" if tol_rad is None else f" and {math.degrees(tol_rad):g} deg of its orientation")
             if end is not None:
                 outcome, message = end
-                finish(True)
+                _disable_holding(client, link_timeout_s)
                 break
             counter = client.set_joint_targets(out.q_target_next)
             t_out = time.perf_counter()
@@ -534,10 +533,11 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                 t_next = now
     except KeyboardInterrupt:
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
-        finish(True)
+        _disable_holding(client, link_timeout_s)
     except McuNackError as e:
         outcome, message, disable = _nack_outcome(e, port_name, client, info.watchdog_ms)
-        finish(disable)
+        if disable:
+            _disable_holding(client, link_timeout_s)
     except (McuTimeoutError, McuLinkError) as e:
         outcome = "link_lost"
         message = (f"link lost after {len(sent)} steps: {e}. The MCU's watchdog ({info.watchdog_ms} ms without a "
@@ -545,7 +545,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                    f"dhlearn mcu clear --port {port_name}")
     except PolicyError as e:
         outcome, message = "refused", f"policy step refused: {e}; arm disabled (holding)"
-        finish(True)
+        _disable_holding(client, link_timeout_s)
     stats = client.stats.as_dict() if client.is_open else {}
     return DeployResult(
         outcome=outcome, message=message, goal=goal,

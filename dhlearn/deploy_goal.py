@@ -31,8 +31,8 @@ from typing import Any, Callable
 import numpy as np
 
 from dhlearn.deploy import DEFAULT_HOLD_PERIODS, DEFAULT_LINK_TIMEOUT_S, DEFAULT_TIMEOUT_S, DEFAULT_TOL_M
-from dhlearn.deploy import (DeployError, DeployResult, _check_goal, _check_limits_hash, _end_of_period, _fault_text,
-                            _handshake, _left_enabled_text, _nack_outcome)
+from dhlearn.deploy import (DeployError, DeployResult, _check_goal, _check_limits_hash, _disable_holding, _end_of_period,
+                            _fault_text, _handshake, _left_enabled_text, _nack_outcome)
 from dhlearn.policy.goal_inputs import NOT_ON_MCU
 from dhlearn.policy.metadata import PolicyError
 from dhlearn.policy.runtime import PolicyRuntime
@@ -119,10 +119,7 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
         client.set_goal(goal, timeout=link_timeout_s)
     except (McuError, KeyboardInterrupt) as e:
         # an ENABLE that got through (a Ctrl-C while its ACK was awaited, a refused goal) is undone
-        try:
-            client.disable(timeout=link_timeout_s)
-        except McuError:
-            pass  # the watchdog holds the arm
+        _disable_holding(client, link_timeout_s)
         if isinstance(e, KeyboardInterrupt):
             raise
         raise DeployError(f"the MCU refused the goal: {e}") from e
@@ -137,12 +134,6 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
     t0 = time.monotonic()
     t_next = t0
     last_echo = t0
-
-    def finish() -> None:
-        try:
-            client.disable(timeout=link_timeout_s)
-        except McuError:
-            pass  # the watchdog holds the arm if DISABLE did not get through
 
     try:
         while True:
@@ -164,14 +155,14 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
             ts.append(time.monotonic() - t0)
             if not st.status & StatusFlags.GOAL_MODE:
                 outcome, message = "fault", "the MCU left goals-only mode (its policy output was refused?); it holds the arm"
-                finish()
+                _disable_holding(client, link_timeout_s)
                 break
             within = within + 1 if d < tol_m else 0
             end = _end_of_period(within, ts[-1], stop_on_success=stop_on_success, hold_periods=hold_periods,
                                  timeout_s=timeout_s, tol_m=tol_m, where=" (policy on the MCU)")
             if end is not None:
                 outcome, message = end
-                finish()
+                _disable_holding(client, link_timeout_s)
                 break
             if echo is not None and ts[-1] - (last_echo - t0) >= 0.5:
                 last_echo = time.monotonic()
@@ -183,18 +174,18 @@ def _run(rt: PolicyRuntime, client: McuClient, goal: np.ndarray, dt: float, time
                 t_next = now
     except KeyboardInterrupt:
         outcome, message = "interrupted", "interrupted (Ctrl-C); arm disabled (holding)"
-        finish()
+        _disable_holding(client, link_timeout_s)
     except McuNackError as e:
         outcome, message, disable = _nack_outcome(e, port_name, client, info.watchdog_ms)
         if disable:
-            finish()
+            _disable_holding(client, link_timeout_s)
     except (McuTimeoutError, McuLinkError) as e:
         outcome = "link_lost"
         message = (f"link lost: {e}. The MCU's watchdog ({info.watchdog_ms} ms without a command) holds the arm "
                    f"and latches a fault; restore the link, check the arm, then dhlearn mcu clear --port {port_name}")
     except PolicyError as e:  # the host's FK of the measured q (a NaN position): no stop test without it
         outcome, message = "refused", f"the MCU's joint state was refused: {e}; arm disabled (holding)"
-        finish()
+        _disable_holding(client, link_timeout_s)
     stats = client.stats.as_dict() if client.is_open else {}
     return DeployResult(
         outcome=outcome, message=message, goal=goal,
