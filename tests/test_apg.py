@@ -91,11 +91,10 @@ def test_surrogate_rollout_is_the_env_bit_for_bit(actuator):
         assert np.isfinite(total) and (total > 0 or not straight_through)
 
 
-def test_rollout_gradient_matches_finite_differences():
-    """Without binding clips the rollout is smooth: autograd of the final distance with respect
-    to a policy's parameters equals central differences (float64)."""
-    task = ReachTask(start="random", ik_feature=False, dtype=torch.float64, action_scale=1.0,
-                     actuator=ActuatorModel(delay_steps=1, lag_tau=0.04))
+def rollout_gradient_and_differences(task: ReachTask, measure) -> tuple[torch.Tensor, torch.Tensor]:  # type: ignore[no-untyped-def]
+    """``(autograd, central differences)`` of ``measure(out).sum()`` after 6 steps of 8 arms of
+    ``task`` (float64), with respect to the last bias of a small policy whose actions bind no clip
+    (h = 1e-6). Shared with tests/test_pose.py."""
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 8), torch.nn.Tanh(), torch.nn.Linear(8, 6)).double()
     with torch.no_grad():
@@ -106,7 +105,7 @@ def test_rollout_gradient_matches_finite_differences():
         env = DiffReach(task, 8, None, torch.Generator().manual_seed(5), straight_through=straight)
         for _ in range(6):
             out = env.step(net)
-        return out.distance.sum()
+        return measure(out).sum()
 
     g, = torch.autograd.grad(final(True), w)
     h = 1e-6
@@ -119,6 +118,15 @@ def test_rollout_gradient_matches_finite_differences():
             dn = final(False)
             w[i] += h
             fd[i] = (up - dn) / (2 * h)
+    return g, fd
+
+
+def test_rollout_gradient_matches_finite_differences():
+    """Without binding clips the rollout is smooth: autograd of the final distance with respect
+    to a policy's parameters equals central differences (float64)."""
+    task = ReachTask(start="random", ik_feature=False, dtype=torch.float64, action_scale=1.0,
+                     actuator=ActuatorModel(delay_steps=1, lag_tau=0.04))
+    g, fd = rollout_gradient_and_differences(task, lambda out: out.distance)
     assert torch.allclose(g, fd, rtol=FD_RTOL, atol=1e-9)
 
 

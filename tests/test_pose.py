@@ -9,7 +9,6 @@ Gymnasium's ``check_env``. Budget: about 15 s.
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from dhlearn.reach.pose import (ANGLE_THRESHOLD, POSE_REWARD_TERMS, ROT_ERROR_SC
                                 goal_from_xyz_rpy, pack_goal, rotation_error)
 from dhlearn.reach.task import REWARD_TERMS, ReachTask
 from dhlearn.rotations import rpy_to_matrix
+from test_apg import FD_RTOL, rollout_gradient_and_differences  # tests/ is on sys.path
 
 ROOT = Path(__file__).resolve().parent.parent
 RECIPE = ROOT / "configs" / "train" / "pose_apg.yaml"
@@ -40,7 +40,6 @@ POS_TOL = 10 * GOAL_IK_TOL  # m: FK of the pose answer vs the goal position
 ROT_TOL = 10 * GOAL_IK_ROT_TOL  # rad: FK of the pose answer vs the goal orientation
 LIMIT_TOL = 1e-12  # rad
 REWARD_TOL = 1e-6  # float32 sums of the reward terms
-FD_RTOL = 1e-5  # rollout gradient vs central differences (float64)
 SHIPPED_MIN = 0.99  # the figure: within 5 mm and 2 deg from random starts
 
 
@@ -171,29 +170,7 @@ def test_pose_surrogate_rollout_is_the_env_bit_for_bit(actuator):
 def test_pose_rollout_orientation_gradient_matches_finite_differences():
     task = ReachTask(start="random", ik_feature=False, dtype=torch.float64, pose=True,
                      actuator=ActuatorModel(delay_steps=1, lag_tau=0.04))
-    torch.manual_seed(0)
-    net = torch.nn.Sequential(torch.nn.Linear(task.obs_dim, 8), torch.nn.Tanh(), torch.nn.Linear(8, 6)).double()
-    with torch.no_grad():
-        net[-1].weight.mul_(0.05)  # small actions: no clip binds
-    w = net[-1].bias
-
-    def final(straight: bool) -> torch.Tensor:
-        env = DiffReach(task, 8, None, torch.Generator().manual_seed(5), straight_through=straight)
-        for _ in range(6):
-            out = env.step(net)
-        return out.angle.sum()
-
-    g, = torch.autograd.grad(final(True), w)
-    h = 1e-6
-    fd = torch.zeros_like(w)
-    with torch.no_grad():
-        for i in range(w.numel()):
-            w[i] += h
-            up = final(False)
-            w[i] -= 2 * h
-            dn = final(False)
-            w[i] += h
-            fd[i] = (up - dn) / (2 * h)
+    g, fd = rollout_gradient_and_differences(task, lambda out: out.angle)
     assert torch.allclose(g, fd, rtol=FD_RTOL, atol=1e-9)
 
 
