@@ -745,3 +745,22 @@ def test_left_enabled_text_names_an_open_session_by_its_status_bit():
     if other is not None:
         st_other = state(state=McuState.DISABLED, status=other)
         assert "no session open" in D._left_enabled_text(st_other, 250, "p")
+
+
+@pytest.mark.parametrize("end", ["success", "timeout", "ctrl_c", "nack", "refused_step"])
+def test_every_disable_that_ends_the_run_waits_the_link_timeout(runtime, end):
+    """Each way the loop ends with a DISABLE waits for its answer the link timeout, not the
+    client's own default."""
+    client = {
+        "success": lambda: LoopClient(),
+        "timeout": lambda: LoopClient(),
+        "ctrl_c": lambda: LoopClient(fail={"get_state": [None, None, KeyboardInterrupt()]}),
+        "nack": lambda: LoopClient(fail={"wait_state": [None, nack(ErrorCode.OUT_OF_RANGE)]}),
+        "refused_step": lambda: LoopClient(states=[state(), state(), state(q=(0.1, math.nan, 0.3))]),
+    }[end]()
+    kw = {} if end == "success" else dict(tol_m=NEVER_M)
+    if end == "timeout":
+        kw["timeout_s"] = 3.0 / FAST_HZ
+    r = deploy(runtime, client, GOAL, rate_hz=FAST_HZ, link_timeout_s=0.25, **kw)
+    assert r.outcome == {"ctrl_c": "interrupted", "nack": "refused", "refused_step": "refused"}.get(end, end)
+    assert names(client)[-1] == "disable" and client.timeouts[-1] == ("disable", 0.25)

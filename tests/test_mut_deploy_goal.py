@@ -16,7 +16,7 @@ from policy_stubs import RATE_HZ, write_policy
 from test_mut_deploy import NEVER_M, FakeTime, LoopClient, info, nack, names, opening_client, state
 
 import dhlearn.deploy_goal as DG
-from dhlearn.deploy import DeployError
+from dhlearn.deploy import DEFAULT_TOL_M, DeployError
 from dhlearn.deploy_goal import deploy_on_mcu
 from dhlearn.policy.runtime import PolicyRuntime
 from dhlearn.protocol.client import McuLinkError, McuTimeoutError
@@ -420,3 +420,21 @@ def test_ctrl_c_while_enable_or_the_goal_is_answered_disables_and_propagates(run
         with pytest.raises(KeyboardInterrupt):
             deploy_on_mcu(runtime, c, GOAL, link_timeout_s=0.25)
         assert names(c)[-2:] == [where, "disable"] and c.timeouts[-1] == ("disable", 0.25)
+
+
+@pytest.mark.parametrize("end", ["success", "goal_mode_left", "ctrl_c", "nack", "refused_state"])
+def test_every_disable_that_ends_the_watch_waits_the_link_timeout(runtime, clock, end):
+    """Each way the watch loop ends with a DISABLE waits for its answer the link timeout, not the
+    client's own default."""
+    goal = AT_TOOL if end == "success" else GOAL
+    client = {
+        "success": lambda: GoalClient(),
+        "goal_mode_left": lambda: GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS),
+                                                     state(status=StatusFlags.SESSION)]),
+        "ctrl_c": lambda: GoalClient(fail={"heartbeat": [None, KeyboardInterrupt()]}),
+        "nack": lambda: GoalClient(fail={"heartbeat": [None, nack(ErrorCode.BAD_SESSION)]}),
+        "refused_state": lambda: GoalClient(states=[state(status=GOAL_STATUS), state(status=GOAL_STATUS),
+                                                    state(status=GOAL_STATUS, q=(0.1, math.nan, 0.3))]),
+    }[end]()
+    deploy_on_mcu(runtime, client, goal, tol_m=NEVER_M if goal is GOAL else DEFAULT_TOL_M, link_timeout_s=0.25)
+    assert names(client)[-1] == "disable" and client.timeouts[-1] == ("disable", 0.25)
